@@ -1,0 +1,179 @@
+//! One function per CLI command: `main` parses arguments and calls these; they return what to
+//! print, so every command is usable (and tested) as a library call too.
+
+use std::path::PathBuf;
+
+use serde::Serialize;
+
+use crate::job::{self, OnError, RunOptions, RunSummary, ShardSpec, StageStatus};
+use crate::sql::{self, OutputFormat};
+use crate::stages::ingest::{RldsIngest, SourceFormat};
+use crate::store::Root;
+
+/// Errors of a command, with the context the user needs.
+#[derive(Debug, thiserror::Error)]
+pub enum AppError {
+    #[error(transparent)]
+    Store(#[from] crate::store::StoreError),
+    #[error(transparent)]
+    Ingest(#[from] crate::stages::ingest::IngestError),
+    #[error(transparent)]
+    Job(#[from] job::JobError),
+    #[error(transparent)]
+    Shard(#[from] job::shard::ShardError),
+    #[error(transparent)]
+    Sql(#[from] sql::SqlError),
+    #[error(transparent)]
+    Bench(#[from] crate::bench::BenchError),
+    #[error(transparent)]
+    Synth(#[from] crate::sources::synth::SynthError),
+}
+
+/// Arguments of `flowret ingest`.
+#[derive(Debug, Clone)]
+pub struct IngestArgs {
+    pub root: String,
+    pub dataset: String,
+    pub format: SourceFormat,
+    pub paths: Vec<PathBuf>,
+    pub mapping: Option<String>,
+    pub shard: Option<String>,
+    pub on_error: OnError,
+    pub threads: Option<usize>,
+    pub progress: bool,
+}
+
+/// What `flowret ingest` reports.
+#[derive(Debug, Clone, Serialize)]
+pub struct IngestReport {
+    #[serde(flatten)]
+    pub run: RunSummary,
+    /// Shard files `dataset_info.json` lists that are not on disk.
+    pub missing_shards: Vec<String>,
+}
+
+/// Runs an ingest job.
+pub fn ingest(args: &IngestArgs) -> Result<IngestReport, AppError> {
+    let root = Root::open(&args.root)?;
+    let shard = ShardSpec::resolve(args.shard.as_deref(), |k| std::env::var(k).ok())?;
+    let stage = match args.format {
+        SourceFormat::Rlds => {
+            RldsIngest::new(&root, &args.dataset, &args.paths, args.mapping.as_deref())?
+        }
+    };
+    let opts = RunOptions {
+        shard,
+        on_error: args.on_error,
+        threads: args.threads,
+        progress: args.progress,
+    };
+    let run = job::run(&root, &stage, &opts)?;
+    Ok(IngestReport {
+        run,
+        missing_shards: stage
+            .missing
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect(),
+    })
+}
+
+/// Runs one SQL query over the root and formats the result; warnings go to the second value.
+pub fn sql(
+    root: &str,
+    query: &str,
+    format: OutputFormat,
+) -> Result<(String, Vec<String>), AppError> {
+    let root = Root::open(root)?;
+    let ledger = sql::ledger_tables(&root)?;
+    let out = crate::store::runtime().block_on(async {
+        let (ctx, warnings) = sql::session(&root, ledger).await?;
+        let batches = sql::query(&ctx, query).await?;
+        Ok::<_, sql::SqlError>((sql::format(&batches, format)?, warnings))
+    })?;
+    Ok(out)
+}
+
+/// Per-stage unit and row counts of the root.
+pub fn status(root: &str) -> Result<Vec<StageStatus>, AppError> {
+    let root = Root::open(root)?;
+    Ok(job::status(&root)?)
+}
+
+/// Renders `status` for a terminal.
+pub fn format_status(root: &str, stages: &[StageStatus]) -> String {
+    let mut out = format!("dataset root {root}\n");
+    if stages.is_empty() {
+        out.push_str("no stage has run yet\n");
+        return out;
+    }
+    out.push_str(&format!(
+        "{:<12} {:>8} {:>8} {:>8} {:>8} {:>12} {:>12}\n",
+        "stage", "planned", "done", "pending", "failed", "rows", "quarantined"
+    ));
+    for s in stages {
+        out.push_str(&format!(
+            "{:<12} {:>8} {:>8} {:>8} {:>8} {:>12} {:>12}\n",
+            s.stage, s.units_planned, s.done, s.pending, s.failed, s.rows, s.quarantined
+        ));
+    }
+    out
+}
+
+/// Renders an ingest report for a terminal.
+pub fn format_ingest(r: &IngestReport) -> String {
+    let s = &r.run;
+    let mut out = format!(
+        "{} {}: {} units ({} owned by shard {}), {} already done, {} run, {} failed; {} rows written, {} records quarantined in {:.2}s\n",
+        s.stage, s.scope, s.units_total, s.units_owned, s.shard, s.units_skipped, s.units_run, s.units_failed, s.rows_written, s.quarantined, s.seconds
+    );
+    if s.quarantined > 0 || s.units_failed > 0 {
+        out.push_str(
+            "see _jobs/ingest/errors.jsonl (or `flowret sql \"SELECT * FROM job_errors\"`)\n",
+        );
+    }
+    if !r.missing_shards.is_empty() {
+        out.push_str(&format!(
+            "warning: {} shard files listed in dataset_info.json are not present\n",
+            r.missing_shards.len()
+        ));
+    }
+    out
+}
+
+/// Where the demo data shipped with the repository lives.
+pub fn embedded_data_dir() -> PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("data/fixtures")
+}
+
+/// `flowret demo`: the pipeline on the embedded data, as far as it is built: ingests the DROID
+/// 1.0.0 and 1.0.1 shards shipped in `data/fixtures/droid` (written by TFDS) into `root` and
+/// shows what landed, through SQL. Resumable like every job: a second run does no work.
+pub fn demo(root: &str) -> Result<String, AppError> {
+    let data = embedded_data_dir().join("droid");
+    let mut out = String::new();
+    for (dataset, version) in [("droid", "1.0.0"), ("droid_101", "1.0.1")] {
+        let args = IngestArgs {
+            root: root.to_string(),
+            dataset: dataset.to_string(),
+            format: SourceFormat::Rlds,
+            paths: vec![data.join(version)],
+            mapping: None,
+            shard: None,
+            on_error: OnError::Skip,
+            threads: None,
+            progress: true,
+        };
+        out.push_str(&format_ingest(&ingest(&args)?));
+    }
+    for q in [
+        "SELECT dataset, count(DISTINCT episode_id) AS episodes, count(*) AS frames, min(episode_len) AS min_len, max(episode_len) AS max_len FROM frames GROUP BY dataset ORDER BY dataset",
+        "SELECT dataset, episode_id, step, state[1] AS x, action[7] AS gripper_cmd, exterior_image_1_left.format AS img, exterior_image_1_left.height AS h, exterior_image_1_left.width AS w FROM frames WHERE step < 2 ORDER BY dataset, episode_id, step LIMIT 6",
+    ] {
+        out.push_str(&format!("\n> {q}\n"));
+        out.push_str(&sql(root, q, OutputFormat::Table)?.0);
+    }
+    out.push('\n');
+    out.push_str(&format_status(root, &status(root)?));
+    Ok(out)
+}

@@ -1,0 +1,224 @@
+//! `flowret bench ingest`: ingest throughput on a generated RLDS set beside `cat` of the same
+//! files to /dev/null, in the same run, with the ingest process's peak memory.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+
+use super::BenchError;
+use crate::sources::synth::{self, SynthOptions};
+
+/// Options of the ingest benchmark.
+#[derive(Debug, Clone)]
+pub struct IngestBenchOptions {
+    /// Where the generated dataset lives (reused when it already matches).
+    pub data_dir: PathBuf,
+    /// Where the benchmark's dataset root is created (emptied first).
+    pub root_dir: PathBuf,
+    /// Target size of the generated set in MiB.
+    pub size_mib: u64,
+    pub shards: usize,
+    pub steps_per_episode: usize,
+    /// Ingest worker threads; `None` for every core.
+    pub threads: Option<usize>,
+}
+
+/// The benchmark's figures.
+#[derive(Debug, Clone, Serialize)]
+pub struct IngestBenchReport {
+    pub files: usize,
+    pub input_bytes: u64,
+    pub episodes: u64,
+    pub frames: u64,
+    pub threads: usize,
+    pub cat_seconds: f64,
+    pub cat_mib_per_s: f64,
+    pub ingest_seconds: f64,
+    pub ingest_mib_per_s: f64,
+    pub frames_per_s: f64,
+    /// Ingest throughput divided by `cat`'s.
+    pub ratio_vs_cat: f64,
+    /// Peak resident memory of the ingest process.
+    pub peak_rss_mib: f64,
+    pub output_bytes: u64,
+}
+
+const MIB: f64 = (1u64 << 20) as f64;
+/// How often the ingest process's peak memory is sampled.
+const RSS_POLL: Duration = Duration::from_millis(20);
+
+fn io(what: impl Into<String>) -> impl FnOnce(std::io::Error) -> BenchError {
+    let what = what.into();
+    move |source| BenchError::Io { what, source }
+}
+
+fn shard_paths(dir: &Path) -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map(|rd| {
+            rd.flatten()
+                .map(|e| e.path())
+                .filter(|p| p.to_string_lossy().contains(".tfrecord-"))
+                .collect()
+        })
+        .unwrap_or_default();
+    v.sort();
+    v
+}
+
+/// Peak resident set (VmHWM) of a process, in KiB.
+fn vm_hwm_kib(pid: u32) -> Option<u64> {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    s.lines()
+        .find(|l| l.starts_with("VmHWM:"))?
+        .split_whitespace()
+        .nth(1)?
+        .parse()
+        .ok()
+}
+
+fn time_cat(files: &[PathBuf]) -> Result<f64, BenchError> {
+    let t = Instant::now();
+    let status = Command::new("cat")
+        .args(files)
+        .stdout(Stdio::null())
+        .status()
+        .map_err(io("running cat"))?;
+    if !status.success() {
+        return Err(BenchError::Failed(format!("cat exited with {status}")));
+    }
+    Ok(t.elapsed().as_secs_f64())
+}
+
+/// Generates (or reuses) the set, times `cat` and `flowret ingest` on it, and reports both.
+pub fn run(exe: &Path, o: &IngestBenchOptions) -> Result<IngestBenchReport, BenchError> {
+    // Size the set: one episode's bytes, measured by writing one.
+    let probe_dir = o.data_dir.with_extension("probe");
+    let probe = SynthOptions {
+        shards: 1,
+        episodes_per_shard: 1,
+        steps_per_episode: o.steps_per_episode,
+        ..SynthOptions::default()
+    };
+    let probe_files = synth::write_rlds(&probe_dir, &probe)?;
+    let episode_bytes = std::fs::metadata(&probe_files[0])
+        .map_err(io("probe shard"))?
+        .len()
+        .max(1);
+    let _ = std::fs::remove_dir_all(&probe_dir);
+    let total_episodes = ((o.size_mib << 20) / episode_bytes).max(o.shards as u64) as usize;
+    let per_shard = total_episodes.div_ceil(o.shards);
+    let synth_opts = SynthOptions {
+        shards: o.shards,
+        episodes_per_shard: per_shard,
+        steps_per_episode: o.steps_per_episode,
+        ..SynthOptions::default()
+    };
+    let stamp = o.data_dir.join(".flowret-bench-params");
+    let params = format!("{synth_opts:?}");
+    if std::fs::read_to_string(&stamp).ok().as_deref() != Some(params.as_str()) {
+        let _ = std::fs::remove_dir_all(&o.data_dir);
+        synth::write_rlds(&o.data_dir, &synth_opts)?;
+        std::fs::write(&stamp, &params).map_err(io("bench stamp"))?;
+    }
+    let files = shard_paths(&o.data_dir);
+    let input_bytes: u64 = files
+        .iter()
+        .filter_map(|f| std::fs::metadata(f).ok())
+        .map(|m| m.len())
+        .sum();
+
+    // Warm the page cache once so both sides read the same (cached) bytes, then time `cat`
+    // before and after ingest and keep the faster, the stricter baseline.
+    time_cat(&files)?;
+    let cat_before = time_cat(&files)?;
+
+    let _ = std::fs::remove_dir_all(&o.root_dir);
+    let threads = o.threads.unwrap_or_else(|| {
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+    });
+    let t = Instant::now();
+    let mut child = Command::new(exe)
+        .args(["ingest", "--root"])
+        .arg(&o.root_dir)
+        .args([
+            "--dataset",
+            "bench",
+            "--format",
+            "rlds",
+            "--mapping",
+            "droid",
+            "--json",
+            "--threads",
+            &threads.to_string(),
+        ])
+        .arg(&o.data_dir)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .map_err(io("starting flowret ingest"))?;
+    let pid = child.id();
+    let mut peak_kib = 0;
+    loop {
+        if let Some(k) = vm_hwm_kib(pid) {
+            peak_kib = peak_kib.max(k);
+        }
+        if child
+            .try_wait()
+            .map_err(io("waiting for ingest"))?
+            .is_some()
+        {
+            break;
+        }
+        std::thread::sleep(RSS_POLL);
+    }
+    let ingest_seconds = t.elapsed().as_secs_f64();
+    let out = child.wait_with_output().map_err(io("ingest output"))?;
+    if !out.status.success() {
+        return Err(BenchError::Failed(format!(
+            "ingest failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        )));
+    }
+    let summary: serde_json::Value = serde_json::from_slice(&out.stdout)
+        .map_err(|e| BenchError::Failed(format!("ingest --json output: {e}")))?;
+    let cat_after = time_cat(&files)?;
+    let cat_seconds = cat_before.min(cat_after);
+    let frames = summary["rows_written"].as_u64().unwrap_or(0);
+    let output_bytes: u64 = walk_bytes(&o.root_dir);
+    let mib = input_bytes as f64 / MIB;
+    Ok(IngestBenchReport {
+        files: files.len(),
+        input_bytes,
+        episodes: (per_shard * o.shards) as u64,
+        frames,
+        threads,
+        cat_seconds,
+        cat_mib_per_s: mib / cat_seconds,
+        ingest_seconds,
+        ingest_mib_per_s: mib / ingest_seconds,
+        frames_per_s: frames as f64 / ingest_seconds,
+        ratio_vs_cat: cat_seconds / ingest_seconds,
+        peak_rss_mib: peak_kib as f64 / 1024.0,
+        output_bytes,
+    })
+}
+
+fn walk_bytes(dir: &Path) -> u64 {
+    let mut total = 0;
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).into_iter().flatten().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if let Ok(m) = e.metadata() {
+                total += m.len();
+            }
+        }
+    }
+    total
+}

@@ -1,0 +1,206 @@
+//! The job ledger: one JSON record per unit under `_jobs/<stage>/`, written after the unit's
+//! outputs are committed, so a record always describes outputs that exist.
+
+use serde::{Deserialize, Serialize};
+
+use crate::store::{layout, Root, StoreError};
+
+/// What identifies a unit's input: a changed fingerprint means the unit must be redone.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct InputFingerprint {
+    /// Path or URL of the input.
+    pub path: String,
+    /// Size in bytes.
+    pub size: u64,
+    /// Modification time in nanoseconds since the epoch (or an object store's ETag).
+    pub version: String,
+}
+
+/// One record or range the unit could not use, kept out of the output.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Quarantined {
+    /// The source file.
+    pub file: String,
+    /// Byte offset of the record in the file.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub offset: Option<u64>,
+    /// Index of the record (episode) in the file.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub record: Option<u64>,
+    /// The feature key concerned.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub key: Option<String>,
+    /// What is wrong.
+    pub reason: String,
+}
+
+impl std::fmt::Display for Quarantined {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}", self.file)?;
+        if let Some(r) = self.record {
+            write!(f, ": record {r}")?;
+        }
+        if let Some(o) = self.offset {
+            write!(f, " at offset {o}")?;
+        }
+        write!(f, ": {}", self.reason)
+    }
+}
+
+/// An output file a unit committed.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct OutputFile {
+    /// Path relative to the root.
+    pub path: String,
+    pub rows: u64,
+    pub bytes: u64,
+}
+
+/// Final state of a unit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum UnitStatus {
+    /// Outputs committed (possibly with quarantined records).
+    Done,
+    /// Nothing committed; the error says why. Re-runs retry it.
+    Failed,
+}
+
+/// The ledger record of one unit.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LedgerRecord {
+    pub stage: String,
+    pub unit: String,
+    pub status: UnitStatus,
+    pub inputs: Vec<InputFingerprint>,
+    /// Hash of everything besides the inputs that shapes the output.
+    pub config_hash: String,
+    pub outputs: Vec<OutputFile>,
+    /// Rows of the unit's main output.
+    pub rows: u64,
+    pub quarantined: Vec<Quarantined>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+    /// flowret version that wrote the record.
+    pub flowret_version: String,
+    /// When the unit finished (ledger metadata, never part of a data row).
+    pub finished_unix_ms: u64,
+}
+
+/// Errors reading the ledger.
+#[derive(Debug, thiserror::Error)]
+pub enum LedgerError {
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    #[error("{path}: malformed ledger record: {source}")]
+    Malformed {
+        path: String,
+        source: serde_json::Error,
+    },
+}
+
+/// Reads every unit record of `stage`, sorted by unit.
+pub fn read_records(root: &Root, stage: &str) -> Result<Vec<LedgerRecord>, LedgerError> {
+    let dir = format!("{}/{stage}", layout::JOBS);
+    let mut out = Vec::new();
+    for obj in root.list(&dir)? {
+        let name = obj.rel.rsplit('/').next().unwrap_or("");
+        if !obj.rel.ends_with(".json") || name.starts_with('_') || obj.rel.contains("/_plans/") {
+            continue;
+        }
+        let Some(bytes) = root.read(&obj.rel)? else {
+            continue;
+        };
+        let rec: LedgerRecord =
+            serde_json::from_slice(&bytes).map_err(|source| LedgerError::Malformed {
+                path: obj.rel.clone(),
+                source,
+            })?;
+        out.push(rec);
+    }
+    out.sort_by(|a, b| a.unit.cmp(&b.unit));
+    Ok(out)
+}
+
+/// Writes a unit's record atomically.
+pub fn write_record(root: &Root, rec: &LedgerRecord) -> Result<(), StoreError> {
+    let json = serde_json::to_vec_pretty(rec).expect("ledger records serialize");
+    root.write(&layout::ledger_record(&rec.stage, &rec.unit), json.into())
+}
+
+/// The plan of one scope: every unit a run listed, so `status` can count pending units.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Plan {
+    pub stage: String,
+    pub scope: String,
+    pub units: Vec<String>,
+}
+
+/// Reads every plan of `stage`.
+pub fn read_plans(root: &Root, stage: &str) -> Result<Vec<Plan>, LedgerError> {
+    let dir = format!("{}/{stage}/_plans", layout::JOBS);
+    let mut out = Vec::new();
+    for obj in root.list(&dir)? {
+        let Some(bytes) = root.read(&obj.rel)? else {
+            continue;
+        };
+        out.push(
+            serde_json::from_slice(&bytes).map_err(|source| LedgerError::Malformed {
+                path: obj.rel.clone(),
+                source,
+            })?,
+        );
+    }
+    Ok(out)
+}
+
+/// Stages that have a ledger under the root.
+pub fn stages(root: &Root) -> Result<Vec<String>, StoreError> {
+    let mut names: Vec<String> = root
+        .list(layout::JOBS)?
+        .into_iter()
+        .filter_map(|o| {
+            o.rel
+                .strip_prefix(&format!("{}/", layout::JOBS))
+                .and_then(|r| r.split('/').next())
+                .map(str::to_string)
+        })
+        .collect();
+    names.sort();
+    names.dedup();
+    Ok(names)
+}
+
+/// Rewrites `_jobs/<stage>/errors.jsonl` from the records: every quarantined record and every
+/// failed unit, one JSON object a line, sorted by unit then offset. Rebuilt rather than
+/// appended so concurrent workers and re-runs never duplicate or interleave lines.
+pub fn rebuild_errors(
+    root: &Root,
+    stage: &str,
+    records: &[LedgerRecord],
+) -> Result<usize, StoreError> {
+    let mut lines = Vec::new();
+    for rec in records {
+        for q in &rec.quarantined {
+            let mut v = serde_json::to_value(q).expect("serializable");
+            v["unit"] = rec.unit.clone().into();
+            v["stage"] = stage.into();
+            lines.push(v);
+        }
+        if let (UnitStatus::Failed, Some(e)) = (rec.status, &rec.error) {
+            lines.push(serde_json::json!({"stage": stage, "unit": rec.unit, "file": rec.inputs.first().map(|i| i.path.clone()), "reason": e, "unit_failed": true}));
+        }
+    }
+    let mut text = String::new();
+    for l in &lines {
+        text.push_str(&l.to_string());
+        text.push('\n');
+    }
+    let path = layout::ledger_errors(stage);
+    if lines.is_empty() {
+        root.delete(&path)?;
+    } else {
+        root.write(&path, text.into())?;
+    }
+    Ok(lines.len())
+}

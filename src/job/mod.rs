@@ -1,0 +1,368 @@
+//! The job engine every stage runs on: deterministic units, skip-if-done, atomic commits,
+//! sharding across workers, quarantine of bad input, bounded parallelism and progress.
+//!
+//! A stage lists its units (sorted, each with input fingerprints and a config hash) and runs
+//! one unit at a time per worker thread; the engine decides which units this worker owns and
+//! which are already done, runs the rest on a rayon pool, and writes each unit's ledger record
+//! after its outputs are committed. A process killed at any instant loses at most the units in
+//! flight; the next run redoes exactly those.
+
+pub mod ledger;
+pub mod progress;
+pub mod shard;
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Mutex;
+use std::time::{Instant, SystemTime, UNIX_EPOCH};
+
+use serde::Serialize;
+
+use crate::store::{layout, Root, StoreError};
+pub use ledger::{InputFingerprint, LedgerRecord, OutputFile, Quarantined, UnitStatus};
+pub use shard::ShardSpec;
+
+/// What to do with a bad record or episode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum OnError {
+    /// Quarantine it into `_jobs/<stage>/errors.jsonl` and keep going.
+    #[default]
+    Skip,
+    /// Stop the job with the error and a non-zero exit.
+    Fail,
+}
+
+/// One unit of work as a stage lists it.
+#[derive(Debug, Clone)]
+pub struct UnitSpec {
+    /// Stable id, also the ledger file name (may contain `/`).
+    pub id: String,
+    pub inputs: Vec<InputFingerprint>,
+    pub config_hash: String,
+}
+
+/// What a finished unit reports.
+#[derive(Debug, Clone, Default)]
+pub struct UnitOutcome {
+    pub outputs: Vec<OutputFile>,
+    pub rows: u64,
+    pub quarantined: Vec<Quarantined>,
+}
+
+/// Why a unit did not finish.
+#[derive(Debug, thiserror::Error)]
+pub enum UnitFailure {
+    /// Another unit failed under `--on-error fail`; this one stopped without committing.
+    #[error("aborted")]
+    Aborted,
+    /// The unit failed; nothing of it was committed.
+    #[error("{0}")]
+    Failed(String),
+}
+
+/// Passed to a running unit: the error policy and the abort flag it must poll.
+pub struct UnitContext<'a> {
+    pub on_error: OnError,
+    abort: &'a AtomicBool,
+    progress: &'a progress::Progress,
+}
+
+impl UnitContext<'_> {
+    /// True once another unit has failed under `--on-error fail`.
+    pub fn aborted(&self) -> bool {
+        self.abort.load(Ordering::Relaxed)
+    }
+
+    /// Reports rows produced, for the progress bar.
+    pub fn add_rows(&self, rows: u64) {
+        self.progress.add_rows(rows);
+    }
+}
+
+/// A stage: lists its units and runs one.
+pub trait Stage: Sync {
+    /// Stage name, the ledger folder (`ingest`, `flow`, ...).
+    fn name(&self) -> &str;
+    /// Scope of this run's plan (e.g. the dataset), so plans of different scopes coexist.
+    fn scope(&self) -> String;
+    /// Every unit of the job, sorted by id.
+    fn units(&self) -> Result<Vec<UnitSpec>, JobError>;
+    /// Runs one unit: commits its outputs, then returns what it wrote.
+    fn run_unit(&self, unit: &UnitSpec, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure>;
+}
+
+/// How to run a job.
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    pub shard: ShardSpec,
+    pub on_error: OnError,
+    /// Worker threads; `None` uses every core.
+    pub threads: Option<usize>,
+    /// Draw a progress bar (only ever on a terminal).
+    pub progress: bool,
+}
+
+/// What a run did, printed by the CLI (`--json` for scripts).
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct RunSummary {
+    pub stage: String,
+    pub scope: String,
+    pub shard: String,
+    /// Units in the whole job.
+    pub units_total: usize,
+    /// Units this worker owns.
+    pub units_owned: usize,
+    /// Owned units already done with matching fingerprints.
+    pub units_skipped: usize,
+    /// Units run now.
+    pub units_run: usize,
+    pub units_failed: usize,
+    /// Rows written by the units run now.
+    pub rows_written: u64,
+    /// Records quarantined by the units run now.
+    pub quarantined: usize,
+    /// Units run now, by id.
+    pub ran: Vec<String>,
+    pub seconds: f64,
+}
+
+/// Errors of the engine itself.
+#[derive(Debug, thiserror::Error)]
+pub enum JobError {
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    #[error(transparent)]
+    Ledger(#[from] ledger::LedgerError),
+    /// The stage could not list its units.
+    #[error("{0}")]
+    Plan(String),
+    /// A unit failed under `--on-error fail`.
+    #[error("{stage} failed (--on-error fail): {message}")]
+    UnitFailed { stage: String, message: String },
+    #[error("cannot start {threads} worker threads: {message}")]
+    Threads { threads: usize, message: String },
+}
+
+fn now_ms() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_millis() as u64)
+        .unwrap_or(0)
+}
+
+fn is_done(rec: Option<&LedgerRecord>, unit: &UnitSpec) -> bool {
+    matches!(rec, Some(r) if r.status == UnitStatus::Done && r.inputs == unit.inputs && r.config_hash == unit.config_hash)
+}
+
+/// Runs `stage` to completion for this worker's shard.
+pub fn run(root: &Root, stage: &dyn Stage, opts: &RunOptions) -> Result<RunSummary, JobError> {
+    let started = Instant::now();
+    let name = stage.name().to_string();
+    let units = stage.units()?;
+    root.remove_dead_staging("")?;
+    let plan = ledger::Plan {
+        stage: name.clone(),
+        scope: stage.scope(),
+        units: units.iter().map(|u| u.id.clone()).collect(),
+    };
+    root.write(
+        &layout::ledger_plan(&name, &plan.scope),
+        serde_json::to_vec_pretty(&plan)
+            .expect("plan serializes")
+            .into(),
+    )?;
+
+    let existing = ledger::read_records(root, &name)?;
+    let by_unit: std::collections::HashMap<&str, &LedgerRecord> =
+        existing.iter().map(|r| (r.unit.as_str(), r)).collect();
+    let owned: Vec<&UnitSpec> = units
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| opts.shard.owns(*i))
+        .map(|(_, u)| u)
+        .collect();
+    let pending: Vec<&UnitSpec> = owned
+        .iter()
+        .copied()
+        .filter(|u| !is_done(by_unit.get(u.id.as_str()).copied(), u))
+        .collect();
+
+    let threads = opts.threads.unwrap_or_else(|| {
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+    });
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .thread_name(|i| format!("flowret-{i}"))
+        .build()
+        .map_err(|e| JobError::Threads {
+            threads,
+            message: e.to_string(),
+        })?;
+    let abort = AtomicBool::new(false);
+    let bar = progress::Progress::new(&name, pending.len() as u64, opts.progress);
+    let results: Mutex<Vec<(String, Result<UnitOutcome, UnitFailure>)>> = Mutex::new(Vec::new());
+    let write_errors: Mutex<Vec<StoreError>> = Mutex::new(Vec::new());
+    pool.install(|| {
+        use rayon::prelude::*;
+        pending.par_iter().with_max_len(1).for_each(|unit| {
+            if abort.load(Ordering::Relaxed) {
+                return;
+            }
+            let ctx = UnitContext {
+                on_error: opts.on_error,
+                abort: &abort,
+                progress: &bar,
+            };
+            let outcome = stage.run_unit(unit, &ctx);
+            let record = match &outcome {
+                Ok(o) => Some(LedgerRecord {
+                    stage: name.clone(),
+                    unit: unit.id.clone(),
+                    status: UnitStatus::Done,
+                    inputs: unit.inputs.clone(),
+                    config_hash: unit.config_hash.clone(),
+                    outputs: o.outputs.clone(),
+                    rows: o.rows,
+                    quarantined: o.quarantined.clone(),
+                    error: None,
+                    flowret_version: env!("CARGO_PKG_VERSION").into(),
+                    finished_unix_ms: now_ms(),
+                }),
+                Err(UnitFailure::Failed(msg)) => {
+                    if opts.on_error == OnError::Fail {
+                        abort.store(true, Ordering::Relaxed);
+                    }
+                    Some(LedgerRecord {
+                        stage: name.clone(),
+                        unit: unit.id.clone(),
+                        status: UnitStatus::Failed,
+                        inputs: unit.inputs.clone(),
+                        config_hash: unit.config_hash.clone(),
+                        outputs: vec![],
+                        rows: 0,
+                        quarantined: vec![],
+                        error: Some(msg.clone()),
+                        flowret_version: env!("CARGO_PKG_VERSION").into(),
+                        finished_unix_ms: now_ms(),
+                    })
+                }
+                Err(UnitFailure::Aborted) => None,
+            };
+            if let Some(rec) = record {
+                if let Err(e) = ledger::write_record(root, &rec) {
+                    write_errors.lock().expect("no poisoned lock").push(e);
+                }
+            }
+            bar.unit_done();
+            results
+                .lock()
+                .expect("no poisoned lock")
+                .push((unit.id.clone(), outcome));
+        });
+    });
+    bar.finish();
+    if let Some(e) = write_errors
+        .into_inner()
+        .expect("no poisoned lock")
+        .into_iter()
+        .next()
+    {
+        return Err(e.into());
+    }
+    let all = ledger::read_records(root, &name)?;
+    ledger::rebuild_errors(root, &name, &all)?;
+
+    let mut results = results.into_inner().expect("no poisoned lock");
+    results.sort_by(|a, b| a.0.cmp(&b.0));
+    let mut summary = RunSummary {
+        stage: name.clone(),
+        scope: plan.scope.clone(),
+        shard: format!("{}/{}", opts.shard.index, opts.shard.count),
+        units_total: units.len(),
+        units_owned: owned.len(),
+        units_skipped: owned.len() - pending.len(),
+        units_run: 0,
+        units_failed: 0,
+        rows_written: 0,
+        quarantined: 0,
+        ran: vec![],
+        seconds: 0.0,
+    };
+    let mut first_failure = None;
+    for (id, r) in &results {
+        match r {
+            Ok(o) => {
+                summary.units_run += 1;
+                summary.rows_written += o.rows;
+                summary.quarantined += o.quarantined.len();
+                summary.ran.push(id.clone());
+            }
+            Err(UnitFailure::Failed(m)) => {
+                summary.units_run += 1;
+                summary.units_failed += 1;
+                summary.ran.push(id.clone());
+                first_failure.get_or_insert_with(|| m.clone());
+            }
+            Err(UnitFailure::Aborted) => {}
+        }
+    }
+    summary.seconds = started.elapsed().as_secs_f64();
+    if let (OnError::Fail, Some(message)) = (opts.on_error, first_failure) {
+        return Err(JobError::UnitFailed {
+            stage: name,
+            message,
+        });
+    }
+    Ok(summary)
+}
+
+/// Per-stage counts for `flowret status`.
+#[derive(Debug, Clone, Serialize, PartialEq, Eq)]
+pub struct StageStatus {
+    pub stage: String,
+    /// Units in the stage's plans (every scope).
+    pub units_planned: usize,
+    pub done: usize,
+    pub pending: usize,
+    pub failed: usize,
+    /// Rows written by done units.
+    pub rows: u64,
+    /// Records quarantined by done units.
+    pub quarantined: usize,
+}
+
+/// Reads the ledger of every stage under the root.
+pub fn status(root: &Root) -> Result<Vec<StageStatus>, JobError> {
+    let mut out = Vec::new();
+    for stage in ledger::stages(root)? {
+        let records = ledger::read_records(root, &stage)?;
+        let plans = ledger::read_plans(root, &stage)?;
+        let mut planned: Vec<&str> = plans
+            .iter()
+            .flat_map(|p| p.units.iter().map(String::as_str))
+            .collect();
+        planned.extend(records.iter().map(|r| r.unit.as_str()));
+        planned.sort();
+        planned.dedup();
+        let done: Vec<&LedgerRecord> = records
+            .iter()
+            .filter(|r| r.status == UnitStatus::Done)
+            .collect();
+        let failed = records
+            .iter()
+            .filter(|r| r.status == UnitStatus::Failed)
+            .count();
+        out.push(StageStatus {
+            stage: stage.clone(),
+            units_planned: planned.len(),
+            done: done.len(),
+            pending: planned.len() - done.len() - failed,
+            failed,
+            rows: done.iter().map(|r| r.rows).sum(),
+            quarantined: done.iter().map(|r| r.quarantined.len()).sum(),
+        });
+    }
+    Ok(out)
+}

@@ -1,0 +1,53 @@
+//! Progress bars on long work: drawn only on a terminal (and never when output is piped or in
+//! CI), so logs and `--json` output stay clean.
+
+use std::io::IsTerminal;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+
+/// Units done and rows written for one stage.
+pub struct Progress {
+    bar: ProgressBar,
+    rows: AtomicU64,
+}
+
+impl Progress {
+    /// A bar over `units` units, hidden unless `enabled` and stderr is a terminal.
+    pub fn new(stage: &str, units: u64, enabled: bool) -> Self {
+        let target = if enabled && std::io::stderr().is_terminal() {
+            ProgressDrawTarget::stderr()
+        } else {
+            ProgressDrawTarget::hidden()
+        };
+        let bar = ProgressBar::with_draw_target(Some(units), target);
+        bar.set_style(
+            ProgressStyle::with_template(
+                "{prefix:>8} [{bar:30}] {pos}/{len} units  {msg}  {elapsed_precise} eta {eta}",
+            )
+            .expect("valid template")
+            .progress_chars("=> "),
+        );
+        bar.set_prefix(stage.to_string());
+        Progress {
+            bar,
+            rows: AtomicU64::new(0),
+        }
+    }
+
+    /// Counts one finished unit.
+    pub fn unit_done(&self) {
+        self.bar.inc(1);
+    }
+
+    /// Counts rows written.
+    pub fn add_rows(&self, rows: u64) {
+        let total = self.rows.fetch_add(rows, Ordering::Relaxed) + rows;
+        self.bar.set_message(format!("{total} rows"));
+    }
+
+    /// Clears the bar.
+    pub fn finish(&self) {
+        self.bar.finish_and_clear();
+    }
+}

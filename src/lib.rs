@@ -1,0 +1,22 @@
+//! flowret: motion-based retrieval of robot-learning data (FlowRetrieval, CoRL 2024) as staged,
+//! resumable batch jobs over Parquet, queried with DataFusion SQL.
+//!
+//! Modules, one concern each:
+//! - [`sources`]: readers (and writers) of the formats robot datasets ship in: TFRecord
+//!   framing, `tf.train.Example`, TFDS metadata, RLDS episodes, per-dataset mappings.
+//! - [`schema`]: the canonical table schemas and their versioning.
+//! - [`store`]: the dataset root (local or object store), layout and atomic Parquet writes.
+//! - [`job`]: the resumable, shardable job engine and its ledger.
+//! - [`stages`]: the pipeline stages (`ingest`, ...), each a [`job::Stage`].
+//! - [`sql`]: DataFusion over the root's tables.
+//! - [`bench`]: benchmarks run beside a peer in the same run.
+//! - [`app`]: one function per CLI command, called by `main`.
+
+pub mod app;
+pub mod bench;
+pub mod job;
+pub mod schema;
+pub mod sources;
+pub mod sql;
+pub mod stages;
+pub mod store;

@@ -1,0 +1,230 @@
+//! The `flowret` command line: parses arguments and calls [`flowret::app`].
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use flowret::app;
+use flowret::job::OnError;
+use flowret::sql::OutputFormat;
+use flowret::stages::ingest::SourceFormat;
+
+#[derive(Parser)]
+#[command(
+    name = "flowret",
+    version,
+    about = "Find the robot frames that move like your demonstrations (FlowRetrieval as data infrastructure)"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Ingest source files (RLDS TFRecord shards) into frames/ and episodes/ Parquet.
+    Ingest {
+        /// Dataset root: a local folder or file://, s3://, gs://, az:// URL.
+        #[arg(long)]
+        root: String,
+        /// Name of the dataset in the root (the `dataset=` partition).
+        #[arg(long)]
+        dataset: String,
+        /// Source format.
+        #[arg(long, value_enum)]
+        format: SourceFormat,
+        /// Mapping to canonical columns (droid, bridge, generic); default: from the dataset's name.
+        #[arg(long)]
+        mapping: Option<String>,
+        /// This worker's share, i/n (also from JOB_COMPLETION_INDEX/COUNT or SLURM_ARRAY_TASK_ID/COUNT).
+        #[arg(long)]
+        shard: Option<String>,
+        /// What to do with a bad record: quarantine it and go on, or stop.
+        #[arg(long, value_enum, default_value_t = OnError::Skip)]
+        on_error: OnError,
+        /// Worker threads (default: every core).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Print the run summary as JSON.
+        #[arg(long)]
+        json: bool,
+        /// TFDS version folders (holding dataset_info.json, features.json and the shards).
+        #[arg(required = true)]
+        paths: Vec<PathBuf>,
+    },
+    /// Run SQL over the root's tables (frames, episodes, jobs, job_errors).
+    Sql {
+        #[arg(long)]
+        root: String,
+        #[arg(long, value_enum, default_value_t = OutputFormat::Table)]
+        format: OutputFormat,
+        /// The query.
+        query: String,
+    },
+    /// Show per stage units done / pending / failed and rows.
+    Status {
+        #[arg(long)]
+        root: String,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Write a synthetic RLDS dataset with DROID's feature spec (for trials and benchmarks).
+    SynthRlds {
+        /// Output folder (a TFDS version folder).
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 4)]
+        shards: usize,
+        #[arg(long, default_value_t = 4)]
+        episodes_per_shard: usize,
+        #[arg(long, default_value_t = 20)]
+        steps: usize,
+        #[arg(long, default_value = "synthetic_droid")]
+        name: String,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Run the pipeline on the embedded demo data (today: ingest + SQL inspection).
+    Demo {
+        #[arg(long, default_value = "target/flowret-demo")]
+        root: String,
+    },
+    /// Benchmarks, each beside a peer in the same run.
+    #[command(subcommand)]
+    Bench(Bench),
+}
+
+#[derive(Subcommand)]
+enum Bench {
+    /// Ingest throughput on a generated RLDS set beside `cat` of the same files.
+    Ingest {
+        /// Folder for the generated set (reused across runs).
+        #[arg(long, default_value = "target/bench/rlds")]
+        data: PathBuf,
+        /// Folder for the benchmark's dataset root (emptied first).
+        #[arg(long, default_value = "target/bench/root")]
+        root: PathBuf,
+        #[arg(long, default_value_t = 1024)]
+        size_mib: u64,
+        #[arg(long, default_value_t = 16)]
+        shards: usize,
+        #[arg(long, default_value_t = 100)]
+        steps: usize,
+        #[arg(long)]
+        threads: Option<usize>,
+    },
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Ingest {
+            root,
+            dataset,
+            format,
+            mapping,
+            shard,
+            on_error,
+            threads,
+            json,
+            paths,
+        } => {
+            let args = app::IngestArgs {
+                root,
+                dataset,
+                format,
+                paths,
+                mapping,
+                shard,
+                on_error,
+                threads,
+                progress: !json,
+            };
+            let report = app::ingest(&args)?;
+            for m in &report.missing_shards {
+                eprintln!("warning: listed in dataset_info.json but not present: {m}");
+            }
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                print!("{}", app::format_ingest(&report));
+            }
+        }
+        Command::Sql {
+            root,
+            format,
+            query,
+        } => {
+            let (out, warnings) = app::sql(&root, &query, format)?;
+            for w in warnings {
+                eprintln!("warning: {w}");
+            }
+            print!("{out}");
+        }
+        Command::Status { root, json } => {
+            let stages = app::status(&root)?;
+            if json {
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(
+                        &serde_json::json!({ "root": root, "stages": stages })
+                    )?
+                );
+            } else {
+                print!("{}", app::format_status(&root, &stages));
+            }
+        }
+        Command::SynthRlds {
+            out,
+            shards,
+            episodes_per_shard,
+            steps,
+            name,
+            seed,
+        } => {
+            let o = flowret::sources::synth::SynthOptions {
+                name,
+                shards,
+                episodes_per_shard,
+                steps_per_episode: steps,
+                seed,
+                ..Default::default()
+            };
+            let files =
+                flowret::sources::synth::write_rlds(&out, &o).map_err(app::AppError::from)?;
+            println!("wrote {} shards to {}", files.len(), out.display());
+        }
+        Command::Demo { root } => print!("{}", app::demo(&root)?),
+        Command::Bench(Bench::Ingest {
+            data,
+            root,
+            size_mib,
+            shards,
+            steps,
+            threads,
+        }) => {
+            let exe = std::env::current_exe().context("locating the flowret binary")?;
+            let o = flowret::bench::ingest::IngestBenchOptions {
+                data_dir: data,
+                root_dir: root,
+                size_mib,
+                shards,
+                steps_per_episode: steps,
+                threads,
+            };
+            let report = flowret::bench::ingest::run(&exe, &o).map_err(app::AppError::from)?;
+            println!("{}", serde_json::to_string_pretty(&report)?);
+        }
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

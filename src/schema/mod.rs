@@ -1,0 +1,206 @@
+//! flowret's canonical table schemas, in code. `schemas/*.md` documents the same columns for a
+//! user opening the Parquet in another tool; a test checks the two agree.
+//!
+//! Every Parquet file flowret writes carries `flowret.schema` (the table name) and
+//! `flowret.schema_version` (`MAJOR.MINOR`) in its key-value metadata. A minor bump only adds
+//! columns; a reader refuses a file whose major version is newer than its own.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+
+use arrow::datatypes::{DataType, Field, Fields};
+
+/// Version of the frames / episodes schemas this build writes and reads.
+pub const SCHEMA_VERSION: &str = "1.0";
+/// Parquet key-value metadata key naming the table a file belongs to.
+pub const META_TABLE: &str = "flowret.schema";
+/// Parquet key-value metadata key holding [`SCHEMA_VERSION`].
+pub const META_VERSION: &str = "flowret.schema_version";
+/// Field metadata key holding the source's own name for a column.
+pub const META_SOURCE_KEY: &str = "flowret.source_key";
+/// Field metadata key holding the source dtype (TFDS dtype name).
+pub const META_SOURCE_DTYPE: &str = "flowret.source_dtype";
+/// Field metadata key holding a tensor's per-step shape as JSON, for multi-dimensional tensors
+/// stored flattened.
+pub const META_SHAPE: &str = "flowret.shape";
+
+/// Errors about schema versions.
+#[derive(Debug, thiserror::Error)]
+pub enum SchemaError {
+    /// The file was written by a newer flowret whose schema this build cannot read.
+    #[error("{path}: schema {table} version {found} is newer than this flowret reads ({SCHEMA_VERSION}); upgrade flowret")]
+    NewerMajor {
+        path: String,
+        table: String,
+        found: String,
+    },
+    /// The version string is malformed.
+    #[error("{path}: malformed {META_VERSION} {found:?}")]
+    Malformed { path: String, found: String },
+}
+
+fn major(v: &str) -> Option<u32> {
+    v.split('.').next()?.parse().ok()
+}
+
+/// Checks a file's key-value metadata: files with no flowret version (written by other tools)
+/// and files of this major version pass; a newer major version is refused.
+pub fn check_version(path: &str, metadata: &HashMap<String, String>) -> Result<(), SchemaError> {
+    let Some(found) = metadata.get(META_VERSION) else {
+        return Ok(());
+    };
+    let ours = major(SCHEMA_VERSION).expect("SCHEMA_VERSION is MAJOR.MINOR");
+    match major(found) {
+        None => Err(SchemaError::Malformed {
+            path: path.into(),
+            found: found.clone(),
+        }),
+        Some(m) if m > ours => Err(SchemaError::NewerMajor {
+            path: path.into(),
+            table: metadata.get(META_TABLE).cloned().unwrap_or_default(),
+            found: found.clone(),
+        }),
+        Some(_) => Ok(()),
+    }
+}
+
+/// File-level metadata for a table of this schema version.
+pub fn table_metadata(table: &str) -> HashMap<String, String> {
+    HashMap::from([
+        (META_TABLE.to_string(), table.to_string()),
+        (META_VERSION.to_string(), SCHEMA_VERSION.to_string()),
+    ])
+}
+
+/// `FixedSizeList<Float32, n>`, the type of every canonical vector column.
+pub fn vector_type(n: usize) -> DataType {
+    DataType::FixedSizeList(
+        Arc::new(Field::new_list_field(DataType::Float32, true)),
+        n as i32,
+    )
+}
+
+/// The fields of an image column: the encoded bytes exactly as the source stored them, the
+/// format sniffed from their magic bytes, and the size read from their header.
+pub fn image_fields() -> Fields {
+    Fields::from(vec![
+        Field::new("bytes", DataType::Binary, false),
+        Field::new("format", DataType::Utf8, false),
+        Field::new("height", DataType::UInt32, true),
+        Field::new("width", DataType::UInt32, true),
+    ])
+}
+
+/// Type of an image column.
+pub fn image_type() -> DataType {
+    DataType::Struct(image_fields())
+}
+
+/// Width of `ee_pos`.
+pub const EE_POS_WIDTH: usize = 3;
+
+/// A documented canonical column: name, type and nullability, as `schemas/*.md` lists them.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct DocumentedColumn {
+    pub name: String,
+    pub ty: String,
+    pub nullable: bool,
+}
+
+fn type_name(dt: &DataType) -> String {
+    match dt {
+        DataType::FixedSizeList(f, n) => {
+            format!("FixedSizeList<{}, {}>", type_name(f.data_type()), n)
+        }
+        DataType::Struct(_) => "Struct<image>".into(),
+        other => format!("{other}"),
+    }
+}
+
+/// The canonical frame columns every frames file starts with, in order.
+pub fn frame_key_fields() -> Vec<Field> {
+    vec![
+        Field::new("split", DataType::Utf8, false),
+        Field::new("episode_id", DataType::Utf8, false),
+        Field::new("step", DataType::UInt32, false),
+        Field::new("episode_len", DataType::UInt32, false),
+        Field::new("is_first", DataType::Boolean, false),
+        Field::new("is_last", DataType::Boolean, false),
+        Field::new("is_terminal", DataType::Boolean, false),
+        Field::new("reward", DataType::Float32, true),
+        Field::new("discount", DataType::Float32, true),
+        Field::new("language", DataType::Utf8, true),
+    ]
+}
+
+/// The canonical episode columns every episodes file starts with, in order.
+pub fn episode_key_fields() -> Vec<Field> {
+    vec![
+        Field::new("split", DataType::Utf8, false),
+        Field::new("episode_id", DataType::Utf8, false),
+        Field::new("source_file", DataType::Utf8, false),
+        Field::new("source_record", DataType::UInt64, false),
+        Field::new("source_offset", DataType::UInt64, false),
+        Field::new("num_steps", DataType::UInt32, false),
+        Field::new("language", DataType::Utf8, true),
+        Field::new("mapping", DataType::Utf8, false),
+        Field::new("control_hz", DataType::Float32, true),
+    ]
+}
+
+/// The documented canonical columns of a table, as the code defines them (`frames` includes
+/// the optional vector columns with their widths as `n`).
+pub fn documented_columns(table: &str) -> Vec<DocumentedColumn> {
+    let doc = |f: &Field| DocumentedColumn {
+        name: f.name().clone(),
+        ty: type_name(f.data_type()),
+        nullable: f.is_nullable(),
+    };
+    match table {
+        "frames" => {
+            let mut cols: Vec<_> = frame_key_fields().iter().map(doc).collect();
+            for name in ["state", "action"] {
+                cols.push(DocumentedColumn {
+                    name: name.into(),
+                    ty: "FixedSizeList<Float32, n>".into(),
+                    nullable: false,
+                });
+            }
+            cols.push(DocumentedColumn {
+                name: "ee_pos".into(),
+                ty: type_name(&vector_type(EE_POS_WIDTH)),
+                nullable: false,
+            });
+            cols.push(DocumentedColumn {
+                name: "<camera>".into(),
+                ty: type_name(&image_type()),
+                nullable: false,
+            });
+            cols
+        }
+        "episodes" => episode_key_fields().iter().map(doc).collect(),
+        _ => vec![],
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn newer_major_is_refused_older_and_foreign_pass() {
+        let mut md = table_metadata("frames");
+        assert!(check_version("f", &md).is_ok());
+        md.insert(META_VERSION.into(), "1.7".into());
+        assert!(check_version("f", &md).is_ok());
+        md.insert(META_VERSION.into(), "2.0".into());
+        let err = check_version("part-x.parquet", &md)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("part-x.parquet") && err.contains("2.0"),
+            "{err}"
+        );
+        assert!(check_version("f", &HashMap::new()).is_ok());
+    }
+}

@@ -1,0 +1,497 @@
+//! `flowret sql`: DataFusion over a dataset root, with every table of the root registered.
+//!
+//! Tables: `frames` and `episodes` (Hive-partitioned by `dataset`), `jobs` (one row per unit
+//! ledger record) and `job_errors` (every quarantined record). Datasets may differ in their
+//! source columns and vector widths; the table schema is the union of the datasets' columns, a
+//! column missing from a dataset reads as NULL, and vector columns whose width differs between
+//! datasets are widened to `List<Float32>`.
+
+use std::sync::Arc;
+
+use arrow::array::{ArrayRef, RecordBatch, StringArray, UInt64Array};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use datafusion::datasource::file_format::parquet::ParquetFormat;
+use datafusion::datasource::listing::{
+    ListingOptions, ListingTable, ListingTableConfig, ListingTableUrl,
+};
+use datafusion::datasource::MemTable;
+use datafusion::prelude::{SessionConfig, SessionContext};
+use futures::{StreamExt, TryStreamExt};
+use object_store::path::Path as ObjectPath;
+use object_store::ObjectStore;
+use object_store::ObjectStoreExt;
+use parquet::arrow::parquet_to_arrow_schema;
+use parquet::file::metadata::ParquetMetaDataReader;
+
+use crate::job::ledger;
+use crate::schema::{self, SchemaError};
+use crate::store::{layout, Root, StoreError};
+
+/// Footers read at once when building table schemas.
+const FOOTER_READ_CONCURRENCY: usize = 16;
+
+/// Errors of the SQL layer.
+#[derive(Debug, thiserror::Error)]
+pub enum SqlError {
+    #[error(transparent)]
+    DataFusion(#[from] datafusion::error::DataFusionError),
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    #[error(transparent)]
+    Schema(#[from] SchemaError),
+    #[error(transparent)]
+    Ledger(#[from] ledger::LedgerError),
+    #[error("{path}: cannot read Parquet footer: {source}")]
+    Footer {
+        path: String,
+        source: parquet::errors::ParquetError,
+    },
+    #[error("{path}: {source}")]
+    Object {
+        path: String,
+        source: object_store::Error,
+    },
+    #[error("output format {format}: {problem}")]
+    Format { format: String, problem: String },
+}
+
+/// Output formats of `flowret sql`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum OutputFormat {
+    /// Aligned text table.
+    Table,
+    /// CSV with a header row.
+    Csv,
+    /// A JSON array of row objects.
+    Json,
+    /// Newline-delimited JSON, one object per row.
+    Ndjson,
+}
+
+/// Merges two datasets' versions of a column; `None` when they cannot share one column.
+fn merge_type(a: &DataType, b: &DataType) -> Option<DataType> {
+    if a == b {
+        return Some(a.clone());
+    }
+    let item = |t: &DataType| match t {
+        DataType::FixedSizeList(f, _) | DataType::List(f) => Some(f.data_type().clone()),
+        _ => None,
+    };
+    match (item(a), item(b)) {
+        (Some(x), Some(y)) if x == y => {
+            Some(DataType::List(Arc::new(Field::new_list_field(x, true))))
+        }
+        _ => None,
+    }
+}
+
+/// The union of per-dataset schemas, in first-seen column order. Columns a dataset lacks
+/// become nullable; columns whose types cannot be reconciled are left out with a warning.
+pub fn merge_schemas(parts: &[(String, SchemaRef)]) -> (SchemaRef, Vec<String>) {
+    let mut fields: Vec<Field> = Vec::new();
+    let mut dropped: Vec<String> = Vec::new();
+    let mut warnings = Vec::new();
+    for (dataset, s) in parts {
+        for f in s.fields() {
+            if dropped.contains(f.name()) {
+                continue;
+            }
+            match fields.iter_mut().position(|x| x.name() == f.name()) {
+                None => fields.push(f.as_ref().clone().with_metadata(Default::default())),
+                Some(i) => match merge_type(fields[i].data_type(), f.data_type()) {
+                    Some(t) => {
+                        let nullable = fields[i].is_nullable() || f.is_nullable();
+                        fields[i] = Field::new(f.name(), t, nullable);
+                    }
+                    None => {
+                        warnings.push(format!(
+                            "column {:?} has type {} in dataset {dataset} but {} elsewhere; left out of the table",
+                            f.name(),
+                            f.data_type(),
+                            fields[i].data_type()
+                        ));
+                        dropped.push(f.name().clone());
+                        fields.remove(i);
+                    }
+                },
+            }
+        }
+    }
+    // A column absent from some dataset reads as NULL there.
+    for f in fields.iter_mut() {
+        if parts
+            .iter()
+            .any(|(_, s)| s.field_with_name(f.name()).is_err())
+        {
+            *f = f.clone().with_nullable(true);
+        }
+    }
+    (Arc::new(Schema::new(fields)), warnings)
+}
+
+/// Length of the Parquet tail: a 4-byte footer length and the `PAR1` magic.
+const PARQUET_TAIL: u64 = 8;
+
+/// Reads a Parquet file's footer (two ranged reads) and returns its Arrow schema, after
+/// checking its flowret schema version.
+async fn footer_schema(
+    store: Arc<dyn ObjectStore>,
+    path: ObjectPath,
+    size: u64,
+    display: String,
+) -> Result<SchemaRef, SqlError> {
+    let bad = |what: String| SqlError::Footer {
+        path: display.clone(),
+        source: parquet::errors::ParquetError::General(what),
+    };
+    if size < PARQUET_TAIL {
+        return Err(bad(format!("{size} bytes is too small for a Parquet file")));
+    }
+    let obj = |source| SqlError::Object {
+        path: display.clone(),
+        source,
+    };
+    let tail = store
+        .get_range(&path, size - PARQUET_TAIL..size)
+        .await
+        .map_err(obj)?;
+    if &tail[4..] != b"PAR1" {
+        return Err(bad("no PAR1 magic at the end: not a Parquet file".into()));
+    }
+    let len = u32::from_le_bytes(tail[..4].try_into().expect("4 bytes")) as u64;
+    if len + PARQUET_TAIL > size {
+        return Err(bad(format!("footer length {len} exceeds the file")));
+    }
+    let footer = store
+        .get_range(&path, size - PARQUET_TAIL - len..size - PARQUET_TAIL)
+        .await
+        .map_err(obj)?;
+    let meta =
+        ParquetMetaDataReader::decode_metadata(&footer).map_err(|source| SqlError::Footer {
+            path: display.clone(),
+            source,
+        })?;
+    let fm = meta.file_metadata();
+    let schema =
+        parquet_to_arrow_schema(fm.schema_descr(), fm.key_value_metadata()).map_err(|source| {
+            SqlError::Footer {
+                path: display.clone(),
+                source,
+            }
+        })?;
+    schema::check_version(&display, schema.metadata())?;
+    Ok(Arc::new(schema))
+}
+
+/// Per-dataset file schemas of a Hive-partitioned table folder (one schema per dataset,
+/// merged over its files).
+async fn table_schemas(
+    root: &Root,
+    table: &str,
+) -> Result<(Vec<(String, SchemaRef)>, Vec<String>), SqlError> {
+    let store = root.object_store();
+    let base = ObjectPath::from_url_path(root.url().path()).map_err(|e| SqlError::Object {
+        path: root.display().to_string(),
+        source: object_store::Error::InvalidPath { source: e },
+    })?;
+    let prefix = base.clone().join(table);
+    if let Some(local) = root.local_path() {
+        if !local.join(table).exists() {
+            return Ok((vec![], vec![]));
+        }
+    }
+    let metas: Vec<_> = store
+        .list(Some(&prefix))
+        .try_collect()
+        .await
+        .map_err(|source| SqlError::Object {
+            path: format!("{}/{table}", root.display()),
+            source,
+        })?;
+    let mut files: Vec<(String, ObjectPath, u64)> = metas
+        .into_iter()
+        .filter(|m| m.location.as_ref().ends_with(".parquet"))
+        .filter(|m| !m.location.filename().unwrap_or("").starts_with(['.', '_']))
+        .filter_map(|m| {
+            let rel: Vec<String> = m
+                .location
+                .prefix_match(&prefix)?
+                .map(|p| p.as_ref().to_string())
+                .collect();
+            let dataset = rel.first()?.strip_prefix("dataset=")?.to_string();
+            Some((dataset, m.location, m.size))
+        })
+        .collect();
+    files.sort_by(|a, b| (&a.0, a.1.as_ref()).cmp(&(&b.0, b.1.as_ref())));
+    let schemas: Vec<(String, SchemaRef)> =
+        futures::stream::iter(files.into_iter().map(|(dataset, path, size)| {
+            let display = format!(
+                "{}/{}",
+                root.display().trim_end_matches('/'),
+                path.as_ref()
+                    .trim_start_matches(base.as_ref())
+                    .trim_start_matches('/')
+            );
+            let store = Arc::clone(&store);
+            async move {
+                footer_schema(store, path, size, display)
+                    .await
+                    .map(|s| (dataset, s))
+            }
+        }))
+        .buffered(FOOTER_READ_CONCURRENCY)
+        .try_collect()
+        .await?;
+    // One schema per dataset: files of a dataset share a layout; if they do not (a source
+    // re-ingested with another features.json), merge them like datasets.
+    let mut per_dataset: Vec<(String, Vec<(String, SchemaRef)>)> = Vec::new();
+    for (d, s) in schemas {
+        match per_dataset.last_mut() {
+            Some((last, v)) if *last == d => v.push((d.clone(), s)),
+            _ => per_dataset.push((d.clone(), vec![(d, s)])),
+        }
+    }
+    let mut warnings = Vec::new();
+    let parts = per_dataset
+        .into_iter()
+        .map(|(d, v)| {
+            let (s, w) = merge_schemas(&v);
+            warnings.extend(w);
+            (d, s)
+        })
+        .collect();
+    Ok((parts, warnings))
+}
+
+async fn register_table(
+    ctx: &SessionContext,
+    root: &Root,
+    table: &str,
+    empty: Vec<Field>,
+) -> Result<Vec<String>, SqlError> {
+    let (parts, mut warnings) = table_schemas(root, table).await?;
+    if parts.is_empty() {
+        let mut fields = vec![Field::new("dataset", DataType::Utf8, false)];
+        fields.extend(empty);
+        let schema = Arc::new(Schema::new(fields));
+        ctx.register_table(table, Arc::new(MemTable::try_new(schema, vec![vec![]])?))?;
+        return Ok(warnings);
+    }
+    let (schema, w) = merge_schemas(&parts);
+    warnings.extend(w);
+    let url = ListingTableUrl::parse(format!("{}{table}/", root.url()))?;
+    let options = ListingOptions::new(Arc::new(ParquetFormat::default()))
+        .with_file_extension(".parquet")
+        .with_table_partition_cols(vec![("dataset".to_string(), DataType::Utf8)]);
+    let config = ListingTableConfig::new(url)
+        .with_listing_options(options)
+        .with_schema(schema);
+    ctx.register_table(table, Arc::new(ListingTable::try_new(config)?))?;
+    Ok(warnings)
+}
+
+/// The ledger as two tables, `jobs` (one row per unit record) and `job_errors` (one row per
+/// quarantined record). Synchronous: read before a [`session`] is built.
+pub fn ledger_tables(root: &Root) -> Result<LedgerTables, SqlError> {
+    let mut stage = vec![];
+    let mut unit = vec![];
+    let mut status = vec![];
+    let mut rows = vec![];
+    let mut quarantined = vec![];
+    let mut error: Vec<Option<String>> = vec![];
+    let mut finished = vec![];
+    let mut config = vec![];
+    let mut e_cols: [Vec<Option<String>>; 5] = Default::default();
+    let mut e_nums: [Vec<Option<u64>>; 2] = Default::default();
+    for st in ledger::stages(root)? {
+        for r in ledger::read_records(root, &st)? {
+            for q in &r.quarantined {
+                e_cols[0].push(Some(st.clone()));
+                e_cols[1].push(Some(r.unit.clone()));
+                e_cols[2].push(Some(q.file.clone()));
+                e_cols[3].push(q.key.clone());
+                e_cols[4].push(Some(q.reason.clone()));
+                e_nums[0].push(q.record);
+                e_nums[1].push(q.offset);
+            }
+            stage.push(st.clone());
+            unit.push(r.unit.clone());
+            status.push(match r.status {
+                ledger::UnitStatus::Done => "done",
+                ledger::UnitStatus::Failed => "failed",
+            });
+            rows.push(r.rows);
+            quarantined.push(r.quarantined.len() as u64);
+            error.push(r.error.clone());
+            finished.push(r.finished_unix_ms);
+            config.push(r.config_hash.clone());
+        }
+    }
+    let s = |v: Vec<String>| -> ArrayRef { Arc::new(StringArray::from(v)) };
+    let jobs_schema = Arc::new(Schema::new(vec![
+        Field::new("stage", DataType::Utf8, false),
+        Field::new("unit", DataType::Utf8, false),
+        Field::new("status", DataType::Utf8, false),
+        Field::new("rows", DataType::UInt64, false),
+        Field::new("quarantined", DataType::UInt64, false),
+        Field::new("error", DataType::Utf8, true),
+        Field::new("finished_unix_ms", DataType::UInt64, false),
+        Field::new("config_hash", DataType::Utf8, false),
+    ]));
+    let jobs = RecordBatch::try_new(
+        jobs_schema,
+        vec![
+            s(stage),
+            s(unit),
+            Arc::new(StringArray::from(status)),
+            Arc::new(UInt64Array::from(rows)),
+            Arc::new(UInt64Array::from(quarantined)),
+            Arc::new(StringArray::from(error)),
+            Arc::new(UInt64Array::from(finished)),
+            s(config),
+        ],
+    )
+    .map_err(|e| SqlError::DataFusion(e.into()))?;
+    let errors_schema = Arc::new(Schema::new(vec![
+        Field::new("stage", DataType::Utf8, false),
+        Field::new("unit", DataType::Utf8, false),
+        Field::new("file", DataType::Utf8, false),
+        Field::new("key", DataType::Utf8, true),
+        Field::new("reason", DataType::Utf8, false),
+        Field::new("record", DataType::UInt64, true),
+        Field::new("offset", DataType::UInt64, true),
+    ]));
+    let [c0, c1, c2, c3, c4] = e_cols;
+    let [n0, n1] = e_nums;
+    let errors = RecordBatch::try_new(
+        errors_schema,
+        vec![
+            Arc::new(StringArray::from(c0)),
+            Arc::new(StringArray::from(c1)),
+            Arc::new(StringArray::from(c2)),
+            Arc::new(StringArray::from(c3)),
+            Arc::new(StringArray::from(c4)),
+            Arc::new(UInt64Array::from(n0)),
+            Arc::new(UInt64Array::from(n1)),
+        ],
+    )
+    .map_err(|e| SqlError::DataFusion(e.into()))?;
+    Ok(LedgerTables { jobs, errors })
+}
+
+/// The ledger's tables, see [`ledger_tables`].
+pub struct LedgerTables {
+    pub jobs: RecordBatch,
+    pub errors: RecordBatch,
+}
+
+/// A DataFusion session over the root with every table registered (`ledger` from
+/// [`ledger_tables`]). Returns the warnings collected while reconciling dataset schemas.
+pub async fn session(
+    root: &Root,
+    ledger: LedgerTables,
+) -> Result<(SessionContext, Vec<String>), SqlError> {
+    let config = SessionConfig::new().with_information_schema(true);
+    let ctx = SessionContext::new_with_config(config);
+    if root.local_path().is_none() {
+        let mut base = root.url().clone();
+        base.set_path("/");
+        ctx.register_object_store(&base, root.object_store());
+    }
+    let mut warnings =
+        register_table(&ctx, root, layout::FRAMES, schema::frame_key_fields()).await?;
+    warnings
+        .extend(register_table(&ctx, root, layout::EPISODES, schema::episode_key_fields()).await?);
+    let LedgerTables { jobs, errors } = ledger;
+    ctx.register_table(
+        "jobs",
+        Arc::new(MemTable::try_new(jobs.schema(), vec![vec![jobs]])?),
+    )?;
+    ctx.register_table(
+        "job_errors",
+        Arc::new(MemTable::try_new(errors.schema(), vec![vec![errors]])?),
+    )?;
+    Ok((ctx, warnings))
+}
+
+/// Runs one query and collects its result.
+pub async fn query(ctx: &SessionContext, sql: &str) -> Result<Vec<RecordBatch>, SqlError> {
+    Ok(ctx.sql(sql).await?.collect().await?)
+}
+
+/// Formats query results.
+pub fn format(batches: &[RecordBatch], format: OutputFormat) -> Result<String, SqlError> {
+    let fmt_err = |problem: String| SqlError::Format {
+        format: format!("{format:?}").to_lowercase(),
+        problem,
+    };
+    Ok(match format {
+        OutputFormat::Table => {
+            arrow::util::pretty::pretty_format_batches(batches)
+                .map_err(|e| fmt_err(e.to_string()))?
+                .to_string()
+                + "\n"
+        }
+        OutputFormat::Csv => {
+            let mut out = Vec::new();
+            {
+                let mut w = arrow::csv::WriterBuilder::new()
+                    .with_header(true)
+                    .build(&mut out);
+                for b in batches {
+                    w.write(b).map_err(|e| {
+                        fmt_err(format!("{e} (select scalar columns, or use --format json)"))
+                    })?;
+                }
+            }
+            String::from_utf8(out).map_err(|e| fmt_err(e.to_string()))?
+        }
+        OutputFormat::Json => {
+            let mut w = arrow::json::ArrayWriter::new(Vec::new());
+            let refs: Vec<&RecordBatch> = batches.iter().collect();
+            w.write_batches(&refs).map_err(|e| fmt_err(e.to_string()))?;
+            w.finish().map_err(|e| fmt_err(e.to_string()))?;
+            let mut s = String::from_utf8(w.into_inner()).map_err(|e| fmt_err(e.to_string()))?;
+            if s.is_empty() {
+                s.push_str("[]");
+            }
+            s + "\n"
+        }
+        OutputFormat::Ndjson => {
+            let mut w = arrow::json::LineDelimitedWriter::new(Vec::new());
+            let refs: Vec<&RecordBatch> = batches.iter().collect();
+            w.write_batches(&refs).map_err(|e| fmt_err(e.to_string()))?;
+            w.finish().map_err(|e| fmt_err(e.to_string()))?;
+            String::from_utf8(w.into_inner()).map_err(|e| fmt_err(e.to_string()))?
+        }
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn merge_widens_vectors_and_nulls_missing_columns() {
+        let a = Arc::new(Schema::new(vec![
+            Field::new("state", schema::vector_type(7), false),
+            Field::new("only_a", DataType::Int32, false),
+        ]));
+        let b = Arc::new(Schema::new(vec![
+            Field::new("state", schema::vector_type(8), false),
+            Field::new("only_a", DataType::Utf8, false),
+            Field::new("only_b", DataType::Float32, false),
+        ]));
+        let (m, w) = merge_schemas(&[("a".into(), a), ("b".into(), b)]);
+        assert_eq!(
+            m.field_with_name("state").unwrap().data_type(),
+            &DataType::List(Arc::new(Field::new_list_field(DataType::Float32, true)))
+        );
+        assert!(
+            m.field_with_name("only_a").is_err(),
+            "conflicting column is left out"
+        );
+        assert!(m.field_with_name("only_b").unwrap().is_nullable());
+        assert_eq!(w.len(), 1);
+    }
+}

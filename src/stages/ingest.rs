@@ -1,0 +1,332 @@
+//! `flowret ingest`: source files into `frames/` and `episodes/` Parquet, one job unit per
+//! source file (a TFRecord shard).
+
+use std::fs::File;
+use std::io::BufReader;
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+use sha2::{Digest, Sha256};
+
+use crate::job::{
+    InputFingerprint, JobError, OnError, OutputFile, Quarantined, Stage, UnitContext, UnitFailure,
+    UnitOutcome, UnitSpec,
+};
+use crate::sources::example::decode_example;
+use crate::sources::rlds::{BatchBuilder, DatasetError, EpisodeOrigin, RldsDataset};
+use crate::sources::tfds::ShardFile;
+use crate::sources::tfrecord::{FramingError, RecordReader};
+use crate::store::parquet::{TableWriter, ROW_GROUP_TARGET_BYTES};
+use crate::store::{layout, Root};
+
+/// Bumped when ingest's output for the same input changes, so old units are redone.
+pub const INGEST_OUTPUT_VERSION: u32 = 1;
+/// Read buffer for source files: large sequential reads, few syscalls.
+const READ_BUFFER_BYTES: usize = 4 << 20;
+/// Stage name, the ledger folder.
+pub const STAGE: &str = "ingest";
+
+/// Source formats `flowret ingest` reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SourceFormat {
+    /// RLDS / TFDS TFRecord shards (DROID, Bridge-V2, any Open X-Embodiment dataset).
+    Rlds,
+}
+
+/// Errors setting up an ingest job.
+#[derive(Debug, thiserror::Error)]
+pub enum IngestError {
+    #[error(transparent)]
+    Dataset(#[from] DatasetError),
+    #[error("invalid dataset name {0:?}: use letters, digits, '_', '-' and '.', not starting with '.' or '_'")]
+    DatasetName(String),
+    #[error("{path}: no shard files found (dataset_info.json lists {listed}, none present)")]
+    NoShards { path: PathBuf, listed: usize },
+    #[error("shard file name {file} appears in two source folders ({a} and {b}); ingest them as separate datasets")]
+    DuplicateFile {
+        file: String,
+        a: PathBuf,
+        b: PathBuf,
+    },
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+}
+
+struct SourceShard {
+    source: usize,
+    shard: ShardFile,
+    path: PathBuf,
+}
+
+/// An ingest job over one or more RLDS version folders into one dataset of the root.
+pub struct RldsIngest {
+    root: Root,
+    dataset: String,
+    sources: Vec<RldsDataset>,
+    shards: Vec<SourceShard>,
+    /// Shards the metadata lists that are not on disk (not yet downloaded, say).
+    pub missing: Vec<PathBuf>,
+}
+
+fn fingerprint(path: &Path) -> Result<InputFingerprint, IngestError> {
+    let md = std::fs::metadata(path).map_err(|source| IngestError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let modified = md
+        .modified()
+        .ok()
+        .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+        .map(|d| d.as_nanos().to_string())
+        .unwrap_or_default();
+    Ok(InputFingerprint {
+        path: path.display().to_string(),
+        size: md.len(),
+        version: modified,
+    })
+}
+
+impl RldsIngest {
+    /// Opens the version folders and lists the shards present.
+    pub fn new(
+        root: &Root,
+        dataset: &str,
+        dirs: &[PathBuf],
+        mapping: Option<&str>,
+    ) -> Result<Self, IngestError> {
+        if !layout::valid_dataset_name(dataset) {
+            return Err(IngestError::DatasetName(dataset.to_string()));
+        }
+        let mut sources = Vec::new();
+        let mut shards: Vec<SourceShard> = Vec::new();
+        let mut missing = Vec::new();
+        for dir in dirs {
+            let src = RldsDataset::open(dir, mapping)?;
+            let listed = src.info.shard_files();
+            let mut present = 0;
+            for shard in listed.iter().cloned() {
+                let path = dir.join(&shard.file_name);
+                if !path.is_file() {
+                    missing.push(path);
+                    continue;
+                }
+                if let Some(other) = shards.iter().find(|s| s.shard.file_name == shard.file_name) {
+                    return Err(IngestError::DuplicateFile {
+                        file: shard.file_name.clone(),
+                        a: other.path.clone(),
+                        b: path,
+                    });
+                }
+                present += 1;
+                shards.push(SourceShard {
+                    source: sources.len(),
+                    shard,
+                    path,
+                });
+            }
+            if present == 0 {
+                return Err(IngestError::NoShards {
+                    path: dir.clone(),
+                    listed: listed.len(),
+                });
+            }
+            sources.push(src);
+        }
+        shards.sort_by(|a, b| a.shard.file_name.cmp(&b.shard.file_name));
+        Ok(RldsIngest {
+            root: root.clone(),
+            dataset: dataset.to_string(),
+            sources,
+            shards,
+            missing,
+        })
+    }
+
+    fn unit_id(&self, shard: &ShardFile) -> String {
+        format!("{}/{}", self.dataset, shard.file_name)
+    }
+
+    fn config_hash(&self, s: &SourceShard) -> String {
+        let src = &self.sources[s.source];
+        let config = serde_json::json!({
+            "ingest_output_version": INGEST_OUTPUT_VERSION,
+            "schema_version": crate::schema::SCHEMA_VERSION,
+            "dataset": self.dataset,
+            "split": s.shard.split,
+            "features_sha256": src.features_sha256,
+            "mapping": src.mapping,
+        });
+        hex::encode(Sha256::digest(config.to_string().as_bytes()))
+    }
+
+    fn ingest_shard(&self, s: &SourceShard, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
+        let src = &self.sources[s.source];
+        let path_s = s.path.display().to_string();
+        let fail = |e: String| UnitFailure::Failed(e);
+        let file = File::open(&s.path).map_err(|e| fail(format!("{path_s}: cannot open: {e}")))?;
+        let len = file
+            .metadata()
+            .map_err(|e| fail(format!("{path_s}: {e}")))?
+            .len();
+        let reader =
+            RecordReader::new(BufReader::with_capacity(READ_BUFFER_BYTES, file), Some(len));
+
+        let frames_rel = layout::table_part(layout::FRAMES, &self.dataset, &s.shard.file_name);
+        let episodes_rel = layout::table_part(layout::EPISODES, &self.dataset, &s.shard.file_name);
+        let mut frames = TableWriter::create(&self.root, &frames_rel, &src.layout.frames_schema)
+            .map_err(|e| fail(e.to_string()))?;
+        let mut episodes =
+            TableWriter::create(&self.root, &episodes_rel, &src.layout.episodes_schema)
+                .map_err(|e| fail(e.to_string()))?;
+        let mut builder = BatchBuilder::new(src.layout.clone());
+        let mut quarantined: Vec<Quarantined> = Vec::new();
+        let mut quarantine = |q: Quarantined| -> Result<(), UnitFailure> {
+            match ctx.on_error {
+                OnError::Fail => Err(UnitFailure::Failed(q.to_string())),
+                OnError::Skip => {
+                    quarantined.push(q);
+                    Ok(())
+                }
+            }
+        };
+        let mut records_seen: u64 = 0;
+        let mut flush = |builder: &mut BatchBuilder| -> Result<(), UnitFailure> {
+            let (f, e) = builder.take();
+            frames
+                .write_row_group(&f)
+                .map_err(|e| fail(e.to_string()))?;
+            episodes
+                .write_row_group(&e)
+                .map_err(|e| fail(e.to_string()))?;
+            Ok(())
+        };
+        for item in reader {
+            if ctx.aborted() {
+                return Err(UnitFailure::Aborted);
+            }
+            let record = match item {
+                Ok(r) => r,
+                Err(e) => {
+                    let record = match &e {
+                        FramingError::DataCrc { index, .. } => Some(*index),
+                        _ => None,
+                    };
+                    if e.is_recoverable() {
+                        records_seen += 1;
+                    }
+                    let reason = if e.is_recoverable() {
+                        e.to_string()
+                    } else {
+                        format!("{e}; the rest of the file cannot be read")
+                    };
+                    quarantine(Quarantined {
+                        file: path_s.clone(),
+                        offset: Some(e.offset()),
+                        record,
+                        key: None,
+                        reason,
+                    })?;
+                    continue;
+                }
+            };
+            records_seen += 1;
+            let origin = EpisodeOrigin {
+                split: &s.shard.split,
+                source_file: &s.shard.file_name,
+                record: record.index,
+                offset: record.offset,
+            };
+            let encoded_len = record.data.len();
+            let q = |key: Option<String>, reason: String| Quarantined {
+                file: path_s.clone(),
+                offset: Some(record.offset),
+                record: Some(record.index),
+                key,
+                reason,
+            };
+            match decode_example(record.data) {
+                Err(e) => quarantine(q(None, format!("not a tf.train.Example: {e}")))?,
+                Ok(example) => match builder.push_episode(&example, &origin, encoded_len) {
+                    Ok(steps) => ctx.add_rows(steps as u64),
+                    Err(e) => quarantine(q(e.key().map(str::to_string), e.to_string()))?,
+                },
+            }
+            if builder.approx_bytes() >= ROW_GROUP_TARGET_BYTES {
+                flush(&mut builder)?;
+            }
+        }
+        if let Some(expected) = s.shard.expected_episodes {
+            if records_seen != expected {
+                quarantine(Quarantined {
+                    file: path_s.clone(),
+                    offset: None,
+                    record: None,
+                    key: None,
+                    reason: format!("dataset_info.json lists {expected} episodes in this shard, the file holds {records_seen} records"),
+                })?;
+            }
+        }
+        if builder.frame_rows() > 0 || builder.approx_bytes() > 0 {
+            flush(&mut builder)?;
+        }
+        if ctx.aborted() {
+            return Err(UnitFailure::Aborted);
+        }
+        let (frame_rows, frame_bytes) = frames.commit().map_err(|e| fail(e.to_string()))?;
+        let (episode_rows, episode_bytes) = episodes.commit().map_err(|e| fail(e.to_string()))?;
+        Ok(UnitOutcome {
+            outputs: vec![
+                OutputFile {
+                    path: frames_rel,
+                    rows: frame_rows,
+                    bytes: frame_bytes,
+                },
+                OutputFile {
+                    path: episodes_rel,
+                    rows: episode_rows,
+                    bytes: episode_bytes,
+                },
+            ],
+            rows: frame_rows,
+            quarantined,
+        })
+    }
+}
+
+impl Stage for RldsIngest {
+    fn name(&self) -> &str {
+        STAGE
+    }
+
+    fn scope(&self) -> String {
+        self.dataset.clone()
+    }
+
+    fn units(&self) -> Result<Vec<UnitSpec>, JobError> {
+        let mut units = Vec::new();
+        for s in &self.shards {
+            let fp = fingerprint(&s.path).map_err(|e| JobError::Plan(e.to_string()))?;
+            units.push(UnitSpec {
+                id: self.unit_id(&s.shard),
+                inputs: vec![fp],
+                config_hash: self.config_hash(s),
+            });
+        }
+        Ok(units)
+    }
+
+    fn run_unit(&self, unit: &UnitSpec, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
+        let s = self
+            .shards
+            .iter()
+            .find(|s| self.unit_id(&s.shard) == unit.id)
+            .ok_or_else(|| {
+                UnitFailure::Failed(format!("internal: unit {} not in plan", unit.id))
+            })?;
+        self.ingest_shard(s, ctx)
+    }
+}

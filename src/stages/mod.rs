@@ -1,0 +1,3 @@
+//! The pipeline's stages, each a [`crate::job::Stage`] run by the job engine.
+
+pub mod ingest;

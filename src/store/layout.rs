@@ -1,0 +1,66 @@
+//! Where each table and ledger lives under a dataset root. Paths are Hive-partitioned
+//! (`frames/dataset=<name>/part-<unit>.parquet`) so DuckDB, pyarrow, polars and DataFusion open
+//! them as tables with no flowret code.
+
+/// Folder of the frames table.
+pub const FRAMES: &str = "frames";
+/// Folder of the episodes table.
+pub const EPISODES: &str = "episodes";
+/// Folder of the job ledgers.
+pub const JOBS: &str = "_jobs";
+/// Staged files start with this, so every Parquet reader skips them (hidden files).
+pub const STAGING_PREFIX: &str = ".";
+/// Separates a staged file's final name from the writing process id.
+pub const STAGING_INFIX: &str = ".staging-";
+
+/// The writing process id of a staged file's name, `None` for other files.
+pub fn staging_pid(file_name: &str) -> Option<u32> {
+    let rest = file_name.strip_prefix(STAGING_PREFIX)?;
+    let (_, tail) = rest.rsplit_once(STAGING_INFIX)?;
+    tail.split('-').next()?.parse().ok()
+}
+
+/// True for names a dataset (partition value) may take: letters, digits, `_`, `-`, `.`, not
+/// starting with `.` or `_` (which readers treat as hidden).
+pub fn valid_dataset_name(name: &str) -> bool {
+    !name.is_empty()
+        && !name.starts_with(['.', '_'])
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.'))
+}
+
+/// `<table>/dataset=<name>/part-<unit>.parquet`.
+pub fn table_part(table: &str, dataset: &str, unit: &str) -> String {
+    format!("{table}/dataset={dataset}/part-{unit}.parquet")
+}
+
+/// The ledger record of one unit: `_jobs/<stage>/<unit>.json`.
+pub fn ledger_record(stage: &str, unit: &str) -> String {
+    format!("{JOBS}/{stage}/{unit}.json")
+}
+
+/// A stage's plan for one scope (all units a run of that scope listed).
+pub fn ledger_plan(stage: &str, scope: &str) -> String {
+    format!("{JOBS}/{stage}/_plans/{scope}.json")
+}
+
+/// A stage's quarantine log.
+pub fn ledger_errors(stage: &str) -> String {
+    format!("{JOBS}/{stage}/errors.jsonl")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn staging_names_round_trip() {
+        assert_eq!(staging_pid(".part-a.parquet.staging-4242-7"), Some(4242));
+        assert_eq!(staging_pid("part-a.parquet"), None);
+        assert!(valid_dataset_name("bridge_dataset-1.0"));
+        assert!(
+            !valid_dataset_name("a/b") && !valid_dataset_name("_x") && !valid_dataset_name("a=b")
+        );
+    }
+}

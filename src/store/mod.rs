@@ -1,0 +1,405 @@
+//! The dataset root: a local folder or an object-store URL (`file://`, `s3://`, `gs://`,
+//! `az://`), and the atomic writes every stage commits through.
+//!
+//! Small files (ledger records, summaries) are single puts, which every object store makes
+//! visible atomically. Large outputs are written to a staged local file first and committed
+//! in one step: a rename beside the final name on a local root, an upload completed in one
+//! request on an object store. A reader therefore sees a finished file or none, whatever
+//! instant a process is killed at.
+
+pub mod layout;
+pub mod parquet;
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, OnceLock};
+
+use bytes::Bytes;
+use futures::TryStreamExt;
+use object_store::local::LocalFileSystem;
+use object_store::path::Path as ObjectPath;
+use object_store::{ObjectStore, ObjectStoreExt, PutPayload, WriteMultipart};
+use url::Url;
+
+/// Errors of the dataset root. Each names the path it concerns.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("dataset root {root}: {what}")]
+    Root { root: String, what: String },
+    #[error("{path}: {source}")]
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
+    #[error("{path}: {source}")]
+    Object {
+        path: String,
+        source: object_store::Error,
+    },
+}
+
+/// The shared runtime that drives object-store I/O for the synchronous stages. Stages call
+/// into it from rayon threads; it is never entered from inside itself.
+pub fn runtime() -> &'static tokio::runtime::Runtime {
+    static RT: OnceLock<tokio::runtime::Runtime> = OnceLock::new();
+    RT.get_or_init(|| {
+        tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .thread_name("flowret-io")
+            .enable_all()
+            .build()
+            .expect("tokio runtime")
+    })
+}
+
+/// An object under the root: its path relative to the root and its size.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ObjectInfo {
+    pub rel: String,
+    pub size: u64,
+}
+
+/// A dataset root.
+#[derive(Clone)]
+pub struct Root {
+    display: String,
+    url: Url,
+    store: Arc<dyn ObjectStore>,
+    prefix: ObjectPath,
+    local: Option<PathBuf>,
+}
+
+impl std::fmt::Debug for Root {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Root").field("url", &self.display).finish()
+    }
+}
+
+static STAGE_COUNTER: AtomicU64 = AtomicU64::new(0);
+
+impl Root {
+    /// Opens a root: a local path (created if missing) or a URL. Cloud credentials come from
+    /// the usual environment variables (`AWS_*`, `GOOGLE_*`, `AZURE_*`) and are never printed.
+    pub fn open(spec: &str) -> Result<Root, StoreError> {
+        let root_err = |what: String| StoreError::Root {
+            root: spec.to_string(),
+            what,
+        };
+        let as_url = Url::parse(spec).ok().filter(|u| u.scheme().len() > 1);
+        let (local, url) = match as_url {
+            Some(u) if u.scheme() == "file" => {
+                let p = u
+                    .to_file_path()
+                    .map_err(|_| root_err("not a valid file:// URL".into()))?;
+                (Some(p), None)
+            }
+            Some(u) => (None, Some(u)),
+            None => (Some(PathBuf::from(spec)), None),
+        };
+        if let Some(path) = local {
+            std::fs::create_dir_all(&path).map_err(|source| StoreError::Io {
+                path: spec.to_string(),
+                source,
+            })?;
+            let abs = std::fs::canonicalize(&path).map_err(|source| StoreError::Io {
+                path: spec.to_string(),
+                source,
+            })?;
+            let url = Url::from_directory_path(&abs)
+                .map_err(|_| root_err("cannot form a file:// URL".into()))?;
+            let prefix =
+                ObjectPath::from_filesystem_path(&abs).map_err(|e| root_err(e.to_string()))?;
+            return Ok(Root {
+                display: abs.display().to_string(),
+                url,
+                store: Arc::new(LocalFileSystem::new()),
+                prefix,
+                local: Some(abs),
+            });
+        }
+        let url = url.expect("either local or url");
+        let store: Arc<dyn ObjectStore> = match url.scheme() {
+            "s3" | "s3a" => Arc::new(
+                object_store::aws::AmazonS3Builder::from_env()
+                    .with_url(url.as_str())
+                    .build()
+                    .map_err(|e| root_err(e.to_string()))?,
+            ),
+            "gs" => Arc::new(
+                object_store::gcp::GoogleCloudStorageBuilder::from_env()
+                    .with_url(url.as_str())
+                    .build()
+                    .map_err(|e| root_err(e.to_string()))?,
+            ),
+            "az" | "azure" | "abfs" | "abfss" => Arc::new(
+                object_store::azure::MicrosoftAzureBuilder::from_env()
+                    .with_url(url.as_str())
+                    .build()
+                    .map_err(|e| root_err(e.to_string()))?,
+            ),
+            other => {
+                return Err(root_err(format!(
+                    "unsupported scheme '{other}' (use a path, file://, s3://, gs:// or az://)"
+                )))
+            }
+        };
+        let prefix = ObjectPath::from(url.path().trim_matches('/'));
+        let mut base = url.clone();
+        base.set_path(&format!("/{}/", prefix.as_ref()).replace("//", "/"));
+        Ok(Root {
+            display: url.to_string(),
+            url: base,
+            store,
+            prefix,
+            local: None,
+        })
+    }
+
+    /// The root as the user gave it (a local path is made absolute).
+    pub fn display(&self) -> &str {
+        &self.display
+    }
+
+    /// The root URL, ending in `/`.
+    pub fn url(&self) -> &Url {
+        &self.url
+    }
+
+    /// The object store behind the root.
+    pub fn object_store(&self) -> Arc<dyn ObjectStore> {
+        Arc::clone(&self.store)
+    }
+
+    /// The local folder, when the root is local.
+    pub fn local_path(&self) -> Option<&Path> {
+        self.local.as_deref()
+    }
+
+    fn path(&self, rel: &str) -> ObjectPath {
+        let mut p = self.prefix.clone();
+        for part in rel.split('/').filter(|s| !s.is_empty()) {
+            p = p.join(part);
+        }
+        p
+    }
+
+    fn rel_of(&self, p: &ObjectPath) -> String {
+        p.prefix_match(&self.prefix)
+            .map(|parts| {
+                parts
+                    .map(|x| x.as_ref().to_string())
+                    .collect::<Vec<_>>()
+                    .join("/")
+            })
+            .unwrap_or_else(|| p.to_string())
+    }
+
+    fn obj_err(&self, rel: &str) -> impl Fn(object_store::Error) -> StoreError + '_ {
+        let path = format!("{}/{}", self.display.trim_end_matches('/'), rel);
+        move |source| StoreError::Object {
+            path: path.clone(),
+            source,
+        }
+    }
+
+    /// Reads a whole object, `None` if it does not exist.
+    pub fn read(&self, rel: &str) -> Result<Option<Bytes>, StoreError> {
+        let path = self.path(rel);
+        runtime().block_on(async {
+            match self.store.get(&path).await {
+                Ok(r) => r.bytes().await.map(Some).map_err(self.obj_err(rel)),
+                Err(object_store::Error::NotFound { .. }) => Ok(None),
+                Err(e) => Err(self.obj_err(rel)(e)),
+            }
+        })
+    }
+
+    /// Writes a small object atomically (a single put).
+    pub fn write(&self, rel: &str, data: Bytes) -> Result<(), StoreError> {
+        let path = self.path(rel);
+        runtime()
+            .block_on(self.store.put(&path, PutPayload::from(data)))
+            .map_err(self.obj_err(rel))?;
+        Ok(())
+    }
+
+    /// Deletes an object; a missing object is not an error.
+    pub fn delete(&self, rel: &str) -> Result<(), StoreError> {
+        let path = self.path(rel);
+        match runtime().block_on(self.store.delete(&path)) {
+            Ok(()) | Err(object_store::Error::NotFound { .. }) => Ok(()),
+            Err(e) => Err(self.obj_err(rel)(e)),
+        }
+    }
+
+    /// Lists every object under `rel` (recursively), sorted by path.
+    pub fn list(&self, rel: &str) -> Result<Vec<ObjectInfo>, StoreError> {
+        let path = self.path(rel);
+        if let Some(local) = &self.local {
+            // LocalFileSystem errors on a missing folder; an empty listing is what callers mean.
+            if !local.join(rel).exists() {
+                return Ok(vec![]);
+            }
+        }
+        let mut out: Vec<ObjectInfo> = runtime()
+            .block_on(
+                self.store
+                    .list(Some(&path))
+                    .map_ok(|m| ObjectInfo {
+                        rel: self.rel_of(&m.location),
+                        size: m.size,
+                    })
+                    .try_collect(),
+            )
+            .map_err(self.obj_err(rel))?;
+        out.sort_by(|a, b| a.rel.cmp(&b.rel));
+        Ok(out)
+    }
+
+    /// A local file to write a large output into, committed to `rel` by
+    /// [`StagedFile::commit`]; dropped uncommitted, it is removed and `rel` is untouched.
+    pub fn stage(&self, rel: &str) -> Result<StagedFile, StoreError> {
+        let n = STAGE_COUNTER.fetch_add(1, Ordering::Relaxed);
+        let pid = std::process::id();
+        let temp = match &self.local {
+            Some(local) => {
+                let final_path = local.join(rel);
+                let dir = final_path.parent().expect("rel has a parent").to_path_buf();
+                std::fs::create_dir_all(&dir).map_err(|source| StoreError::Io {
+                    path: dir.display().to_string(),
+                    source,
+                })?;
+                let name = final_path
+                    .file_name()
+                    .and_then(|s| s.to_str())
+                    .unwrap_or("out");
+                dir.join(format!(
+                    "{}{name}{}{pid}-{n}",
+                    layout::STAGING_PREFIX,
+                    layout::STAGING_INFIX
+                ))
+            }
+            None => std::env::temp_dir().join(format!("flowret-stage-{pid}-{n}")),
+        };
+        Ok(StagedFile {
+            root: self.clone(),
+            rel: rel.to_string(),
+            temp,
+            committed: false,
+        })
+    }
+
+    /// Removes staged files left in `rel` by processes of this host that no longer run (a
+    /// killed worker's leftovers). Files of running processes are left alone.
+    pub fn remove_dead_staging(&self, rel: &str) -> Result<usize, StoreError> {
+        let Some(local) = &self.local else {
+            return Ok(0);
+        };
+        let mut removed = 0;
+        let mut stack = vec![local.join(rel)];
+        while let Some(dir) = stack.pop() {
+            let Ok(entries) = std::fs::read_dir(&dir) else {
+                continue;
+            };
+            for e in entries.flatten() {
+                let p = e.path();
+                if p.is_dir() {
+                    stack.push(p);
+                    continue;
+                }
+                let Some(name) = p.file_name().and_then(|s| s.to_str()) else {
+                    continue;
+                };
+                if let Some(pid) = layout::staging_pid(name) {
+                    if !Path::new(&format!("/proc/{pid}")).exists()
+                        && std::fs::remove_file(&p).is_ok()
+                    {
+                        removed += 1;
+                    }
+                }
+            }
+        }
+        Ok(removed)
+    }
+}
+
+/// Size of each part when uploading a staged file to an object store.
+const UPLOAD_PART_BYTES: usize = 16 << 20;
+
+/// A large output being written; see [`Root::stage`].
+pub struct StagedFile {
+    root: Root,
+    rel: String,
+    temp: PathBuf,
+    committed: bool,
+}
+
+impl StagedFile {
+    /// The local path to write to.
+    pub fn path(&self) -> &Path {
+        &self.temp
+    }
+
+    /// Makes the written file visible under its final name, atomically.
+    pub fn commit(mut self) -> Result<(), StoreError> {
+        let io_err = |path: &Path| {
+            let path = path.display().to_string();
+            move |source| StoreError::Io {
+                path: path.clone(),
+                source,
+            }
+        };
+        match &self.root.local {
+            Some(local) => {
+                let final_path = local.join(&self.rel);
+                // Durable before visible: a crash after the rename must not expose an empty file.
+                std::fs::File::open(&self.temp)
+                    .and_then(|f| f.sync_all())
+                    .map_err(io_err(&self.temp))?;
+                std::fs::rename(&self.temp, &final_path).map_err(io_err(&final_path))?;
+            }
+            None => {
+                let path = self.root.path(&self.rel);
+                let store = self.root.object_store();
+                let temp = self.temp.clone();
+                runtime()
+                    .block_on(async move {
+                        let upload = store.put_multipart(&path).await?;
+                        let mut w = WriteMultipart::new_with_chunk_size(upload, UPLOAD_PART_BYTES);
+                        let mut f = std::fs::File::open(&temp).map_err(|e| {
+                            object_store::Error::Generic {
+                                store: "local",
+                                source: Box::new(e),
+                            }
+                        })?;
+                        let mut buf = vec![0u8; UPLOAD_PART_BYTES];
+                        loop {
+                            let n = std::io::Read::read(&mut f, &mut buf).map_err(|e| {
+                                object_store::Error::Generic {
+                                    store: "local",
+                                    source: Box::new(e),
+                                }
+                            })?;
+                            if n == 0 {
+                                break;
+                            }
+                            w.write(&buf[..n]);
+                        }
+                        w.finish().await.map(|_| ())
+                    })
+                    .map_err(self.root.obj_err(&self.rel))?;
+                let _ = std::fs::remove_file(&self.temp);
+            }
+        }
+        self.committed = true;
+        Ok(())
+    }
+}
+
+impl Drop for StagedFile {
+    fn drop(&mut self) {
+        if !self.committed {
+            let _ = std::fs::remove_file(&self.temp);
+        }
+    }
+}

@@ -1,0 +1,136 @@
+//! How flowret writes Parquet: zstd on numeric and string columns, encoded image bytes stored
+//! as they are (JPEG and PNG do not compress further, and dictionary pages or min/max
+//! statistics over picture bytes only cost time and space), row groups closed at episode
+//! boundaries once they reach [`ROW_GROUP_TARGET_BYTES`].
+
+use std::fs::File;
+
+use arrow::datatypes::{DataType, Schema};
+use arrow::record_batch::RecordBatch;
+use parquet::arrow::ArrowWriter;
+use parquet::basic::{Compression, ZstdLevel};
+use parquet::errors::ParquetError;
+use parquet::file::properties::{EnabledStatistics, WriterProperties};
+use parquet::schema::types::ColumnPath;
+
+use super::{Root, StagedFile, StoreError};
+
+/// Target size of a row group: "tens of MB" so scans parallelise per row group while each
+/// stays large enough for sequential reads (Parquet's own guidance is 64 MiB to 1 GiB for HDFS
+/// blocks; we take the low end because robot frames are wide and workers hold one in memory).
+pub const ROW_GROUP_TARGET_BYTES: usize = 64 << 20;
+
+/// zstd level for numeric and string columns: level 3 is zstd's own default, the usual
+/// speed/ratio balance.
+pub const ZSTD_LEVEL: i32 = 3;
+
+/// Errors writing a Parquet output. Each names the output path.
+#[derive(Debug, thiserror::Error)]
+pub enum WriteError {
+    #[error("{path}: {source}")]
+    Parquet { path: String, source: ParquetError },
+    #[error(transparent)]
+    Store(#[from] StoreError),
+}
+
+/// Writer properties for a schema: binary columns (image bytes) uncompressed, without
+/// dictionary or statistics; everything else zstd.
+pub fn writer_properties(schema: &Schema) -> WriterProperties {
+    let mut b = WriterProperties::builder()
+        .set_compression(Compression::ZSTD(
+            ZstdLevel::try_new(ZSTD_LEVEL).expect("valid zstd level"),
+        ))
+        // Row groups are closed by the writer's caller at episode boundaries.
+        .set_max_row_group_row_count(None);
+    for f in schema.fields() {
+        let mut binary_paths = Vec::new();
+        match f.data_type() {
+            DataType::Binary | DataType::LargeBinary => binary_paths.push(vec![f.name().clone()]),
+            DataType::Struct(children) => {
+                for c in children {
+                    if matches!(c.data_type(), DataType::Binary | DataType::LargeBinary) {
+                        binary_paths.push(vec![f.name().clone(), c.name().clone()]);
+                    }
+                }
+            }
+            _ => {}
+        }
+        for p in binary_paths {
+            let col = ColumnPath::new(p);
+            b = b
+                .set_column_compression(col.clone(), Compression::UNCOMPRESSED)
+                .set_column_dictionary_enabled(col.clone(), false)
+                .set_column_statistics_enabled(col, EnabledStatistics::None);
+        }
+    }
+    b.build()
+}
+
+/// A Parquet file being written to a staged file; visible only after [`TableWriter::commit`].
+pub struct TableWriter {
+    rel: String,
+    staged: StagedFile,
+    writer: ArrowWriter<File>,
+    rows: u64,
+}
+
+impl TableWriter {
+    /// Starts `rel` under `root` with `schema` (its metadata becomes the file's key-value
+    /// metadata).
+    pub fn create(
+        root: &Root,
+        rel: &str,
+        schema: &std::sync::Arc<Schema>,
+    ) -> Result<Self, WriteError> {
+        let staged = root.stage(rel)?;
+        let file = File::create(staged.path()).map_err(|source| StoreError::Io {
+            path: staged.path().display().to_string(),
+            source,
+        })?;
+        let writer = ArrowWriter::try_new(file, schema.clone(), Some(writer_properties(schema)))
+            .map_err(|source| WriteError::Parquet {
+                path: rel.to_string(),
+                source,
+            })?;
+        Ok(TableWriter {
+            rel: rel.to_string(),
+            staged,
+            writer,
+            rows: 0,
+        })
+    }
+
+    /// Writes `batch` as (the rest of) one row group and closes it.
+    pub fn write_row_group(&mut self, batch: &RecordBatch) -> Result<(), WriteError> {
+        let err = |source| WriteError::Parquet {
+            path: self.rel.clone(),
+            source,
+        };
+        self.writer.write(batch).map_err(err)?;
+        self.writer.flush().map_err(|source| WriteError::Parquet {
+            path: self.rel.clone(),
+            source,
+        })?;
+        self.rows += batch.num_rows() as u64;
+        Ok(())
+    }
+
+    /// Finishes the file and makes it visible; returns rows and bytes written.
+    pub fn commit(self) -> Result<(u64, u64), WriteError> {
+        let TableWriter {
+            rel,
+            staged,
+            writer,
+            rows,
+        } = self;
+        writer.close().map_err(|source| WriteError::Parquet {
+            path: rel.clone(),
+            source,
+        })?;
+        let bytes = std::fs::metadata(staged.path())
+            .map(|m| m.len())
+            .unwrap_or(0);
+        staged.commit()?;
+        Ok((rows, bytes))
+    }
+}

@@ -1,0 +1,258 @@
+//! The job engine's promises on real processes: a SIGKILLed ingest resumes to output
+//! identical to an uninterrupted run; a re-run with nothing new does nothing; a new shard is
+//! processed alone; two workers (`--shard 0/2`, `--shard 1/2`) equal one.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Stdio;
+use std::time::{Duration, Instant};
+
+use common::*;
+
+const SHARDS: usize = 12;
+
+fn synth(dir: &Path) {
+    run_ok(&[
+        "synth-rlds",
+        "--out",
+        dir.to_str().unwrap(),
+        "--shards",
+        &SHARDS.to_string(),
+        "--episodes-per-shard",
+        "3",
+        "--steps",
+        "40",
+        "--seed",
+        "7",
+    ]);
+}
+
+/// Relative path -> bytes of every Parquet file under the root.
+fn tables(root: &Path) -> Vec<(String, Vec<u8>)> {
+    parquet_files(root)
+        .into_iter()
+        .filter(|p| !p.to_string_lossy().contains("/_jobs/"))
+        .map(|p| {
+            (
+                p.strip_prefix(root).unwrap().display().to_string(),
+                std::fs::read(&p).unwrap(),
+            )
+        })
+        .collect()
+}
+
+fn done_records(root: &Path) -> usize {
+    let dir = root.join("_jobs/ingest/ds");
+    std::fs::read_dir(dir)
+        .map(|d| {
+            d.flatten()
+                .filter(|e| e.path().extension().is_some_and(|x| x == "json"))
+                .count()
+        })
+        .unwrap_or(0)
+}
+
+fn ingest_args(root: &Path, data: &Path, extra: &[&str]) -> Vec<String> {
+    let mut a: Vec<String> = [
+        "ingest",
+        "--root",
+        root.to_str().unwrap(),
+        "--dataset",
+        "ds",
+        "--format",
+        "rlds",
+        "--mapping",
+        "droid",
+        "--json",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    a.extend(extra.iter().map(|s| s.to_string()));
+    a.push(data.display().to_string());
+    a
+}
+
+fn reference(tmp: &Path, data: &Path) -> (PathBuf, Vec<(String, Vec<u8>)>) {
+    let root = tmp.join("ref");
+    let s = ingest_json(&root, "ds", &["--mapping", "droid"], &[data]);
+    assert_eq!(s["units_run"], SHARDS);
+    let t = tables(&root);
+    assert_eq!(t.len(), 2 * SHARDS);
+    (root, t)
+}
+
+#[test]
+fn killed_ingest_resumes_to_identical_output_and_reruns_do_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    synth(&data);
+    let (_, want) = reference(tmp.path(), &data);
+
+    let root = tmp.path().join("killed");
+    let args = ingest_args(&root, &data, &["--threads", "1"]);
+    let mut child = flowret()
+        .args(&args)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while done_records(&root) < 2 {
+        assert!(Instant::now() < deadline, "ingest made no progress");
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "ingest finished before it could be killed: make the set larger"
+        );
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    let done_at_kill = done_records(&root);
+    assert!(
+        done_at_kill < SHARDS,
+        "killed mid-way ({done_at_kill} of {SHARDS} done)"
+    );
+    // Whatever is visible is a complete Parquet file.
+    for (rel, _) in tables(&root) {
+        read_parquet(&root.join(&rel));
+    }
+
+    let out = run_ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    let s: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(s["units_skipped"], done_at_kill);
+    assert_eq!(s["units_run"], SHARDS - done_at_kill);
+    assert_eq!(
+        tables(&root),
+        want,
+        "resumed output is byte-identical to an uninterrupted run"
+    );
+    let leftovers: Vec<_> = walk(&root)
+        .into_iter()
+        .filter(|p| p.file_name().unwrap().to_string_lossy().starts_with('.'))
+        .collect();
+    assert!(
+        leftovers.is_empty(),
+        "the killed worker's staged files were cleaned: {leftovers:?}"
+    );
+
+    let again = ingest_json(&root, "ds", &["--mapping", "droid"], &[&data]);
+    assert_eq!(
+        (again["units_run"].as_u64(), again["units_skipped"].as_u64()),
+        (Some(0), Some(SHARDS as u64))
+    );
+    assert_eq!(tables(&root), want);
+
+    let status = run_ok(&["status", "--root", root.to_str().unwrap(), "--json"]);
+    let status: serde_json::Value = serde_json::from_slice(&status.stdout).unwrap();
+    let ingest = &status["stages"][0];
+    assert_eq!(
+        (
+            ingest["stage"].as_str(),
+            ingest["done"].as_u64(),
+            ingest["pending"].as_u64(),
+            ingest["failed"].as_u64()
+        ),
+        (Some("ingest"), Some(SHARDS as u64), Some(0), Some(0))
+    );
+    assert_eq!(ingest["rows"], 3 * 40 * SHARDS);
+}
+
+fn walk(dir: &Path) -> Vec<PathBuf> {
+    let mut out = vec![];
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).into_iter().flatten().flatten() {
+            if e.path().is_dir() {
+                stack.push(e.path());
+            } else {
+                out.push(e.path());
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn a_new_shard_is_processed_alone() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    synth(&data);
+    let (_, want) = reference(tmp.path(), &data);
+    // A partial download: the last shard is not there yet.
+    let last = data.join(format!(
+        "synthetic_droid-train.tfrecord-{:05}-of-{SHARDS:05}",
+        SHARDS - 1
+    ));
+    let held = tmp.path().join("held");
+    std::fs::rename(&last, &held).unwrap();
+    let root = tmp.path().join("inc");
+    let first = ingest_json(&root, "ds", &["--mapping", "droid"], &[&data]);
+    assert_eq!(first["units_run"], SHARDS - 1);
+    assert_eq!(first["missing_shards"].as_array().unwrap().len(), 1);
+    std::fs::rename(&held, &last).unwrap();
+    let second = ingest_json(&root, "ds", &["--mapping", "droid"], &[&data]);
+    assert_eq!(second["units_run"], 1);
+    assert_eq!(second["units_skipped"], SHARDS - 1);
+    let ran = second["ran"].as_array().unwrap();
+    assert_eq!(
+        ran[0].as_str().unwrap(),
+        format!("ds/{}", last.file_name().unwrap().to_string_lossy())
+    );
+    assert_eq!(
+        tables(&root),
+        want,
+        "incremental result equals a from-scratch run"
+    );
+}
+
+#[test]
+fn two_workers_equal_one() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    synth(&data);
+    let (_, want) = reference(tmp.path(), &data);
+    let root = tmp.path().join("two");
+    let a = ingest_args(&root, &data, &["--shard", "0/2", "--threads", "1"]);
+    // The second worker takes its share from a Kubernetes Indexed Job's environment.
+    let b = ingest_args(&root, &data, &["--threads", "1"]);
+    let wa = flowret().args(&a).stdout(Stdio::piped()).spawn().unwrap();
+    let wb = flowret()
+        .args(&b)
+        .env("JOB_COMPLETION_INDEX", "1")
+        .env("JOB_COMPLETION_COUNT", "2")
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let (oa, ob) = (
+        wa.wait_with_output().unwrap(),
+        wb.wait_with_output().unwrap(),
+    );
+    assert!(oa.status.success() && ob.status.success());
+    let (sa, sb): (serde_json::Value, serde_json::Value) = (
+        serde_json::from_slice(&oa.stdout).unwrap(),
+        serde_json::from_slice(&ob.stdout).unwrap(),
+    );
+    assert_eq!(
+        (sa["units_run"].as_u64(), sb["units_run"].as_u64()),
+        (Some(SHARDS as u64 / 2), Some(SHARDS as u64 / 2))
+    );
+    assert_eq!(sb["shard"], "1/2");
+    let ra: Vec<&str> = sa["ran"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap())
+        .collect();
+    assert!(
+        sb["ran"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|v| !ra.contains(&v.as_str().unwrap())),
+        "disjoint units"
+    );
+    assert_eq!(tables(&root), want);
+    assert_eq!(done_records(&root), SHARDS);
+}

@@ -1,0 +1,87 @@
+//! `flowret sql` over a root holding datasets of different layouts, and `flowret status`.
+
+mod common;
+
+use common::*;
+
+#[test]
+fn sql_spans_datasets_of_different_layouts() {
+    let Some(bridge) = shared_fixture("bridge_dataset/1.0.0") else {
+        return;
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("root");
+    let r = root.to_str().unwrap();
+    // Empty root: tables exist and are empty.
+    let out = run_ok(&[
+        "sql",
+        "--root",
+        r,
+        "--format",
+        "csv",
+        "SELECT count(*) AS n FROM frames",
+    ]);
+    assert_eq!(String::from_utf8(out.stdout).unwrap(), "n\n0\n");
+
+    ingest_json(&root, "bridge", &[], &[&bridge]);
+    ingest_json(&root, "droid", &[], &[&data_fixture("droid/1.0.1")]);
+    let q = |sql: &str| {
+        String::from_utf8(run_ok(&["sql", "--root", r, "--format", "csv", sql]).stdout).unwrap()
+    };
+    assert_eq!(
+        q("SELECT dataset, count(*) AS n FROM frames GROUP BY dataset ORDER BY dataset"),
+        "dataset,n\nbridge,500\ndroid,9\n"
+    );
+    // Columns of one dataset read as NULL in the other; vectors of equal width keep their type.
+    assert_eq!(
+        q("SELECT dataset, count(\"steps/observation/joint_position\") AS j, count(image_0) AS i FROM frames GROUP BY dataset ORDER BY dataset"),
+        "dataset,j,i\nbridge,0,500\ndroid,9,0\n"
+    );
+    assert_eq!(
+        q("SELECT arrow_typeof(state) AS t FROM frames LIMIT 1"),
+        "t\nFixedSizeList(7 x Float32)\n"
+    );
+    // Hive partition pruning and a join with episodes.
+    assert_eq!(
+        q("SELECT e.control_hz, count(*) AS n FROM frames f JOIN episodes e ON f.dataset = e.dataset AND f.episode_id = e.episode_id WHERE f.dataset = 'droid' GROUP BY e.control_hz"),
+        "control_hz,n\n15.0,9\n"
+    );
+    let json = run_ok(&["sql", "--root", r, "--format", "json", "SELECT episode_id, step FROM frames WHERE dataset = 'droid' ORDER BY episode_id, step LIMIT 2"]);
+    let v: serde_json::Value = serde_json::from_slice(&json.stdout).unwrap();
+    assert_eq!(v[0]["step"], 0);
+    assert_eq!(v[1]["step"], 1);
+    assert_eq!(
+        q("SELECT stage, count(*) AS units, sum(rows) AS rows FROM jobs GROUP BY stage"),
+        "stage,units,rows\ningest,3,509\n"
+    );
+    assert_eq!(q("SELECT count(*) AS n FROM job_errors"), "n\n0\n");
+
+    let bad = run(&["sql", "--root", r, "SELECT nope FROM frames"]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("nope"));
+
+    let status = run_ok(&["status", "--root", r]);
+    let text = String::from_utf8(status.stdout).unwrap();
+    assert!(text.contains("ingest") && text.contains("509"), "{text}");
+}
+
+#[test]
+fn a_canonical_column_one_dataset_lacks_reads_as_null() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("root");
+    let r = root.to_str().unwrap();
+    ingest_json(&root, "droid", &[], &[&data_fixture("droid/1.0.1")]);
+    // The same shards under the generic mapping have no `state` (DROID has no
+    // observation/state field); the droid mapping composes one.
+    ingest_json(
+        &root,
+        "generic",
+        &["--mapping", "generic"],
+        &[&data_fixture("droid/1.0.1")],
+    );
+    let out = run_ok(&["sql", "--root", r, "--format", "csv", "SELECT dataset, count(state) AS s, count(action) AS a FROM frames GROUP BY dataset ORDER BY dataset"]);
+    assert_eq!(
+        String::from_utf8(out.stdout).unwrap(),
+        "dataset,s,a\ndroid,9,9\ngeneric,0,9\n"
+    );
+}
