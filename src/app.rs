@@ -41,6 +41,8 @@ pub struct IngestArgs {
     pub on_error: OnError,
     pub threads: Option<usize>,
     pub progress: bool,
+    /// fsync each committed file (power-loss durability on local roots).
+    pub fsync: bool,
 }
 
 /// What `flowret ingest` reports.
@@ -54,7 +56,7 @@ pub struct IngestReport {
 
 /// Runs an ingest job.
 pub fn ingest(args: &IngestArgs) -> Result<IngestReport, AppError> {
-    let root = Root::open(&args.root)?;
+    let root = Root::open(&args.root)?.with_fsync(args.fsync);
     let shard = ShardSpec::resolve(args.shard.as_deref(), |k| std::env::var(k).ok())?;
     let stage = match args.format {
         SourceFormat::Rlds => {
@@ -163,6 +165,7 @@ pub fn demo(root: &str) -> Result<String, AppError> {
             on_error: OnError::Skip,
             threads: None,
             progress: true,
+            fsync: false,
         };
         out.push_str(&format_ingest(&ingest(&args)?));
     }

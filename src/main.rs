@@ -46,6 +46,10 @@ enum Command {
         /// Worker threads (default: every core).
         #[arg(long)]
         threads: Option<usize>,
+        /// Flush each committed file to disk before it becomes visible (power-loss durability
+        /// on local roots; commits are atomic against crashes without it).
+        #[arg(long)]
+        fsync: bool,
         /// Print the run summary as JSON.
         #[arg(long)]
         json: bool,
@@ -126,10 +130,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             shard,
             on_error,
             threads,
+            fsync,
             json,
             paths,
         } => {
             let args = app::IngestArgs {
+                fsync,
                 root,
                 dataset,
                 format,

@@ -144,6 +144,14 @@ fn killed_ingest_resumes_to_identical_output_and_reruns_do_nothing() {
     );
     assert_eq!(tables(&root), want);
 
+    // An output lost after its commit (a power cut without --fsync, a stray rm) is noticed:
+    // its size no longer matches the ledger, so that unit alone runs again.
+    let victim = root.join(&want[3].0);
+    std::fs::write(&victim, b"").unwrap();
+    let repaired = ingest_json(&root, "ds", &["--mapping", "droid", "--fsync"], &[&data]);
+    assert_eq!(repaired["units_run"], 1);
+    assert_eq!(tables(&root), want);
+
     let status = run_ok(&["status", "--root", root.to_str().unwrap(), "--json"]);
     let status: serde_json::Value = serde_json::from_slice(&status.stdout).unwrap();
     let ingest = &status["stages"][0];

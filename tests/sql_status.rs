@@ -85,3 +85,35 @@ fn a_canonical_column_one_dataset_lacks_reads_as_null() {
         "dataset,s,a\ndroid,9,9\ngeneric,0,9\n"
     );
 }
+
+#[test]
+fn a_file_url_root_works_like_a_path() {
+    let tmp = tempfile::tempdir().unwrap();
+    let url = format!("file://{}/root", tmp.path().display());
+    let out = run_ok(&[
+        "ingest",
+        "--root",
+        &url,
+        "--dataset",
+        "d",
+        "--format",
+        "rlds",
+        "--json",
+        data_fixture("droid/1.0.1").to_str().unwrap(),
+    ]);
+    let s: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(s["rows_written"], 9);
+    assert!(tmp
+        .path()
+        .join("root/frames/dataset=d/part-droid_101-train.tfrecord-00000-of-00001.parquet")
+        .exists());
+    let q = run_ok(&[
+        "sql",
+        "--root",
+        &url,
+        "--format",
+        "csv",
+        "SELECT count(*) AS n FROM frames",
+    ]);
+    assert_eq!(String::from_utf8(q.stdout).unwrap(), "n\n9\n");
+}

@@ -11,6 +11,7 @@ pub mod ledger;
 pub mod progress;
 pub mod shard;
 
+use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Mutex;
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
@@ -150,8 +151,30 @@ fn now_ms() -> u64 {
         .unwrap_or(0)
 }
 
-fn is_done(rec: Option<&LedgerRecord>, unit: &UnitSpec) -> bool {
-    matches!(rec, Some(r) if r.status == UnitStatus::Done && r.inputs == unit.inputs && r.config_hash == unit.config_hash)
+/// A unit is done when its record says so for the same inputs and config, and every output
+/// it recorded is still there with the recorded size (an output lost to a power cut without
+/// `--fsync`, or deleted by hand, makes the unit run again).
+fn is_done(rec: Option<&LedgerRecord>, unit: &UnitSpec, present: &HashMap<String, u64>) -> bool {
+    matches!(rec, Some(r) if r.status == UnitStatus::Done
+        && r.inputs == unit.inputs
+        && r.config_hash == unit.config_hash
+        && r.outputs.iter().all(|o| present.get(&o.path) == Some(&o.bytes)))
+}
+
+/// Sizes of the objects under every folder the records' outputs live in, one listing each.
+fn output_sizes(root: &Root, records: &[LedgerRecord]) -> Result<HashMap<String, u64>, StoreError> {
+    let mut dirs: Vec<&str> = records
+        .iter()
+        .flat_map(|r| r.outputs.iter())
+        .filter_map(|o| o.path.rsplit_once('/').map(|(d, _)| d))
+        .collect();
+    dirs.sort();
+    dirs.dedup();
+    let mut sizes = HashMap::new();
+    for d in dirs {
+        sizes.extend(root.list(d)?.into_iter().map(|o| (o.rel, o.size)));
+    }
+    Ok(sizes)
 }
 
 /// Runs `stage` to completion for this worker's shard.
@@ -173,7 +196,8 @@ pub fn run(root: &Root, stage: &dyn Stage, opts: &RunOptions) -> Result<RunSumma
     )?;
 
     let existing = ledger::read_records(root, &name)?;
-    let by_unit: std::collections::HashMap<&str, &LedgerRecord> =
+    let present = output_sizes(root, &existing)?;
+    let by_unit: HashMap<&str, &LedgerRecord> =
         existing.iter().map(|r| (r.unit.as_str(), r)).collect();
     let owned: Vec<&UnitSpec> = units
         .iter()
@@ -184,7 +208,7 @@ pub fn run(root: &Root, stage: &dyn Stage, opts: &RunOptions) -> Result<RunSumma
     let pending: Vec<&UnitSpec> = owned
         .iter()
         .copied()
-        .filter(|u| !is_done(by_unit.get(u.id.as_str()).copied(), u))
+        .filter(|u| !is_done(by_unit.get(u.id.as_str()).copied(), u, &present))
         .collect();
 
     let threads = opts.threads.unwrap_or_else(|| {

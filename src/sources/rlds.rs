@@ -618,6 +618,11 @@ struct Column {
     list_valid: Vec<bool>,
 }
 
+/// Bytes reserved up front for each image column of a batch: the row-group target plus
+/// headroom for the episode that crosses it, so the builder never reallocates (and copies)
+/// while a batch fills. Untouched pages of the reservation cost no memory.
+const IMAGE_BUFFER_RESERVE: usize = 2 * crate::store::parquet::ROW_GROUP_TARGET_BYTES;
+
 impl Column {
     fn new(field: Field, element: DataType, width: Option<usize>) -> Self {
         let builder = match &element {
@@ -627,7 +632,7 @@ impl Column {
             DataType::UInt64 => ColumnBuilder::U64(UInt64Builder::new()),
             DataType::Utf8 => ColumnBuilder::Str(StringBuilder::new()),
             DataType::Struct(_) => ColumnBuilder::Image {
-                bytes: BinaryBuilder::new(),
+                bytes: BinaryBuilder::with_capacity(1024, IMAGE_BUFFER_RESERVE),
                 format: StringBuilder::new(),
                 height: UInt32Builder::new(),
                 width: UInt32Builder::new(),

@@ -189,9 +189,10 @@ impl<R: Read> RecordReader<R> {
                 available: 0,
             }));
         };
-        let mut data = BytesMut::zeroed(len_usize);
+        // Payload and footer in one read: one syscall per record on an unbuffered file.
+        let mut data = BytesMut::zeroed(len_usize + FOOTER_LEN);
         match self.read_full(&mut data, offset) {
-            Ok(n) if n == len_usize => {}
+            Ok(n) if n == len_usize + FOOTER_LEN => {}
             Ok(n) => {
                 return Some(Err(FramingError::Truncated {
                     offset,
@@ -201,22 +202,11 @@ impl<R: Read> RecordReader<R> {
             }
             Err(e) => return Some(Err(e)),
         }
-        let mut footer = [0u8; FOOTER_LEN];
-        match self.read_full(&mut footer, offset) {
-            Ok(FOOTER_LEN) => {}
-            Ok(n) => {
-                return Some(Err(FramingError::Truncated {
-                    offset,
-                    needed,
-                    available: len + n as u64,
-                }))
-            }
-            Err(e) => return Some(Err(e)),
-        }
+        let footer = data.split_off(len_usize);
         let index = self.index;
         self.index += 1;
         self.offset = offset + HEADER_LEN as u64 + len + FOOTER_LEN as u64;
-        let stored = u32::from_le_bytes(footer);
+        let stored = u32::from_le_bytes(footer[..].try_into().expect("4-byte footer"));
         let computed = masked_crc32c(&data);
         if stored != computed {
             return Some(Err(FramingError::DataCrc {

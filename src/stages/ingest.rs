@@ -2,7 +2,6 @@
 //! source file (a TFRecord shard).
 
 use std::fs::File;
-use std::io::BufReader;
 use std::path::{Path, PathBuf};
 
 use serde::Serialize;
@@ -21,8 +20,6 @@ use crate::store::{layout, Root};
 
 /// Bumped when ingest's output for the same input changes, so old units are redone.
 pub const INGEST_OUTPUT_VERSION: u32 = 1;
-/// Read buffer for source files: large sequential reads, few syscalls.
-const READ_BUFFER_BYTES: usize = 4 << 20;
 /// Stage name, the ledger folder.
 pub const STAGE: &str = "ingest";
 
@@ -172,8 +169,9 @@ impl RldsIngest {
             .metadata()
             .map_err(|e| fail(format!("{path_s}: {e}")))?
             .len();
-        let reader =
-            RecordReader::new(BufReader::with_capacity(READ_BUFFER_BYTES, file), Some(len));
+        // Unbuffered on purpose: the reader asks for each record's payload in one read, straight
+        // into the buffer the episode is decoded from, so a buffer in between would only copy.
+        let reader = RecordReader::new(file, Some(len));
 
         let frames_rel = layout::table_part(layout::FRAMES, &self.dataset, &s.shard.file_name);
         let episodes_rel = layout::table_part(layout::EPISODES, &self.dataset, &s.shard.file_name);

@@ -67,6 +67,8 @@ pub struct Root {
     store: Arc<dyn ObjectStore>,
     prefix: ObjectPath,
     local: Option<PathBuf>,
+    /// fsync local files before making them visible (see [`Root::with_fsync`]).
+    fsync: bool,
 }
 
 impl std::fmt::Debug for Root {
@@ -115,6 +117,7 @@ impl Root {
                 store: Arc::new(LocalFileSystem::new()),
                 prefix,
                 local: Some(abs),
+                fsync: false,
             });
         }
         let url = url.expect("either local or url");
@@ -152,7 +155,18 @@ impl Root {
             store,
             prefix,
             local: None,
+            fsync: false,
         })
+    }
+
+    /// With `fsync`, every file committed to a local root is flushed to disk before it is
+    /// renamed into place (and its folder after), so a power cut cannot leave a committed name
+    /// over missing data. Without it (the default) commits are still atomic against process
+    /// crashes, which is what resuming needs, and the engine checks committed outputs' sizes
+    /// before trusting them. Object stores are durable on completion either way.
+    pub fn with_fsync(mut self, fsync: bool) -> Self {
+        self.fsync = fsync;
+        self
     }
 
     /// The root as the user gave it (a local path is made absolute).
@@ -216,6 +230,14 @@ impl Root {
 
     /// Writes a small object atomically (a single put).
     pub fn write(&self, rel: &str, data: Bytes) -> Result<(), StoreError> {
+        if self.local.is_some() && self.fsync {
+            let staged = self.stage(rel)?;
+            std::fs::write(staged.path(), &data).map_err(|source| StoreError::Io {
+                path: staged.path().display().to_string(),
+                source,
+            })?;
+            return staged.commit();
+        }
         let path = self.path(rel);
         runtime()
             .block_on(self.store.put(&path, PutPayload::from(data)))
@@ -352,11 +374,19 @@ impl StagedFile {
         match &self.root.local {
             Some(local) => {
                 let final_path = local.join(&self.rel);
-                // Durable before visible: a crash after the rename must not expose an empty file.
-                std::fs::File::open(&self.temp)
-                    .and_then(|f| f.sync_all())
-                    .map_err(io_err(&self.temp))?;
+                if self.root.fsync {
+                    std::fs::File::open(&self.temp)
+                        .and_then(|f| f.sync_all())
+                        .map_err(io_err(&self.temp))?;
+                }
                 std::fs::rename(&self.temp, &final_path).map_err(io_err(&final_path))?;
+                if self.root.fsync {
+                    if let Some(dir) = final_path.parent() {
+                        std::fs::File::open(dir)
+                            .and_then(|d| d.sync_all())
+                            .map_err(io_err(dir))?;
+                    }
+                }
             }
             None => {
                 let path = self.root.path(&self.rel);
