@@ -43,6 +43,8 @@ pub struct IngestBenchReport {
     /// Peak resident memory of the ingest process.
     pub peak_rss_mib: f64,
     pub output_bytes: u64,
+    /// The same with the page cache dropped before each side (`null` where not permitted).
+    pub cold: Option<ColdFigures>,
 }
 
 const MIB: f64 = (1u64 << 20) as f64;
@@ -134,16 +136,88 @@ pub fn run(exe: &Path, o: &IngestBenchOptions) -> Result<IngestBenchReport, Benc
     time_cat(&files)?;
     let cat_before = time_cat(&files)?;
 
-    let _ = std::fs::remove_dir_all(&o.root_dir);
     let threads = o.threads.unwrap_or_else(|| {
         std::thread::available_parallelism()
             .map(|n| n.get())
             .unwrap_or(1)
     });
+    let warm = time_ingest(exe, &o.root_dir, &o.data_dir, threads)?;
+    let cat_after = time_cat(&files)?;
+    let cat_seconds = cat_before.min(cat_after);
+    let frames = warm.rows;
+    let ingest_seconds = warm.seconds;
+    // From disk: the page cache dropped before each side, where the OS lets us.
+    let cold = if drop_caches() {
+        let cat = time_cat(&files)?;
+        drop_caches();
+        let ingest = time_ingest(exe, &o.root_dir, &o.data_dir, threads)?;
+        let mib = input_bytes as f64 / MIB;
+        Some(ColdFigures {
+            cat_mib_per_s: mib / cat,
+            ingest_mib_per_s: mib / ingest.seconds,
+            ratio_vs_cat: cat / ingest.seconds,
+        })
+    } else {
+        None
+    };
+    let output_bytes: u64 = walk_bytes(&o.root_dir);
+    let mib = input_bytes as f64 / MIB;
+    Ok(IngestBenchReport {
+        files: files.len(),
+        input_bytes,
+        episodes: (per_shard * o.shards) as u64,
+        frames,
+        threads,
+        cat_seconds,
+        cat_mib_per_s: mib / cat_seconds,
+        ingest_seconds,
+        ingest_mib_per_s: mib / ingest_seconds,
+        frames_per_s: frames as f64 / ingest_seconds,
+        ratio_vs_cat: cat_seconds / ingest_seconds,
+        peak_rss_mib: warm.peak_kib as f64 / 1024.0,
+        output_bytes,
+        cold,
+    })
+}
+
+/// Figures with the page cache dropped before each side.
+#[derive(Debug, Clone, Serialize)]
+pub struct ColdFigures {
+    pub cat_mib_per_s: f64,
+    pub ingest_mib_per_s: f64,
+    pub ratio_vs_cat: f64,
+}
+
+/// Path of the kernel's page-cache drop switch.
+const DROP_CACHES: &str = "/proc/sys/vm/drop_caches";
+
+/// Flushes dirty pages and drops the page cache; false where not permitted.
+fn drop_caches() -> bool {
+    let synced = Command::new("sync")
+        .status()
+        .map(|s| s.success())
+        .unwrap_or(false);
+    synced && std::fs::write(DROP_CACHES, b"3").is_ok()
+}
+
+struct IngestRun {
+    seconds: f64,
+    rows: u64,
+    peak_kib: u64,
+}
+
+/// Runs `flowret ingest` into an emptied root as a child process, sampling its peak memory.
+fn time_ingest(
+    exe: &Path,
+    root: &Path,
+    data: &Path,
+    threads: usize,
+) -> Result<IngestRun, BenchError> {
+    let _ = std::fs::remove_dir_all(root);
     let t = Instant::now();
     let mut child = Command::new(exe)
         .args(["ingest", "--root"])
-        .arg(&o.root_dir)
+        .arg(root)
         .args([
             "--dataset",
             "bench",
@@ -155,7 +229,7 @@ pub fn run(exe: &Path, o: &IngestBenchOptions) -> Result<IngestBenchReport, Benc
             "--threads",
             &threads.to_string(),
         ])
-        .arg(&o.data_dir)
+        .arg(data)
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
@@ -175,7 +249,7 @@ pub fn run(exe: &Path, o: &IngestBenchOptions) -> Result<IngestBenchReport, Benc
         }
         std::thread::sleep(RSS_POLL);
     }
-    let ingest_seconds = t.elapsed().as_secs_f64();
+    let seconds = t.elapsed().as_secs_f64();
     let out = child.wait_with_output().map_err(io("ingest output"))?;
     if !out.status.success() {
         return Err(BenchError::Failed(format!(
@@ -185,25 +259,10 @@ pub fn run(exe: &Path, o: &IngestBenchOptions) -> Result<IngestBenchReport, Benc
     }
     let summary: serde_json::Value = serde_json::from_slice(&out.stdout)
         .map_err(|e| BenchError::Failed(format!("ingest --json output: {e}")))?;
-    let cat_after = time_cat(&files)?;
-    let cat_seconds = cat_before.min(cat_after);
-    let frames = summary["rows_written"].as_u64().unwrap_or(0);
-    let output_bytes: u64 = walk_bytes(&o.root_dir);
-    let mib = input_bytes as f64 / MIB;
-    Ok(IngestBenchReport {
-        files: files.len(),
-        input_bytes,
-        episodes: (per_shard * o.shards) as u64,
-        frames,
-        threads,
-        cat_seconds,
-        cat_mib_per_s: mib / cat_seconds,
-        ingest_seconds,
-        ingest_mib_per_s: mib / ingest_seconds,
-        frames_per_s: frames as f64 / ingest_seconds,
-        ratio_vs_cat: cat_seconds / ingest_seconds,
-        peak_rss_mib: peak_kib as f64 / 1024.0,
-        output_bytes,
+    Ok(IngestRun {
+        seconds,
+        rows: summary["rows_written"].as_u64().unwrap_or(0),
+        peak_kib,
     })
 }
 

@@ -105,6 +105,9 @@ pub struct RecordReader<R> {
     /// any allocation is made for it.
     total_len: Option<u64>,
     finished: bool,
+    /// Read buffer reused across records: once the caller drops the previous record's data,
+    /// its allocation is reclaimed instead of mapping fresh (page-faulting) memory each time.
+    buf: BytesMut,
 }
 
 impl<R: Read> RecordReader<R> {
@@ -117,6 +120,7 @@ impl<R: Read> RecordReader<R> {
             index: 0,
             total_len,
             finished: false,
+            buf: BytesMut::new(),
         }
     }
 
@@ -190,7 +194,9 @@ impl<R: Read> RecordReader<R> {
             }));
         };
         // Payload and footer in one read: one syscall per record on an unbuffered file.
-        let mut data = BytesMut::zeroed(len_usize + FOOTER_LEN);
+        let mut data = std::mem::take(&mut self.buf);
+        data.clear();
+        data.resize(len_usize + FOOTER_LEN, 0);
         match self.read_full(&mut data, offset) {
             Ok(n) if n == len_usize + FOOTER_LEN => {}
             Ok(n) => {
@@ -203,10 +209,13 @@ impl<R: Read> RecordReader<R> {
             Err(e) => return Some(Err(e)),
         }
         let footer = data.split_off(len_usize);
+        let stored = u32::from_le_bytes(footer[..].try_into().expect("4-byte footer"));
+        // The footer shares the record's allocation; kept, it lets the next read reclaim the
+        // whole buffer once the record's data is dropped.
+        self.buf = footer;
         let index = self.index;
         self.index += 1;
         self.offset = offset + HEADER_LEN as u64 + len + FOOTER_LEN as u64;
-        let stored = u32::from_le_bytes(footer[..].try_into().expect("4-byte footer"));
         let computed = masked_crc32c(&data);
         if stored != computed {
             return Some(Err(FramingError::DataCrc {
