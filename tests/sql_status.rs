@@ -56,6 +56,19 @@ fn sql_spans_datasets_of_different_layouts() {
     );
     assert_eq!(q("SELECT count(*) AS n FROM job_errors"), "n\n0\n");
 
+    // The text table summarises image bytes; JSON keeps them.
+    let table = run_ok(&[
+        "sql",
+        "--root",
+        r,
+        "SELECT image_0 FROM frames WHERE dataset = 'bridge' LIMIT 1",
+    ]);
+    let table = String::from_utf8(table.stdout).unwrap();
+    assert!(
+        table.contains(" bytes>, format: jpeg, height: 64, width: 64}"),
+        "{table}"
+    );
+
     let bad = run(&["sql", "--root", r, "SELECT nope FROM frames"]);
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("nope"));

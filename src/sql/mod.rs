@@ -419,6 +419,52 @@ pub async fn query(ctx: &SessionContext, sql: &str) -> Result<Vec<RecordBatch>, 
     Ok(ctx.sql(sql).await?.collect().await?)
 }
 
+/// For the text table only: binary cells (encoded images) as `<N bytes>` instead of pages of
+/// hex. Other formats keep the bytes.
+fn summarize_binary(col: &ArrayRef) -> ArrayRef {
+    use arrow::array::{Array, AsArray, StructArray};
+    match col.data_type() {
+        DataType::Binary => {
+            let b = col.as_binary::<i32>();
+            let v: StringArray = (0..b.len())
+                .map(|i| {
+                    b.is_valid(i)
+                        .then(|| format!("<{} bytes>", b.value(i).len()))
+                })
+                .collect();
+            Arc::new(v)
+        }
+        DataType::Struct(_) => {
+            let s = col.as_struct();
+            let children: Vec<ArrayRef> = s.columns().iter().map(summarize_binary).collect();
+            let fields: Vec<Field> = s
+                .fields()
+                .iter()
+                .zip(&children)
+                .map(|(f, c)| Field::new(f.name(), c.data_type().clone(), f.is_nullable()))
+                .collect();
+            Arc::new(StructArray::new(
+                fields.into(),
+                children,
+                s.nulls().cloned(),
+            ))
+        }
+        _ => Arc::clone(col),
+    }
+}
+
+fn summarize_batch(b: &RecordBatch) -> Result<RecordBatch, arrow::error::ArrowError> {
+    let cols: Vec<ArrayRef> = b.columns().iter().map(summarize_binary).collect();
+    let fields: Vec<Field> = b
+        .schema()
+        .fields()
+        .iter()
+        .zip(&cols)
+        .map(|(f, c)| Field::new(f.name(), c.data_type().clone(), f.is_nullable()))
+        .collect();
+    RecordBatch::try_new(Arc::new(Schema::new(fields)), cols)
+}
+
 /// Formats query results.
 pub fn format(batches: &[RecordBatch], format: OutputFormat) -> Result<String, SqlError> {
     let fmt_err = |problem: String| SqlError::Format {
@@ -427,7 +473,12 @@ pub fn format(batches: &[RecordBatch], format: OutputFormat) -> Result<String, S
     };
     Ok(match format {
         OutputFormat::Table => {
-            arrow::util::pretty::pretty_format_batches(batches)
+            let readable: Vec<RecordBatch> = batches
+                .iter()
+                .map(summarize_batch)
+                .collect::<Result<_, _>>()
+                .map_err(|e| fmt_err(e.to_string()))?;
+            arrow::util::pretty::pretty_format_batches(&readable)
                 .map_err(|e| fmt_err(e.to_string()))?
                 .to_string()
                 + "\n"
