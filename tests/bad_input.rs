@@ -64,19 +64,13 @@ fn assert_no_partial_output(root: &Path) {
     for f in parquet_files(root) {
         read_parquet(&f);
     }
-    let mut stack = vec![root.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).into_iter().flatten().flatten() {
-            let name = e.file_name().to_string_lossy().to_string();
-            assert!(
-                !name.contains(".staging-"),
-                "staged file left: {}",
-                e.path().display()
-            );
-            if e.path().is_dir() {
-                stack.push(e.path());
-            }
-        }
+    for f in flowret::store::local_files(root) {
+        let name = f.file_name().unwrap().to_string_lossy().to_string();
+        assert!(
+            !name.contains(".staging-"),
+            "staged file left: {}",
+            f.display()
+        );
     }
 }
 

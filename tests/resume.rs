@@ -128,7 +128,7 @@ fn killed_ingest_resumes_to_identical_output_and_reruns_do_nothing() {
         want,
         "resumed output is byte-identical to an uninterrupted run"
     );
-    let leftovers: Vec<_> = walk(&root)
+    let leftovers: Vec<_> = flowret::store::local_files(&root)
         .into_iter()
         .filter(|p| p.file_name().unwrap().to_string_lossy().starts_with('.'))
         .collect();
@@ -165,21 +165,6 @@ fn killed_ingest_resumes_to_identical_output_and_reruns_do_nothing() {
         (Some("ingest"), Some(SHARDS as u64), Some(0), Some(0))
     );
     assert_eq!(ingest["rows"], 3 * 40 * SHARDS);
-}
-
-fn walk(dir: &Path) -> Vec<PathBuf> {
-    let mut out = vec![];
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).into_iter().flatten().flatten() {
-            if e.path().is_dir() {
-                stack.push(e.path());
-            } else {
-                out.push(e.path());
-            }
-        }
-    }
-    out
 }
 
 #[test]

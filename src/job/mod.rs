@@ -144,6 +144,39 @@ pub enum JobError {
     Threads { threads: usize, message: String },
 }
 
+impl LedgerRecord {
+    /// The record of a finished unit; `None` for a unit aborted before it finished, which
+    /// leaves no trace and simply runs next time.
+    fn for_outcome(
+        stage: &str,
+        unit: &UnitSpec,
+        outcome: &Result<UnitOutcome, UnitFailure>,
+    ) -> Option<Self> {
+        let (status, done, error) = match outcome {
+            Ok(o) => (UnitStatus::Done, o.clone(), None),
+            Err(UnitFailure::Failed(msg)) => (
+                UnitStatus::Failed,
+                UnitOutcome::default(),
+                Some(msg.clone()),
+            ),
+            Err(UnitFailure::Aborted) => return None,
+        };
+        Some(LedgerRecord {
+            stage: stage.to_string(),
+            unit: unit.id.clone(),
+            status,
+            inputs: unit.inputs.clone(),
+            config_hash: unit.config_hash.clone(),
+            outputs: done.outputs,
+            rows: done.rows,
+            quarantined: done.quarantined,
+            error,
+            flowret_version: env!("CARGO_PKG_VERSION").into(),
+            finished_unix_ms: now_ms(),
+        })
+    }
+}
+
 fn now_ms() -> u64 {
     SystemTime::now()
         .duration_since(UNIX_EPOCH)
@@ -240,40 +273,12 @@ pub fn run(root: &Root, stage: &dyn Stage, opts: &RunOptions) -> Result<RunSumma
                 progress: &bar,
             };
             let outcome = stage.run_unit(unit, &ctx);
-            let record = match &outcome {
-                Ok(o) => Some(LedgerRecord {
-                    stage: name.clone(),
-                    unit: unit.id.clone(),
-                    status: UnitStatus::Done,
-                    inputs: unit.inputs.clone(),
-                    config_hash: unit.config_hash.clone(),
-                    outputs: o.outputs.clone(),
-                    rows: o.rows,
-                    quarantined: o.quarantined.clone(),
-                    error: None,
-                    flowret_version: env!("CARGO_PKG_VERSION").into(),
-                    finished_unix_ms: now_ms(),
-                }),
-                Err(UnitFailure::Failed(msg)) => {
-                    if opts.on_error == OnError::Fail {
-                        abort.store(true, Ordering::Relaxed);
-                    }
-                    Some(LedgerRecord {
-                        stage: name.clone(),
-                        unit: unit.id.clone(),
-                        status: UnitStatus::Failed,
-                        inputs: unit.inputs.clone(),
-                        config_hash: unit.config_hash.clone(),
-                        outputs: vec![],
-                        rows: 0,
-                        quarantined: vec![],
-                        error: Some(msg.clone()),
-                        flowret_version: env!("CARGO_PKG_VERSION").into(),
-                        finished_unix_ms: now_ms(),
-                    })
+            if let Err(UnitFailure::Failed(_)) = &outcome {
+                if opts.on_error == OnError::Fail {
+                    abort.store(true, Ordering::Relaxed);
                 }
-                Err(UnitFailure::Aborted) => None,
-            };
+            }
+            let record = LedgerRecord::for_outcome(&name, unit, &outcome);
             if let Some(rec) = record {
                 if let Err(e) = ledger::write_record(root, &rec) {
                     write_errors.lock().expect("no poisoned lock").push(e);

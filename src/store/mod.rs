@@ -318,31 +318,37 @@ impl Root {
             return Ok(0);
         };
         let mut removed = 0;
-        let mut stack = vec![local.join(rel)];
-        while let Some(dir) = stack.pop() {
-            let Ok(entries) = std::fs::read_dir(&dir) else {
+        for p in local_files(&local.join(rel)) {
+            let Some(name) = p.file_name().and_then(|s| s.to_str()) else {
                 continue;
             };
-            for e in entries.flatten() {
-                let p = e.path();
-                if p.is_dir() {
-                    stack.push(p);
-                    continue;
-                }
-                let Some(name) = p.file_name().and_then(|s| s.to_str()) else {
-                    continue;
-                };
-                if let Some(pid) = layout::staging_pid(name) {
-                    if !Path::new(&format!("/proc/{pid}")).exists()
-                        && std::fs::remove_file(&p).is_ok()
-                    {
-                        removed += 1;
-                    }
+            if let Some(pid) = layout::staging_pid(name) {
+                if !Path::new(&format!("/proc/{pid}")).exists() && std::fs::remove_file(&p).is_ok()
+                {
+                    removed += 1;
                 }
             }
         }
         Ok(removed)
     }
+}
+
+/// Every file under a local folder, recursively, sorted; a missing folder has none.
+pub fn local_files(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).into_iter().flatten().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.push(p);
+            }
+        }
+    }
+    out.sort();
+    out
 }
 
 /// Size of each part when uploading a staged file to an object store.
