@@ -6,8 +6,10 @@ use std::path::PathBuf;
 use serde::Serialize;
 
 use crate::job::{self, OnError, RunOptions, RunSummary, ShardSpec, StageStatus};
+use crate::sources::hdf5::Hdf5Layout;
 use crate::sql::{self, OutputFormat};
 use crate::stages::ingest::{RldsIngest, SourceFormat};
+use crate::stages::ingest_hdf5::Hdf5Ingest;
 use crate::store::Root;
 
 /// Errors of a command, with the context the user needs.
@@ -43,6 +45,8 @@ pub struct IngestArgs {
     pub progress: bool,
     /// fsync each committed file (power-loss durability on local roots).
     pub fsync: bool,
+    /// HDF5 only: flip camera pictures vertically (LIBERO's opengl convention to upright).
+    pub flip_images: bool,
 }
 
 /// What `flowret ingest` reports.
@@ -58,25 +62,39 @@ pub struct IngestReport {
 pub fn ingest(args: &IngestArgs) -> Result<IngestReport, AppError> {
     let root = Root::open(&args.root)?.with_fsync(args.fsync);
     let shard = ShardSpec::resolve(args.shard.as_deref(), |k| std::env::var(k).ok())?;
-    let stage = match args.format {
-        SourceFormat::Rlds => {
-            RldsIngest::new(&root, &args.dataset, &args.paths, args.mapping.as_deref())?
-        }
-    };
     let opts = RunOptions {
         shard,
         on_error: args.on_error,
         threads: args.threads,
         progress: args.progress,
     };
-    let run = job::run(&root, &stage, &opts)?;
+    let (run, missing) = match args.format {
+        SourceFormat::Rlds => {
+            let stage =
+                RldsIngest::new(&root, &args.dataset, &args.paths, args.mapping.as_deref())?;
+            (
+                job::run(&root, &stage, &opts)?,
+                stage
+                    .missing
+                    .iter()
+                    .map(|p| p.display().to_string())
+                    .collect(),
+            )
+        }
+        SourceFormat::Libero | SourceFormat::Robomimic => {
+            let layout = if args.format == SourceFormat::Libero {
+                Hdf5Layout::Libero
+            } else {
+                Hdf5Layout::Robomimic
+            };
+            let stage =
+                Hdf5Ingest::new(&root, &args.dataset, layout, args.flip_images, &args.paths)?;
+            (job::run(&root, &stage, &opts)?, vec![])
+        }
+    };
     Ok(IngestReport {
         run,
-        missing_shards: stage
-            .missing
-            .iter()
-            .map(|p| p.display().to_string())
-            .collect(),
+        missing_shards: missing,
     })
 }
 
@@ -166,6 +184,7 @@ pub fn demo(root: &str) -> Result<String, AppError> {
             threads: None,
             progress: true,
             fsync: false,
+            flip_images: false,
         };
         out.push_str(&format_ingest(&ingest(&args)?));
     }

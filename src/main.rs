@@ -23,7 +23,7 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Ingest source files (RLDS TFRecord shards) into frames/ and episodes/ Parquet.
+    /// Ingest source files (RLDS TFRecord shards, LIBERO / robomimic HDF5) into frames/ and episodes/ Parquet.
     Ingest {
         /// Dataset root: a local folder or file://, s3://, gs://, az:// URL.
         #[arg(long)]
@@ -50,10 +50,15 @@ enum Command {
         /// on local roots; commits are atomic against crashes without it).
         #[arg(long)]
         fsync: bool,
+        /// HDF5: flip camera pictures vertically (LIBERO stores them upside down, opengl
+        /// convention). Off by default: pixels are kept as stored and the convention recorded.
+        #[arg(long)]
+        flip_images: bool,
         /// Print the run summary as JSON.
         #[arg(long)]
         json: bool,
-        /// TFDS version folders (holding dataset_info.json, features.json and the shards).
+        /// RLDS: TFDS version folders (dataset_info.json, features.json, shards). HDF5: files or
+        /// folders of *.hdf5.
         #[arg(required = true)]
         paths: Vec<PathBuf>,
     },
@@ -131,11 +136,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             on_error,
             threads,
             fsync,
+            flip_images,
             json,
             paths,
         } => {
             let args = app::IngestArgs {
                 fsync,
+                flip_images,
                 root,
                 dataset,
                 format,

@@ -2,6 +2,7 @@
 //! them.
 
 pub mod example;
+pub mod hdf5;
 pub mod image;
 pub mod mapping;
 pub mod rlds;

@@ -69,20 +69,28 @@ pub enum OutputFormat {
 }
 
 /// Merges two datasets' versions of a column; `None` when they cannot share one column.
+/// Integers widen to Int64, mixed numbers to Float64, lists of different widths or element
+/// types to `List` of the merged element.
 fn merge_type(a: &DataType, b: &DataType) -> Option<DataType> {
     if a == b {
         return Some(a.clone());
+    }
+    if a.is_numeric() && b.is_numeric() {
+        return Some(if a.is_integer() && b.is_integer() {
+            DataType::Int64
+        } else {
+            DataType::Float64
+        });
     }
     let item = |t: &DataType| match t {
         DataType::FixedSizeList(f, _) | DataType::List(f) => Some(f.data_type().clone()),
         _ => None,
     };
-    match (item(a), item(b)) {
-        (Some(x), Some(y)) if x == y => {
-            Some(DataType::List(Arc::new(Field::new_list_field(x, true))))
-        }
-        _ => None,
-    }
+    let (x, y) = (item(a)?, item(b)?);
+    let merged = merge_type(&x, &y)?;
+    Some(DataType::List(Arc::new(Field::new_list_field(
+        merged, true,
+    ))))
 }
 
 /// The union of per-dataset schemas, in first-seen column order. Columns a dataset lacks

@@ -29,6 +29,10 @@ pub const STAGE: &str = "ingest";
 pub enum SourceFormat {
     /// RLDS / TFDS TFRecord shards (DROID, Bridge-V2, any Open X-Embodiment dataset).
     Rlds,
+    /// LIBERO `*_demo.hdf5` files (or folders of them).
+    Libero,
+    /// robomimic HDF5 files (or folders of them).
+    Robomimic,
 }
 
 /// Errors setting up an ingest job.
@@ -69,7 +73,8 @@ pub struct RldsIngest {
     pub missing: Vec<PathBuf>,
 }
 
-fn fingerprint(path: &Path) -> Result<InputFingerprint, IngestError> {
+/// A source file's fingerprint: its size and modification time.
+pub(crate) fn fingerprint(path: &Path) -> Result<InputFingerprint, IngestError> {
     let md = std::fs::metadata(path).map_err(|source| IngestError::Io {
         path: path.to_path_buf(),
         source,

@@ -1,3 +1,4 @@
 //! The pipeline's stages, each a [`crate::job::Stage`] run by the job engine.
 
 pub mod ingest;
+pub mod ingest_hdf5;

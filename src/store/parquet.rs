@@ -71,6 +71,7 @@ pub struct TableWriter {
     rel: String,
     staged: StagedFile,
     writer: ArrowWriter<File>,
+    schema: std::sync::Arc<Schema>,
     rows: u64,
 }
 
@@ -96,8 +97,14 @@ impl TableWriter {
             rel: rel.to_string(),
             staged,
             writer,
+            schema: schema.clone(),
             rows: 0,
         })
+    }
+
+    /// The schema the file is written with.
+    pub fn schema(&self) -> arrow::datatypes::SchemaRef {
+        self.schema.clone()
     }
 
     /// Writes `batch` as (the rest of) one row group and closes it.
@@ -121,6 +128,7 @@ impl TableWriter {
             rel,
             staged,
             writer,
+            schema: _,
             rows,
         } = self;
         writer.close().map_err(|source| WriteError::Parquet {
