@@ -29,6 +29,32 @@ pub enum AppError {
     Bench(#[from] crate::bench::BenchError),
     #[error(transparent)]
     Synth(#[from] crate::sources::synth::SynthError),
+    #[error(transparent)]
+    Scenario(#[from] crate::sim::scenario::ScenarioError),
+}
+
+/// Scale of the peg-world demo data.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Scale {
+    /// 10 target, 40 useful, 40 adversarial demos: the pipeline in minutes on 2 cores.
+    Small,
+    /// The paper's composition: 10 target, 200 useful, 200 adversarial demos.
+    Full,
+}
+
+/// `flowret demo-data`: writes the peg-world scenario as RLDS under `out`.
+pub fn demo_data(
+    out: &std::path::Path,
+    seed: u64,
+    scale: Scale,
+    size: u32,
+) -> Result<crate::sim::scenario::ScenarioReport, AppError> {
+    let mut o = match scale {
+        Scale::Small => crate::sim::scenario::ScenarioOptions::small(seed),
+        Scale::Full => crate::sim::scenario::ScenarioOptions::full(seed),
+    };
+    o.size = size;
+    Ok(crate::sim::scenario::write(out, &o)?)
 }
 
 /// Arguments of `flowret ingest`.
@@ -161,23 +187,45 @@ pub fn format_ingest(r: &IngestReport) -> String {
     out
 }
 
-/// Where the demo data shipped with the repository lives.
-pub fn embedded_data_dir() -> PathBuf {
-    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("data/fixtures")
-}
-
-/// `flowret demo`: the pipeline on the embedded data, as far as it is built: ingests the DROID
-/// 1.0.0 and 1.0.1 shards shipped in `data/fixtures/droid` (written by TFDS) into `root` and
-/// shows what landed, through SQL. Resumable like every job: a second run does no work.
+/// `flowret demo`: the pipeline on the embedded demo data, as far as it is built: writes the
+/// peg-world scenario (small scale) under `<root>/_source/`, ingests the target and prior
+/// datasets, and shows through SQL what landed, by ground-truth role and task phase. Resumable
+/// like every job: a second run does no ingest work.
 pub fn demo(root: &str) -> Result<String, AppError> {
-    let data = embedded_data_dir().join("droid");
+    let r = Root::open(root)?;
+    let local = r
+        .local_path()
+        .map(|p| p.to_path_buf())
+        .unwrap_or_else(|| std::env::temp_dir().join("flowret-demo-source"));
+    let source = local.join(DEMO_SOURCE_DIR);
     let mut out = String::new();
-    for (dataset, version) in [("droid", "1.0.0"), ("droid_101", "1.0.1")] {
+    if !source
+        .join("peg_world_prior/1.0.0/dataset_info.json")
+        .exists()
+    {
+        let report = demo_data(
+            &source,
+            0,
+            Scale::Small,
+            crate::sim::scenario::ScenarioOptions::small(0).size,
+        )?;
+        out.push_str(&format!(
+            "peg world: {} episodes, {} frames written to {} (contact sheet: {})\n",
+            report.episodes,
+            report.frames,
+            source.display(),
+            report.contact_sheet.display()
+        ));
+    }
+    for (dataset, dir) in [
+        ("peg_target", "peg_world_target/1.0.0"),
+        ("peg_prior", "peg_world_prior/1.0.0"),
+    ] {
         let args = IngestArgs {
             root: root.to_string(),
             dataset: dataset.to_string(),
             format: SourceFormat::Rlds,
-            paths: vec![data.join(version)],
+            paths: vec![source.join(dir)],
             mapping: None,
             shard: None,
             on_error: OnError::Skip,
@@ -189,8 +237,9 @@ pub fn demo(root: &str) -> Result<String, AppError> {
         out.push_str(&format_ingest(&ingest(&args)?));
     }
     for q in [
-        "SELECT dataset, count(DISTINCT episode_id) AS episodes, count(*) AS frames, min(episode_len) AS min_len, max(episode_len) AS max_len FROM frames GROUP BY dataset ORDER BY dataset",
-        "SELECT dataset, episode_id, step, state[1] AS x, action[7] AS gripper_cmd, exterior_image_1_left.format AS img, exterior_image_1_left.height AS h, exterior_image_1_left.width AS w FROM frames WHERE step < 2 ORDER BY dataset, episode_id, step LIMIT 6",
+        "SELECT dataset, \"steps/label_role\" AS role, count(DISTINCT episode_id) AS episodes, count(*) AS frames, min(episode_len) AS min_len, max(episode_len) AS max_len FROM frames GROUP BY 1, 2 ORDER BY 1, 2",
+        "SELECT \"steps/label_role\" AS role, \"steps/label_phase\" AS phase, count(*) AS frames FROM frames GROUP BY 1, 2 ORDER BY 1, 2",
+        "SELECT episode_id, step, state, action, image.format AS img, image.height AS h FROM frames WHERE dataset = 'peg_target' ORDER BY episode_id, step LIMIT 3",
     ] {
         out.push_str(&format!("\n> {q}\n"));
         out.push_str(&sql(root, q, OutputFormat::Table)?.0);
@@ -199,3 +248,6 @@ pub fn demo(root: &str) -> Result<String, AppError> {
     out.push_str(&format_status(root, &status(root)?));
     Ok(out)
 }
+
+/// Folder under a demo root where `flowret demo` writes the peg-world source data.
+pub const DEMO_SOURCE_DIR: &str = "_source";

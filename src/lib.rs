@@ -9,6 +9,7 @@
 //! - [`job`]: the resumable, shardable job engine and its ledger.
 //! - [`stages`]: the pipeline stages (`ingest`, ...), each a [`job::Stage`].
 //! - [`sql`]: DataFusion over the root's tables.
+//! - [`sim`]: peg world, the simulator behind the embedded demo data.
 //! - [`bench`]: benchmarks run beside a peer in the same run.
 //! - [`app`]: one function per CLI command, called by `main`.
 
@@ -16,6 +17,7 @@ pub mod app;
 pub mod bench;
 pub mod job;
 pub mod schema;
+pub mod sim;
 pub mod sources;
 pub mod sql;
 pub mod stages;

@@ -94,6 +94,18 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// Write the peg-world demo data (target / useful / adversarial demos) as RLDS.
+    DemoData {
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, value_enum, default_value_t = app::Scale::Small)]
+        scale: app::Scale,
+        /// Camera size in pixels (square).
+        #[arg(long, default_value_t = 128)]
+        size: u32,
+    },
     /// Run the pipeline on the embedded demo data (today: ingest + SQL inspection).
     Demo {
         #[arg(long, default_value = "target/flowret-demo")]
@@ -206,6 +218,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let files =
                 flowret::sources::synth::write_rlds(&out, &o).map_err(app::AppError::from)?;
             println!("wrote {} shards to {}", files.len(), out.display());
+        }
+        Command::DemoData {
+            out,
+            seed,
+            scale,
+            size,
+        } => {
+            let r = app::demo_data(&out, seed, scale, size)?;
+            println!("{}", serde_json::to_string_pretty(&r)?);
         }
         Command::Demo { root } => print!("{}", app::demo(&root)?),
         Command::Bench(Bench::Ingest {

@@ -52,7 +52,7 @@ pub enum MappingError {
         problem: String,
     },
     /// The requested mapping name is unknown.
-    #[error("unknown mapping '{0}' (known: droid, bridge, generic)")]
+    #[error("unknown mapping '{0}' (known: droid, bridge, peg_world, generic)")]
     Unknown(String),
 }
 
@@ -84,6 +84,11 @@ pub const BRIDGE_CONTROL_HZ: f32 = 5.0;
 
 /// Names under which DROID releases appear in `dataset_info.json` (formats.md §1.4).
 const DROID_NAMES: &[&str] = &["r2d2_faceblur", "droid_101", "droid", "droid_100"];
+/// Nominal control rate of peg world (one simulator step per action).
+pub const PEG_WORLD_CONTROL_HZ: f32 = 10.0;
+/// Prefix of the peg-world datasets flowret's simulator writes.
+const PEG_WORLD_PREFIX: &str = "peg_world";
+
 /// Names of the rail Bridge-V2 RLDS copy (formats.md §3.1).
 const BRIDGE_NAMES: &[&str] = &["bridge_dataset", "bridge_orig"];
 
@@ -129,6 +134,8 @@ impl Mapping {
             "droid"
         } else if BRIDGE_NAMES.contains(&source_name) {
             "bridge"
+        } else if source_name.starts_with(PEG_WORLD_PREFIX) {
+            "peg_world"
         } else {
             "generic"
         }
@@ -200,6 +207,18 @@ impl Mapping {
                     parts: vec![("steps/observation/state".into(), 0..3)],
                 });
                 m.primary_camera = Some("image_0".into());
+            }
+            "peg_world" => {
+                // State: gripper x, y, z, closed, nut x, y, angle (sim::world::STATE_DIM).
+                need_vec("steps/observation/state", 7)?;
+                need_vec("steps/action", 7)?;
+                m.control_hz = Some(PEG_WORLD_CONTROL_HZ);
+                m.state = Some(VectorSource::whole("steps/observation/state", 7));
+                m.action = Some(VectorSource::whole("steps/action", 7));
+                m.ee_pos = Some(VectorSource {
+                    parts: vec![("steps/observation/state".into(), 0..3)],
+                });
+                m.primary_camera = Some("image".into());
             }
             "generic" => {
                 m.state = float_width(spec, "steps/observation/state")

@@ -1,0 +1,11 @@
+//! Peg world: a small deterministic simulator with the structure of the FlowRetrieval paper's
+//! Square Assembly study (method.md), so the whole pipeline can be run and judged without
+//! downloading anything.
+//!
+//! - [`world`]: the scene, its physics and the renderer (`reset(seed)`, `step(action)`).
+//! - [`expert`]: a scripted, noisy demonstrator that pauses the way human demos do.
+//! - [`scenario`]: the target / prior-useful / prior-adversarial composition, written as RLDS.
+
+pub mod expert;
+pub mod scenario;
+pub mod world;
