@@ -49,11 +49,27 @@ pub fn demo_data(
     scale: Scale,
     size: u32,
 ) -> Result<crate::sim::scenario::ScenarioReport, AppError> {
+    demo_data_counts(out, seed, scale, size, [None, None, None])
+}
+
+/// `flowret demo-data` with the role counts (target, useful, adversarial) overridden where
+/// given.
+pub fn demo_data_counts(
+    out: &std::path::Path,
+    seed: u64,
+    scale: Scale,
+    size: u32,
+    counts: [Option<usize>; 3],
+) -> Result<crate::sim::scenario::ScenarioReport, AppError> {
     let mut o = match scale {
         Scale::Small => crate::sim::scenario::ScenarioOptions::small(seed),
         Scale::Full => crate::sim::scenario::ScenarioOptions::full(seed),
     };
     o.size = size;
+    let [t, u, a] = counts;
+    o.target = t.unwrap_or(o.target);
+    o.useful = u.unwrap_or(o.useful);
+    o.adversarial = a.unwrap_or(o.adversarial);
     Ok(crate::sim::scenario::write(out, &o)?)
 }
 

@@ -105,6 +105,15 @@ enum Command {
         /// Camera size in pixels (square).
         #[arg(long, default_value_t = 128)]
         size: u32,
+        /// Target demos (overrides the scale's count).
+        #[arg(long)]
+        target: Option<usize>,
+        /// Useful prior demos (overrides the scale's count).
+        #[arg(long)]
+        useful: Option<usize>,
+        /// Adversarial prior demos (overrides the scale's count).
+        #[arg(long)]
+        adversarial: Option<usize>,
     },
     /// Run the pipeline on the embedded demo data (today: ingest + SQL inspection).
     Demo {
@@ -224,8 +233,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             seed,
             scale,
             size,
+            target,
+            useful,
+            adversarial,
         } => {
-            let r = app::demo_data(&out, seed, scale, size)?;
+            let r = app::demo_data_counts(&out, seed, scale, size, [target, useful, adversarial])?;
             println!("{}", serde_json::to_string_pretty(&r)?);
         }
         Command::Demo { root } => print!("{}", app::demo(&root)?),

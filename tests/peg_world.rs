@@ -126,3 +126,80 @@ fn demo_runs_and_a_second_run_does_no_work() {
         "{second}"
     );
 }
+
+#[test]
+fn libero_copy_of_the_target_set_matches_the_rlds_one_pixel_for_pixel() {
+    use arrow::array::AsArray;
+    let tmp = tempfile::tempdir().unwrap();
+    let src = tmp.path().join("src");
+    let r = run_ok(&[
+        "demo-data",
+        "--out",
+        src.to_str().unwrap(),
+        "--target",
+        "3",
+        "--useful",
+        "1",
+        "--adversarial",
+        "1",
+    ]);
+    let r: serde_json::Value = serde_json::from_slice(&r.stdout).unwrap();
+    let h5 = std::path::PathBuf::from(r["target_libero"].as_str().unwrap());
+    let root = tmp.path().join("root");
+    let args = [
+        "ingest",
+        "--root",
+        root.to_str().unwrap(),
+        "--dataset",
+        "asis",
+        "--format",
+        "libero",
+        h5.to_str().unwrap(),
+    ];
+    run_ok(&args);
+    let mut flipped = args.to_vec();
+    flipped[4] = "flipped";
+    flipped.insert(7, "--flip-images");
+    run_ok(&flipped);
+    ingest_json(&root, "rlds", &[], &[&src.join("peg_world_target/1.0.0")]);
+    let pixels = |dataset: &str, column: &str| -> Vec<Vec<u8>> {
+        let f = read_table(&root, "frames", dataset);
+        let img = f.column_by_name(column).unwrap().as_struct();
+        let bytes = img.column_by_name("bytes").unwrap().as_binary::<i32>();
+        (0..f.num_rows())
+            .map(|i| {
+                image::load_from_memory(bytes.value(i))
+                    .unwrap()
+                    .to_rgb8()
+                    .into_raw()
+            })
+            .collect()
+    };
+    let rlds = pixels("rlds", "image");
+    let upright = pixels("flipped", "agentview_rgb");
+    assert_eq!(rlds.len(), upright.len());
+    assert!(
+        rlds == upright,
+        "flipped LIBERO frames equal the RLDS frames"
+    );
+    assert!(
+        pixels("asis", "agentview_rgb") != rlds,
+        "stored as-is, LIBERO frames are upside down"
+    );
+    let q = String::from_utf8(run_ok(&["sql", "--root", root.to_str().unwrap(), "--format", "csv",
+        "SELECT a.dataset, count(*) AS n FROM frames a JOIN frames b ON b.dataset = 'rlds' AND a.step = b.step \
+         AND split_part(a.episode_id, '#demo_', 2) = split_part(b.episode_id, '#', 2) \
+         WHERE a.dataset = 'flipped' AND a.action = b.action AND a.ee_pos = b.ee_pos GROUP BY 1"]).stdout).unwrap();
+    assert_eq!(
+        q.lines()
+            .nth(1)
+            .unwrap()
+            .split(',')
+            .nth(1)
+            .unwrap()
+            .parse::<usize>()
+            .unwrap(),
+        rlds.len(),
+        "actions and ee_pos agree too: {q}"
+    );
+}

@@ -5,7 +5,9 @@
 //! - [`world`]: the scene, its physics and the renderer (`reset(seed)`, `step(action)`).
 //! - [`expert`]: a scripted, noisy demonstrator that pauses the way human demos do.
 //! - [`scenario`]: the target / prior-useful / prior-adversarial composition, written as RLDS.
+//! - [`libero`]: the target set again as a LIBERO-layout HDF5 file.
 
 pub mod expert;
+pub mod libero;
 pub mod scenario;
 pub mod world;

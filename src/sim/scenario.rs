@@ -283,6 +283,8 @@ pub fn features_json(size: u32) -> Value {
 pub struct ScenarioReport {
     pub target_dir: PathBuf,
     pub prior_dir: PathBuf,
+    /// The target set again, as LIBERO-layout HDF5 (images upside down, opengl convention).
+    pub target_libero: PathBuf,
     pub episodes: usize,
     pub frames: usize,
     pub contact_sheet: PathBuf,
@@ -335,6 +337,9 @@ fn write_tfds(
     }
     Ok(())
 }
+
+/// File name of the LIBERO-layout copy of the target set (LIBERO's `<task>_demo.hdf5`).
+pub const LIBERO_TARGET_FILE: &str = "PEG_WORLD_place_the_nut_on_the_square_peg_demo.hdf5";
 
 /// Columns of the contact sheet: frames evenly spaced through one episode.
 const SHEET_COLUMNS: usize = 6;
@@ -411,6 +416,14 @@ pub fn write(out: &Path, o: &ScenarioOptions) -> Result<ScenarioReport, Scenario
         .into_iter()
         .filter_map(pick)
         .collect();
+    let libero_dir = out.join("libero");
+    std::fs::create_dir_all(&libero_dir).map_err(|source| ScenarioError::Io {
+        path: libero_dir.clone(),
+        source,
+    })?;
+    let target_eps: Vec<&Episode> = episodes.iter().filter(|e| e.role == Role::Target).collect();
+    let libero_file = libero_dir.join(LIBERO_TARGET_FILE);
+    super::libero::write(&libero_file, &target_eps, o.size, Role::Target.setup().3)?;
     let contact = out.join("contact_sheet.png");
     if !rows.is_empty() {
         contact_sheet(&contact, &rows, o.size)?;
@@ -418,6 +431,7 @@ pub fn write(out: &Path, o: &ScenarioOptions) -> Result<ScenarioReport, Scenario
     Ok(ScenarioReport {
         target_dir,
         prior_dir,
+        target_libero: libero_file,
         episodes: episodes.len(),
         frames: episodes.iter().map(|e| e.frames.len()).sum(),
         contact_sheet: contact,
