@@ -31,6 +31,8 @@ pub enum AppError {
     Synth(#[from] crate::sources::synth::SynthError),
     #[error(transparent)]
     Scenario(#[from] crate::sim::scenario::ScenarioError),
+    #[error(transparent)]
+    Pipeline(#[from] crate::pipeline::PipelineError),
 }
 
 /// Scale of the peg-world demo data.
@@ -203,55 +205,13 @@ pub fn format_ingest(r: &IngestReport) -> String {
     out
 }
 
-/// `flowret demo`: the pipeline on the embedded demo data, as far as it is built: writes the
-/// peg-world scenario (small scale) under `<root>/_source/`, ingests the target and prior
-/// datasets, and shows through SQL what landed, by ground-truth role and task phase. Resumable
-/// like every job: a second run does no ingest work.
+/// `flowret demo`: runs the demo pipeline (`pipelines/demo.toml`, built in) against `root`,
+/// then shows through SQL what landed, by ground-truth role and task phase. Resumable like
+/// every job: a second run does no work.
 pub fn demo(root: &str) -> Result<String, AppError> {
-    let r = Root::open(root)?;
-    let local = r
-        .local_path()
-        .map(|p| p.to_path_buf())
-        .unwrap_or_else(|| std::env::temp_dir().join("flowret-demo-source"));
-    let source = local.join(DEMO_SOURCE_DIR);
-    let mut out = String::new();
-    if !source
-        .join("peg_world_prior/1.0.0/dataset_info.json")
-        .exists()
-    {
-        let report = demo_data(
-            &source,
-            0,
-            Scale::Small,
-            crate::sim::scenario::ScenarioOptions::small(0).size,
-        )?;
-        out.push_str(&format!(
-            "peg world: {} episodes, {} frames written to {} (contact sheet: {})\n",
-            report.episodes,
-            report.frames,
-            source.display(),
-            report.contact_sheet.display()
-        ));
-    }
-    for (dataset, dir) in [
-        ("peg_target", "peg_world_target/1.0.0"),
-        ("peg_prior", "peg_world_prior/1.0.0"),
-    ] {
-        let args = IngestArgs {
-            root: root.to_string(),
-            dataset: dataset.to_string(),
-            format: SourceFormat::Rlds,
-            paths: vec![source.join(dir)],
-            mapping: None,
-            shard: None,
-            on_error: OnError::Skip,
-            threads: None,
-            progress: true,
-            fsync: false,
-            flip_images: false,
-        };
-        out.push_str(&format_ingest(&ingest(&args)?));
-    }
+    let file = std::path::Path::new("pipelines/demo.toml");
+    let pipeline = crate::pipeline::Pipeline::parse(crate::pipeline::DEMO_PIPELINE, file)?;
+    let mut out = crate::pipeline::run(&pipeline, file, Some(root))?;
     for q in [
         "SELECT dataset, \"steps/label_role\" AS role, count(DISTINCT episode_id) AS episodes, count(*) AS frames, min(episode_len) AS min_len, max(episode_len) AS max_len FROM frames GROUP BY 1, 2 ORDER BY 1, 2",
         "SELECT \"steps/label_role\" AS role, \"steps/label_phase\" AS phase, count(*) AS frames FROM frames GROUP BY 1, 2 ORDER BY 1, 2",

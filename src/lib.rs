@@ -10,12 +10,14 @@
 //! - [`stages`]: the pipeline stages (`ingest`, ...), each a [`job::Stage`].
 //! - [`sql`]: DataFusion over the root's tables.
 //! - [`sim`]: peg world, the simulator behind the embedded demo data.
+//! - [`pipeline`]: pipeline files (`pipelines/*.toml`) run by `flowret run`.
 //! - [`bench`]: benchmarks run beside a peer in the same run.
 //! - [`app`]: one function per CLI command, called by `main`.
 
 pub mod app;
 pub mod bench;
 pub mod job;
+pub mod pipeline;
 pub mod schema;
 pub mod sim;
 pub mod sources;

@@ -115,6 +115,14 @@ enum Command {
         #[arg(long)]
         adversarial: Option<usize>,
     },
+    /// Run every stage of a pipeline file, skipping what is done.
+    Run {
+        /// The pipeline file (e.g. pipelines/demo.toml).
+        file: PathBuf,
+        /// Dataset root (default: the file's `root`).
+        #[arg(long)]
+        root: Option<String>,
+    },
     /// Run the pipeline on the embedded demo data (today: ingest + SQL inspection).
     Demo {
         #[arg(long, default_value = "target/flowret-demo")]
@@ -239,6 +247,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         } => {
             let r = app::demo_data_counts(&out, seed, scale, size, [target, useful, adversarial])?;
             println!("{}", serde_json::to_string_pretty(&r)?);
+        }
+        Command::Run { file, root } => {
+            let p = flowret::pipeline::Pipeline::from_file(&file).map_err(app::AppError::from)?;
+            print!("{}", flowret::pipeline::run(&p, &file, root.as_deref())?);
         }
         Command::Demo { root } => print!("{}", app::demo(&root)?),
         Command::Bench(Bench::Ingest {

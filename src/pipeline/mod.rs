@@ -1,0 +1,242 @@
+//! Pipeline files (`pipelines/*.toml`): the stages of a job written out, run in order by
+//! `flowret run`, each skipping what is already done.
+//!
+//! Unknown keys and bad values are rejected with the file, the line and what is allowed.
+
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+
+use crate::app::{self, AppError, IngestArgs, Scale};
+use crate::job::OnError;
+use crate::stages::ingest::SourceFormat;
+
+/// Errors reading a pipeline file.
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    #[error("{path}: {source}")]
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    /// Includes the line and column, and for an unknown key the keys allowed there.
+    #[error("{path}: {message}")]
+    Invalid { path: PathBuf, message: String },
+    #[error("{path}: ${{root}} is used but the root {root} is not a local folder")]
+    RemoteRoot { path: PathBuf, root: String },
+}
+
+/// A pipeline file.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Pipeline {
+    /// Dataset root used when `--root` is not given.
+    pub root: Option<String>,
+    /// Data generators run first (skipped when their output exists).
+    #[serde(default)]
+    pub generate: Vec<Generate>,
+    /// Ingest jobs, in order.
+    #[serde(default)]
+    pub ingest: Vec<Ingest>,
+}
+
+/// Generators of source data.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GeneratorKind {
+    /// `flowret demo-data`: the peg-world scenario.
+    PegWorld,
+}
+
+/// A `[[generate]]` table.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Generate {
+    pub kind: GeneratorKind,
+    pub out: String,
+    #[serde(default = "default_scale")]
+    pub scale: ScaleName,
+    #[serde(default)]
+    pub seed: u64,
+}
+
+/// `small` or `full`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ScaleName {
+    Small,
+    Full,
+}
+
+fn default_scale() -> ScaleName {
+    ScaleName::Small
+}
+
+/// Source formats, as pipeline files name them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FormatName {
+    Rlds,
+    Libero,
+    Robomimic,
+}
+
+/// An `[[ingest]]` table.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Ingest {
+    pub dataset: String,
+    pub format: FormatName,
+    pub paths: Vec<String>,
+    pub mapping: Option<String>,
+    #[serde(default)]
+    pub flip_images: bool,
+}
+
+impl Pipeline {
+    /// Parses pipeline text; `path` names the file in errors.
+    pub fn parse(text: &str, path: &Path) -> Result<Self, PipelineError> {
+        toml::from_str(text).map_err(|e| PipelineError::Invalid {
+            path: path.to_path_buf(),
+            message: e.to_string().trim_end().to_string(),
+        })
+    }
+
+    /// Reads a pipeline file.
+    pub fn from_file(path: &Path) -> Result<Self, PipelineError> {
+        let text = std::fs::read_to_string(path).map_err(|source| PipelineError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::parse(&text, path)
+    }
+}
+
+/// Expands `${root}` and resolves other relative paths against the pipeline's folder.
+fn resolve(s: &str, root: &str, base: &Path, file: &Path) -> Result<PathBuf, PipelineError> {
+    if s.contains("${root}") {
+        let local = crate::store::Root::open(root)
+            .ok()
+            .and_then(|r| r.local_path().map(Path::to_path_buf));
+        let local = local.ok_or_else(|| PipelineError::RemoteRoot {
+            path: file.to_path_buf(),
+            root: root.to_string(),
+        })?;
+        return Ok(PathBuf::from(
+            s.replace("${root}", &local.display().to_string()),
+        ));
+    }
+    let p = PathBuf::from(s);
+    Ok(if p.is_relative() { base.join(p) } else { p })
+}
+
+/// Runs every stage of `pipeline` (read from `file`) against `root` (or the file's own root);
+/// returns the report to print.
+pub fn run(pipeline: &Pipeline, file: &Path, root: Option<&str>) -> Result<String, AppError> {
+    let root = root
+        .map(str::to_string)
+        .or_else(|| pipeline.root.clone())
+        .unwrap_or_else(|| "target/flowret".into());
+    let base = file.parent().map(Path::to_path_buf).unwrap_or_default();
+    let mut out = String::new();
+    for g in &pipeline.generate {
+        let dir = resolve(&g.out, &root, &base, file)?;
+        match g.kind {
+            GeneratorKind::PegWorld => {
+                if dir.join("peg_world_prior/1.0.0/dataset_info.json").exists() {
+                    out.push_str(&format!(
+                        "generate peg_world: {} exists, skipped\n",
+                        dir.display()
+                    ));
+                    continue;
+                }
+                let scale = match g.scale {
+                    ScaleName::Small => Scale::Small,
+                    ScaleName::Full => Scale::Full,
+                };
+                let r = app::demo_data(
+                    &dir,
+                    g.seed,
+                    scale,
+                    crate::sim::scenario::ScenarioOptions::small(g.seed).size,
+                )?;
+                out.push_str(&format!(
+                    "generate peg_world: {} episodes, {} frames in {} (contact sheet: {})\n",
+                    r.episodes,
+                    r.frames,
+                    dir.display(),
+                    r.contact_sheet.display()
+                ));
+            }
+        }
+    }
+    for i in &pipeline.ingest {
+        let paths = i
+            .paths
+            .iter()
+            .map(|p| resolve(p, &root, &base, file))
+            .collect::<Result<Vec<_>, _>>()?;
+        let args = IngestArgs {
+            root: root.clone(),
+            dataset: i.dataset.clone(),
+            format: match i.format {
+                FormatName::Rlds => SourceFormat::Rlds,
+                FormatName::Libero => SourceFormat::Libero,
+                FormatName::Robomimic => SourceFormat::Robomimic,
+            },
+            paths,
+            mapping: i.mapping.clone(),
+            shard: None,
+            on_error: OnError::Skip,
+            threads: None,
+            progress: true,
+            fsync: false,
+            flip_images: i.flip_images,
+        };
+        out.push_str(&app::format_ingest(&app::ingest(&args)?));
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_shipped_demo_pipeline_parses() {
+        let p = Pipeline::parse(DEMO_PIPELINE, Path::new("pipelines/demo.toml")).unwrap();
+        assert_eq!(p.ingest.len(), 2);
+        assert_eq!(p.generate[0].kind, GeneratorKind::PegWorld);
+    }
+
+    #[test]
+    fn unknown_keys_and_bad_values_name_file_line_and_what_is_allowed() {
+        let err = Pipeline::parse(
+            "[[ingest]]\ndataset = \"a\"\nformat = \"rlds\"\npaths = []\nflip = true\n",
+            Path::new("p.toml"),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            err.starts_with("p.toml: ")
+                && err.contains("line 5")
+                && err.contains("unknown field `flip`")
+                && err.contains("flip_images"),
+            "{err}"
+        );
+        let err = Pipeline::parse(
+            "[[ingest]]\ndataset = \"a\"\nformat = \"parquet\"\npaths = []\n",
+            Path::new("p.toml"),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            err.contains("line 3") && err.contains("rlds") && err.contains("robomimic"),
+            "{err}"
+        );
+    }
+}
+
+/// The demo pipeline shipped in `pipelines/demo.toml`, built in so `flowret demo` runs from any
+/// folder.
+pub const DEMO_PIPELINE: &str = include_str!("../../pipelines/demo.toml");
