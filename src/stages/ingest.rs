@@ -279,25 +279,28 @@ impl RldsIngest {
         if ctx.aborted() {
             return Err(UnitFailure::Aborted);
         }
-        let (frame_rows, frame_bytes) = frames.commit().map_err(|e| fail(e.to_string()))?;
-        let (episode_rows, episode_bytes) = episodes.commit().map_err(|e| fail(e.to_string()))?;
-        Ok(UnitOutcome {
-            outputs: vec![
-                OutputFile {
-                    path: frames_rel,
-                    rows: frame_rows,
-                    bytes: frame_bytes,
-                },
-                OutputFile {
-                    path: episodes_rel,
-                    rows: episode_rows,
-                    bytes: episode_bytes,
-                },
-            ],
-            rows: frame_rows,
-            quarantined,
-        })
+        commit_tables(frames, episodes, quarantined)
     }
+}
+
+/// Commits a unit's frames file, then its episodes file, and reports both; the unit's rows
+/// are its frames.
+pub(crate) fn commit_tables(
+    frames: TableWriter,
+    episodes: TableWriter,
+    quarantined: Vec<Quarantined>,
+) -> Result<UnitOutcome, UnitFailure> {
+    let mut outputs = Vec::with_capacity(2);
+    for w in [frames, episodes] {
+        let path = w.rel().to_string();
+        let (rows, bytes) = w.commit().map_err(|e| UnitFailure::Failed(e.to_string()))?;
+        outputs.push(OutputFile { path, rows, bytes });
+    }
+    Ok(UnitOutcome {
+        rows: outputs[0].rows,
+        outputs,
+        quarantined,
+    })
 }
 
 impl Stage for RldsIngest {

@@ -6,10 +6,9 @@ use std::path::{Path, PathBuf};
 use arrow::record_batch::RecordBatch;
 use sha2::{Digest, Sha256};
 
-use super::ingest::{fingerprint, IngestError, INGEST_OUTPUT_VERSION, STAGE};
+use super::ingest::{commit_tables, fingerprint, IngestError, INGEST_OUTPUT_VERSION, STAGE};
 use crate::job::{
-    JobError, OnError, OutputFile, Quarantined, Stage, UnitContext, UnitFailure, UnitOutcome,
-    UnitSpec,
+    JobError, OnError, Quarantined, Stage, UnitContext, UnitFailure, UnitOutcome, UnitSpec,
 };
 use crate::sources::hdf5::{self, Hdf5Layout, Hdf5Mapping, Hdf5Source};
 use crate::store::parquet::{TableWriter, ROW_GROUP_TARGET_BYTES};
@@ -187,25 +186,9 @@ impl Hdf5Ingest {
                 src.demos.len()
             )));
         };
-        let (frame_rows, frame_bytes) = fw.commit().map_err(|e| fail(e.to_string()))?;
-        let (episode_rows, episode_bytes) = ew.commit().map_err(|e| fail(e.to_string()))?;
-        debug_assert_eq!(frame_rows, rows);
-        Ok(UnitOutcome {
-            outputs: vec![
-                OutputFile {
-                    path: frames_rel,
-                    rows: frame_rows,
-                    bytes: frame_bytes,
-                },
-                OutputFile {
-                    path: episodes_rel,
-                    rows: episode_rows,
-                    bytes: episode_bytes,
-                },
-            ],
-            rows: frame_rows,
-            quarantined,
-        })
+        let outcome = commit_tables(fw, ew, quarantined)?;
+        debug_assert_eq!(outcome.rows, rows);
+        Ok(outcome)
     }
 }
 

@@ -102,6 +102,11 @@ impl TableWriter {
         })
     }
 
+    /// The output's path relative to the root.
+    pub fn rel(&self) -> &str {
+        &self.rel
+    }
+
     /// The schema the file is written with.
     pub fn schema(&self) -> arrow::datatypes::SchemaRef {
         self.schema.clone()
