@@ -33,6 +33,10 @@ pub enum AppError {
     Scenario(#[from] crate::sim::scenario::ScenarioError),
     #[error(transparent)]
     Pipeline(#[from] crate::pipeline::PipelineError),
+    #[error(transparent)]
+    Flow(#[from] crate::flow::eval::EvalError),
+    #[error("--size {0:?}: expected WxH, e.g. 128x96")]
+    Size(String),
 }
 
 /// Scale of the peg-world demo data.
@@ -227,3 +231,12 @@ pub fn demo(root: &str) -> Result<String, AppError> {
 
 /// Folder under a demo root where `flowret demo` writes the peg-world source data.
 pub const DEMO_SOURCE_DIR: &str = "_source";
+
+/// Parses `WxH`.
+pub fn parse_size(s: &str) -> Result<(u32, u32), AppError> {
+    let (w, h) = s.split_once('x').ok_or_else(|| AppError::Size(s.into()))?;
+    match (w.parse(), h.parse()) {
+        (Ok(w), Ok(h)) if w > 0 && h > 0 => Ok((w, h)),
+        _ => Err(AppError::Size(s.into())),
+    }
+}

@@ -6,6 +6,7 @@
 //!   framing, `tf.train.Example`, TFDS metadata, RLDS episodes, per-dataset mappings.
 //! - [`schema`]: the canonical table schemas and their versioning.
 //! - [`store`]: the dataset root (local or object store), layout and atomic Parquet writes.
+//! - [`flow`]: dense optical flow (DIS), `.flo` files, the Middlebury colour coding.
 //! - [`job`]: the resumable, shardable job engine and its ledger.
 //! - [`stages`]: the pipeline stages (`ingest`, ...), each a [`job::Stage`].
 //! - [`sql`]: DataFusion over the root's tables.
@@ -16,6 +17,7 @@
 
 pub mod app;
 pub mod bench;
+pub mod flow;
 pub mod job;
 pub mod pipeline;
 pub mod schema;

@@ -115,6 +115,29 @@ enum Command {
         #[arg(long)]
         adversarial: Option<usize>,
     },
+    /// Optical flow of one image pair (DIS), as .flo and optionally a Middlebury-coloured PNG.
+    FlowPair {
+        a: PathBuf,
+        b: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long)]
+        png: Option<PathBuf>,
+        /// Resize both frames first (WxH).
+        #[arg(long)]
+        size: Option<String>,
+    },
+    /// Accuracy (mean EPE) and speed on ground-truth pairs, in the peer script's JSON fields.
+    FlowEval {
+        #[arg(long)]
+        pairs: PathBuf,
+        #[arg(long)]
+        size: Option<String>,
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        #[arg(long, default_value_t = 3)]
+        repeat: usize,
+    },
     /// Run every stage of a pipeline file, skipping what is done.
     Run {
         /// The pipeline file (e.g. pipelines/demo.toml).
@@ -247,6 +270,31 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         } => {
             let r = app::demo_data_counts(&out, seed, scale, size, [target, useful, adversarial])?;
             println!("{}", serde_json::to_string_pretty(&r)?);
+        }
+        Command::FlowPair {
+            a,
+            b,
+            out,
+            png,
+            size,
+        } => {
+            let size = size.as_deref().map(app::parse_size).transpose()?;
+            let dis = flowret::flow::dis::Dis::default();
+            let f = flowret::flow::eval::flow_pair(&dis, &a, &b, &out, png.as_deref(), size)
+                .map_err(app::AppError::from)?;
+            println!("wrote {} ({}x{})", out.display(), f.width, f.height);
+        }
+        Command::FlowEval {
+            pairs,
+            size,
+            threads,
+            repeat,
+        } => {
+            let size = size.as_deref().map(app::parse_size).transpose()?;
+            let dis = flowret::flow::dis::Dis::default();
+            let r = flowret::flow::eval::evaluate(&dis, &pairs, size, threads, repeat)
+                .map_err(app::AppError::from)?;
+            println!("{}", serde_json::to_string(&r)?);
         }
         Command::Run { file, root } => {
             let p = flowret::pipeline::Pipeline::from_file(&file).map_err(app::AppError::from)?;

@@ -1,0 +1,128 @@
+//! Dense optical flow: the field type, the estimator trait, DIS (Dense Inverse Search), `.flo`
+//! files and the Middlebury visualisation.
+
+pub mod dis;
+pub mod eval;
+pub mod flo;
+pub mod vis;
+
+/// A dense flow field: `uv[2 * (y * width + x)]` is u (x displacement, pixels), the next v.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FlowField {
+    pub width: usize,
+    pub height: usize,
+    pub uv: Vec<f32>,
+}
+
+impl FlowField {
+    /// A zero field.
+    pub fn zeros(width: usize, height: usize) -> Self {
+        FlowField {
+            width,
+            height,
+            uv: vec![0.0; width * height * 2],
+        }
+    }
+
+    /// Mean end-point error against `truth`, over pixels whose truth is known.
+    pub fn mean_epe(&self, truth: &FlowField) -> f64 {
+        let (mut sum, mut n) = (0.0f64, 0usize);
+        for (a, b) in self.uv.chunks_exact(2).zip(truth.uv.chunks_exact(2)) {
+            if b[0].abs() >= flo::UNKNOWN_FLOW || b[1].abs() >= flo::UNKNOWN_FLOW {
+                continue;
+            }
+            sum += (((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)) as f64).sqrt();
+            n += 1;
+        }
+        if n == 0 {
+            0.0
+        } else {
+            sum / n as f64
+        }
+    }
+
+    /// The field resampled (nearest) to `w` x `h`, values scaled to the new pixel size.
+    pub fn resized(&self, w: usize, h: usize) -> FlowField {
+        let (sx, sy) = (w as f32 / self.width as f32, h as f32 / self.height as f32);
+        let mut out = FlowField::zeros(w, h);
+        for y in 0..h {
+            let yy = (((y as f32 + 0.5) / sy) as usize).min(self.height - 1);
+            for x in 0..w {
+                let xx = (((x as f32 + 0.5) / sx) as usize).min(self.width - 1);
+                let i = 2 * (yy * self.width + xx);
+                let (u, v) = (self.uv[i], self.uv[i + 1]);
+                let known = u.abs() < flo::UNKNOWN_FLOW && v.abs() < flo::UNKNOWN_FLOW;
+                out.uv[2 * (y * w + x)] = if known { u * sx } else { u };
+                out.uv[2 * (y * w + x) + 1] = if known { v * sy } else { v };
+            }
+        }
+        out
+    }
+}
+
+/// A grayscale image with float intensities in `[0, 255]`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Gray {
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<f32>,
+}
+
+impl Gray {
+    /// Luma (Rec. 601) of interleaved RGB bytes.
+    pub fn from_rgb(rgb: &[u8], width: usize, height: usize) -> Self {
+        let data = rgb
+            .chunks_exact(3)
+            .map(|p| 0.299 * p[0] as f32 + 0.587 * p[1] as f32 + 0.114 * p[2] as f32)
+            .collect();
+        Gray {
+            width,
+            height,
+            data,
+        }
+    }
+
+    fn at(&self, x: usize, y: usize) -> f32 {
+        self.data[y * self.width + x]
+    }
+
+    /// Bilinear sample with clamping at the borders.
+    pub fn sample(&self, x: f32, y: f32) -> f32 {
+        let x = x.clamp(0.0, (self.width - 1) as f32);
+        let y = y.clamp(0.0, (self.height - 1) as f32);
+        let (x0, y0) = (x.floor() as usize, y.floor() as usize);
+        let (x1, y1) = ((x0 + 1).min(self.width - 1), (y0 + 1).min(self.height - 1));
+        let (fx, fy) = (x - x0 as f32, y - y0 as f32);
+        let top = self.at(x0, y0) * (1.0 - fx) + self.at(x1, y0) * fx;
+        let bottom = self.at(x0, y1) * (1.0 - fx) + self.at(x1, y1) * fx;
+        top * (1.0 - fy) + bottom * fy
+    }
+
+    /// Half resolution by 2x2 averaging (odd edges clamped).
+    pub fn half(&self) -> Gray {
+        let (w, h) = (self.width.div_ceil(2), self.height.div_ceil(2));
+        let mut data = Vec::with_capacity(w * h);
+        for y in 0..h {
+            for x in 0..w {
+                let (x0, y0) = (2 * x, 2 * y);
+                let (x1, y1) = ((x0 + 1).min(self.width - 1), (y0 + 1).min(self.height - 1));
+                data.push(
+                    0.25 * (self.at(x0, y0) + self.at(x1, y0) + self.at(x0, y1) + self.at(x1, y1)),
+                );
+            }
+        }
+        Gray {
+            width: w,
+            height: h,
+            data,
+        }
+    }
+}
+
+/// An optical-flow estimator: a learned one can sit behind the same trait.
+pub trait FlowEstimator: Sync {
+    /// Name for reports.
+    fn name(&self) -> &str;
+    /// Flow from `a` to `b` (same size), in pixels of that size.
+    fn estimate(&self, a: &Gray, b: &Gray) -> FlowField;
+}
