@@ -68,6 +68,80 @@ fn origins(len: usize, patch: usize, stride: usize) -> Vec<usize> {
     v
 }
 
+/// Samples `b` at the patch `(x0, y0)` shifted by `(u, v)` into `out`, marking in `valid` the
+/// samples that land inside `b`; returns how many do. One bilinear weight set serves the whole
+/// patch (the shift is the same for every pixel), and a patch fully inside takes a branch-free
+/// path.
+fn warp(
+    b: &Gray,
+    x0: usize,
+    y0: usize,
+    p: usize,
+    u: f32,
+    v: f32,
+    out: &mut [f32],
+    valid: &mut [bool],
+) -> usize {
+    let (w, h) = (b.width, b.height);
+    let (fx, fy) = (u.floor(), v.floor());
+    let (ax, ay) = (u - fx, v - fy);
+    let (ix, iy) = (x0 as i64 + fx as i64, y0 as i64 + fy as i64);
+    if ix >= 0 && iy >= 0 && ix + (p as i64) < w as i64 && iy + (p as i64) < h as i64 {
+        let (w00, w10, w01, w11) = (
+            (1.0 - ax) * (1.0 - ay),
+            ax * (1.0 - ay),
+            (1.0 - ax) * ay,
+            ax * ay,
+        );
+        let (ix, iy) = (ix as usize, iy as usize);
+        for r in 0..p {
+            let top = &b.data[(iy + r) * w + ix..(iy + r) * w + ix + p + 1];
+            let bottom = &b.data[(iy + r + 1) * w + ix..(iy + r + 1) * w + ix + p + 1];
+            let o = &mut out[r * p..(r + 1) * p];
+            for c in 0..p {
+                o[c] = w00 * top[c] + w10 * top[c + 1] + w01 * bottom[c] + w11 * bottom[c + 1];
+            }
+        }
+        valid.iter_mut().for_each(|x| *x = true);
+        return p * p;
+    }
+    let mut k = 0;
+    for r in 0..p {
+        for c in 0..p {
+            let (sx, sy) = ((x0 + c) as f32 + u, (y0 + r) as f32 + v);
+            let inside = sx >= 0.0 && sy >= 0.0 && sx <= (w - 1) as f32 && sy <= (h - 1) as f32;
+            valid[r * p + c] = inside;
+            out[r * p + c] = b.sample(sx, sy);
+            k += inside as usize;
+        }
+    }
+    k
+}
+
+/// Mean-normalised SSD per valid sample between a template and a warped patch, or `None`
+/// when too few samples are valid.
+fn match_cost(t: &[f32], warped: &[f32], valid: &[bool], k: usize) -> Option<(f32, f32, f32)> {
+    if (k as f32) < t.len() as f32 * MIN_INSIDE {
+        return None;
+    }
+    let (mut mb, mut mt) = (0.0f32, 0.0f32);
+    for i in 0..t.len() {
+        if valid[i] {
+            mb += warped[i];
+            mt += t[i];
+        }
+    }
+    let (mb, mt) = (mb / k as f32, mt / k as f32);
+    let mut e = 0.0;
+    for i in 0..t.len() {
+        if valid[i] {
+            let r = (warped[i] - mb) - (t[i] - mt);
+            e += r * r;
+        }
+    }
+    Some((e / k as f32, mb, mt))
+}
+
 impl Dis {
     /// One pyramid level: refine `init` (a dense field at this level) and densify.
     fn level(&self, a: &Gray, b: &Gray, init: &FlowField) -> FlowField {
@@ -78,89 +152,51 @@ impl Dis {
         let ys = origins(h, p, self.stride);
         let n = (p * p) as f32;
         let mut patches = Vec::with_capacity(xs.len() * ys.len());
+        let (mut t, mut tgx, mut tgy) = (
+            vec![0.0f32; p * p],
+            vec![0.0f32; p * p],
+            vec![0.0f32; p * p],
+        );
+        let (mut warped, mut valid) = (vec![0.0f32; p * p], vec![false; p * p]);
         for &y0 in &ys {
             for &x0 in &xs {
                 let c = 2 * ((y0 + p / 2).min(h - 1) * w + (x0 + p / 2).min(w - 1));
                 let (mut u, mut v) = (init.uv[c], init.uv[c + 1]);
-                // Mean-normalised template gradients and the 2x2 Hessian.
-                let (mut gxm, mut gym) = (0.0f32, 0.0f32);
-                for y in y0..y0 + p {
-                    for x in x0..x0 + p {
-                        gxm += gx[y * w + x];
-                        gym += gy[y * w + x];
+                // Template and its mean-normalised gradients; the 2x2 Hessian.
+                for r in 0..p {
+                    for q in 0..p {
+                        let i = (y0 + r) * w + x0 + q;
+                        t[r * p + q] = a.data[i];
+                        tgx[r * p + q] = gx[i];
+                        tgy[r * p + q] = gy[i];
                     }
                 }
-                gxm /= n;
-                gym /= n;
+                let gxm = tgx.iter().sum::<f32>() / n;
+                let gym = tgy.iter().sum::<f32>() / n;
+                tgx.iter_mut().for_each(|g| *g -= gxm);
+                tgy.iter_mut().for_each(|g| *g -= gym);
                 let (mut hxx, mut hxy, mut hyy) = (0.0f32, 0.0f32, 0.0f32);
-                for y in y0..y0 + p {
-                    for x in x0..x0 + p {
-                        let (dx, dy) = (gx[y * w + x] - gxm, gy[y * w + x] - gym);
-                        hxx += dx * dx;
-                        hxy += dx * dy;
-                        hyy += dy * dy;
-                    }
+                for i in 0..p * p {
+                    hxx += tgx[i] * tgx[i];
+                    hxy += tgx[i] * tgy[i];
+                    hyy += tgy[i] * tgy[i];
                 }
                 let det = hxx * hyy - hxy * hxy;
-                let inside = |x: usize, y: usize, u: f32, v: f32| {
-                    let (sx, sy) = (x as f32 + u, y as f32 + v);
-                    sx >= 0.0 && sy >= 0.0 && sx <= (w - 1) as f32 && sy <= (h - 1) as f32
-                };
-                // Mean-normalised SSD over the samples that land inside `b`, per sample (a
-                // match pushed out of the image is not rewarded for seeing fewer pixels).
-                let cost = |u: f32, v: f32| -> f32 {
-                    let (mut m, mut t, mut k) = (0.0, 0.0, 0.0f32);
-                    for y in y0..y0 + p {
-                        for x in x0..x0 + p {
-                            if inside(x, y, u, v) {
-                                m += b.sample(x as f32 + u, y as f32 + v);
-                                t += a.data[y * w + x];
-                                k += 1.0;
-                            }
-                        }
-                    }
-                    if k < n * MIN_INSIDE {
-                        return f32::INFINITY;
-                    }
-                    let (m, t) = (m / k, t / k);
-                    let mut e = 0.0;
-                    for y in y0..y0 + p {
-                        for x in x0..x0 + p {
-                            if inside(x, y, u, v) {
-                                let r = (b.sample(x as f32 + u, y as f32 + v) - m)
-                                    - (a.data[y * w + x] - t);
-                                e += r * r;
-                            }
-                        }
-                    }
-                    e / k
-                };
                 if det > MIN_DET * n * n {
-                    let start = (u, v, cost(u, v));
+                    let (u0, v0) = (u, v);
+                    let mut start = None;
                     for _ in 0..self.iterations {
-                        let (mut m, mut t, mut k) = (0.0, 0.0, 0.0f32);
-                        for y in y0..y0 + p {
-                            for x in x0..x0 + p {
-                                if inside(x, y, u, v) {
-                                    m += b.sample(x as f32 + u, y as f32 + v);
-                                    t += a.data[y * w + x];
-                                    k += 1.0;
-                                }
-                            }
-                        }
-                        if k < n * MIN_INSIDE {
+                        let k = warp(b, x0, y0, p, u, v, &mut warped, &mut valid);
+                        let Some((e, mb, mt)) = match_cost(&t, &warped, &valid, k) else {
                             break;
-                        }
-                        let (m, t) = (m / k, t / k);
+                        };
+                        start.get_or_insert(e);
                         let (mut bx, mut by) = (0.0f32, 0.0f32);
-                        for y in y0..y0 + p {
-                            for x in x0..x0 + p {
-                                if inside(x, y, u, v) {
-                                    let r = (b.sample(x as f32 + u, y as f32 + v) - m)
-                                        - (a.data[y * w + x] - t);
-                                    bx += (gx[y * w + x] - gxm) * r;
-                                    by += (gy[y * w + x] - gym) * r;
-                                }
+                        for i in 0..p * p {
+                            if valid[i] {
+                                let r = (warped[i] - mb) - (t[i] - mt);
+                                bx += tgx[i] * r;
+                                by += tgy[i] * r;
                             }
                         }
                         let du = (hyy * bx - hxy * by) / det;
@@ -172,9 +208,13 @@ impl Dis {
                         }
                     }
                     // Keep the initial guess when the search made the match worse.
-                    if cost(u, v) > start.2 {
-                        u = start.0;
-                        v = start.1;
+                    let k = warp(b, x0, y0, p, u, v, &mut warped, &mut valid);
+                    let end = match_cost(&t, &warped, &valid, k)
+                        .map(|c| c.0)
+                        .unwrap_or(f32::INFINITY);
+                    if end > start.unwrap_or(f32::INFINITY) {
+                        u = u0;
+                        v = v0;
                     }
                 }
                 patches.push((x0, y0, u, v));
@@ -185,19 +225,19 @@ impl Dis {
         let mut acc = vec![0.0f32; w * h * 2];
         let mut wsum = vec![0.0f32; w * h];
         for &(x0, y0, u, v) in &patches {
-            for y in y0..y0 + p {
-                for x in x0..x0 + p {
-                    let (sx, sy) = (x as f32 + u, y as f32 + v);
-                    let out = sx < 0.0 || sy < 0.0 || sx > (w - 1) as f32 || sy > (h - 1) as f32;
-                    let d = (b.sample(sx, sy) - a.data[y * w + x]).abs();
-                    let wt = if out {
-                        OUTSIDE_WEIGHT
+            warp(b, x0, y0, p, u, v, &mut warped, &mut valid);
+            for r in 0..p {
+                for q in 0..p {
+                    let i = (y0 + r) * w + x0 + q;
+                    let j = r * p + q;
+                    let wt = if valid[j] {
+                        1.0 / (warped[j] - a.data[i]).abs().max(1.0)
                     } else {
-                        1.0 / d.max(1.0)
+                        OUTSIDE_WEIGHT
                     };
-                    acc[2 * (y * w + x)] += wt * u;
-                    acc[2 * (y * w + x) + 1] += wt * v;
-                    wsum[y * w + x] += wt;
+                    acc[2 * i] += wt * u;
+                    acc[2 * i + 1] += wt * v;
+                    wsum[i] += wt;
                 }
             }
         }
