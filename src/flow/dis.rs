@@ -252,21 +252,6 @@ impl Dis {
     }
 }
 
-/// Upsamples a coarse field to `w` x `h`, doubling its values.
-fn upsample(f: &FlowField, w: usize, h: usize) -> FlowField {
-    let (sx, sy) = (w as f32 / f.width as f32, h as f32 / f.height as f32);
-    let mut out = FlowField::zeros(w, h);
-    for y in 0..h {
-        let yy = (((y as f32 + 0.5) / sy) as usize).min(f.height - 1);
-        for x in 0..w {
-            let xx = (((x as f32 + 0.5) / sx) as usize).min(f.width - 1);
-            out.uv[2 * (y * w + x)] = f.uv[2 * (yy * f.width + xx)] * sx;
-            out.uv[2 * (y * w + x) + 1] = f.uv[2 * (yy * f.width + xx) + 1] * sy;
-        }
-    }
-    out
-}
-
 impl FlowEstimator for Dis {
     fn name(&self) -> &str {
         "dis"
@@ -294,7 +279,7 @@ impl FlowEstimator for Dis {
         let mut flow = FlowField::zeros(top.width, top.height);
         for (la, lb) in pa.iter().zip(&pb).rev() {
             if flow.width != la.width || flow.height != la.height {
-                flow = upsample(&flow, la.width, la.height);
+                flow = flow.resized(la.width, la.height);
             }
             flow = self.level(la, lb, &flow);
         }
