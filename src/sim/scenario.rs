@@ -8,8 +8,6 @@
 //! Every frame carries its ground-truth role and task phase as source fields
 //! (`steps/label_role`, `steps/label_phase`), so retrieval quality can be measured in SQL.
 
-use std::fs::File;
-use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
 use bytes::Bytes;
@@ -20,11 +18,13 @@ use serde_json::{json, Value};
 use super::expert::{Expert, Phase};
 use super::world::{Background, World, MAX_STEPS, ROUND_PEG, SQUARE_PEG, STATE_DIM};
 use crate::sources::example::ExampleBuilder;
-use crate::sources::tfrecord::RecordWriter;
+use crate::sources::tfds::{features_dict, VersionDirWriter, WriteError};
 
 /// Errors writing the scenario.
 #[derive(Debug, thiserror::Error)]
 pub enum ScenarioError {
+    #[error(transparent)]
+    Write(#[from] WriteError),
     #[error("{path}: {source}")]
     Io {
         path: PathBuf,
@@ -242,17 +242,13 @@ fn leaf(class: &str, body: Value, doc: &str) -> Value {
     v
 }
 
-fn dict(features: Value) -> Value {
-    json!({"pythonClassName": "tensorflow_datasets.core.features.features_dict.FeaturesDict", "featuresDict": {"features": features}})
-}
-
 /// The scenario's `features.json` tree.
 pub fn features_json(size: u32) -> Value {
     let tensor = |n: usize, dtype: &str| json!({"tensor": {"shape": {"dimensions": [n.to_string()]}, "dtype": dtype, "encoding": "none"}});
     let scalar = |dtype: &str| json!({"tensor": {"shape": {}, "dtype": dtype, "encoding": "none"}});
     let text = || json!({"text": {}});
-    let steps = dict(json!({
-        "observation": dict(json!({
+    let steps = features_dict(json!({
+        "observation": features_dict(json!({
             "image": leaf("image_feature.Image", json!({"image": {"shape": {"dimensions": [size.to_string(), size.to_string(), "3"]}, "dtype": "uint8", "encodingFormat": "png"}}), "Top-down camera."),
             "state": leaf("tensor_feature.Tensor", tensor(STATE_DIM, "float32"), "Gripper x, y, z (0), closed (0/1), nut x, y, angle."),
         })),
@@ -266,9 +262,9 @@ pub fn features_json(size: u32) -> Value {
         "label_role": leaf("text_feature.Text", text(), "Ground truth: target, useful or adversarial."),
         "label_phase": leaf("text_feature.Text", text(), "Ground truth: approach, grasp, transport or place."),
     }));
-    dict(json!({
+    features_dict(json!({
         "steps": {"pythonClassName": "tensorflow_datasets.core.features.dataset_feature.Dataset", "sequence": {"feature": steps, "length": "-1"}},
-        "episode_metadata": dict(json!({
+        "episode_metadata": features_dict(json!({
             "role": leaf("text_feature.Text", text(), "target, useful or adversarial."),
             "background": leaf("text_feature.Text", text(), "Environment look: A or B."),
             "target_peg": leaf("text_feature.Text", text(), "Peg the expert places on: square or round."),
@@ -296,45 +292,15 @@ fn write_tfds(
     shards: &[Vec<Vec<u8>>],
     size: u32,
 ) -> Result<(), ScenarioError> {
-    let io = |path: &Path| {
-        let path = path.to_path_buf();
-        move |source| ScenarioError::Io {
-            path: path.clone(),
-            source,
-        }
-    };
-    std::fs::create_dir_all(dir).map_err(io(dir))?;
-    let n = shards.len();
-    let mut num_bytes = 0u64;
-    for (i, records) in shards.iter().enumerate() {
-        let path = dir.join(format!("{name}-train.tfrecord-{i:05}-of-{n:05}"));
-        let mut w = RecordWriter::new(BufWriter::new(File::create(&path).map_err(io(&path))?));
-        for r in records {
-            num_bytes += r.len() as u64;
-            w.write_record(r).map_err(io(&path))?;
-        }
-        w.into_inner().map_err(io(&path))?;
+    let mut out = VersionDirWriter::create(dir, name, shards.len())?;
+    for records in shards {
+        out.write_shard(records)?;
     }
-    let info = json!({
-        "fileFormat": "tfrecord",
-        "moduleName": "flowret.sim.scenario",
-        "name": name,
-        "releaseNotes": {"1.0.0": "flowret peg world"},
-        "splits": [{
-            "filepathTemplate": "{DATASET}-{SPLIT}.{FILEFORMAT}-{SHARD_X_OF_Y}",
-            "name": "train",
-            "numBytes": num_bytes.to_string(),
-            "shardLengths": shards.iter().map(|s| s.len().to_string()).collect::<Vec<_>>(),
-        }],
-        "version": "1.0.0",
-    });
-    for (file, v) in [
-        ("features.json", features_json(size)),
-        ("dataset_info.json", info),
-    ] {
-        let p = dir.join(file);
-        std::fs::write(&p, serde_json::to_vec_pretty(&v).expect("json")).map_err(io(&p))?;
-    }
+    out.finish(
+        &features_json(size),
+        "flowret.sim.scenario",
+        "flowret peg world",
+    )?;
     Ok(())
 }
 

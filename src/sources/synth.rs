@@ -6,19 +6,19 @@
 //! distinct picture and reused), so every byte ingest reads is what a TFDS writer would have
 //! produced for such pictures.
 
-use std::fs::File;
-use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
 use bytes::Bytes;
 use serde_json::{json, Value};
 
 use super::example::ExampleBuilder;
-use super::tfrecord::RecordWriter;
+use super::tfds::{features_dict, VersionDirWriter, WriteError};
 
 /// Errors writing a synthetic dataset.
 #[derive(Debug, thiserror::Error)]
 pub enum SynthError {
+    #[error(transparent)]
+    Write(#[from] WriteError),
     #[error("{path}: {source}")]
     Io {
         path: PathBuf,
@@ -101,10 +101,6 @@ fn text() -> Value {
     json!({"pythonClassName": "tensorflow_datasets.core.features.text_feature.Text", "text": {}})
 }
 
-fn dict(features: Value) -> Value {
-    json!({"pythonClassName": "tensorflow_datasets.core.features.features_dict.FeaturesDict", "featuresDict": {"features": features}})
-}
-
 /// DROID 1.0.0's `features.json` tree (formats.md §2.1) at the given image size.
 pub fn droid_features_json(height: u32, width: u32) -> Value {
     let image = json!({
@@ -118,9 +114,9 @@ pub fn droid_features_json(height: u32, width: u32) -> Value {
     obs.insert("cartesian_position".into(), tensor(&[6], "float64"));
     obs.insert("gripper_position".into(), tensor(&[1], "float64"));
     obs.insert("joint_position".into(), tensor(&[7], "float64"));
-    let steps = dict(json!({
-        "observation": dict(Value::Object(obs)),
-        "action_dict": dict(json!({
+    let steps = features_dict(json!({
+        "observation": features_dict(Value::Object(obs)),
+        "action_dict": features_dict(json!({
             "cartesian_position": tensor(&[6], "float64"),
             "cartesian_velocity": tensor(&[6], "float64"),
             "gripper_position": tensor(&[1], "float64"),
@@ -138,12 +134,12 @@ pub fn droid_features_json(height: u32, width: u32) -> Value {
         "language_instruction_2": text(),
         "language_instruction_3": text(),
     }));
-    dict(json!({
+    features_dict(json!({
         "steps": {
             "pythonClassName": "tensorflow_datasets.core.features.dataset_feature.Dataset",
             "sequence": {"feature": steps, "length": "-1"}
         },
-        "episode_metadata": dict(json!({"file_path": text(), "recording_folderpath": text()})),
+        "episode_metadata": features_dict(json!({"file_path": text(), "recording_folderpath": text()})),
     }))
 }
 
@@ -252,45 +248,23 @@ pub fn write_rlds(dir: &Path, o: &SynthOptions) -> Result<Vec<PathBuf>, SynthErr
         })
         .collect::<Result<_, _>>()?;
     let mut rng = Rng(o.seed);
+    let mut out = VersionDirWriter::create(dir, &o.name, o.shards)?;
     let mut paths = Vec::new();
-    let mut num_bytes: u64 = 0;
     for s in 0..o.shards {
-        let path = dir.join(format!(
-            "{}-train.tfrecord-{s:05}-of-{:05}",
-            o.name, o.shards
-        ));
-        let file = File::create(&path).map_err(io(&path))?;
-        let mut w = RecordWriter::new(BufWriter::with_capacity(1 << 20, file));
-        for e in 0..o.episodes_per_shard {
-            let data = episode(
+        let records = (0..o.episodes_per_shard).map(|e| {
+            episode(
                 &mut rng,
                 &frames,
                 o.steps_per_episode,
                 s * o.episodes_per_shard + e,
-            );
-            num_bytes += data.len() as u64;
-            w.write_record(&data).map_err(io(&path))?;
-        }
-        w.into_inner().map_err(io(&path))?;
-        paths.push(path);
+            )
+        });
+        paths.push(out.write_shard(records)?);
     }
-    let features = droid_features_json(o.height, o.width);
-    let info = json!({
-        "fileFormat": "tfrecord",
-        "moduleName": "flowret.synth",
-        "name": o.name,
-        "releaseNotes": {"1.0.0": "flowret synthetic dataset with DROID's feature spec"},
-        "splits": [{
-            "filepathTemplate": "{DATASET}-{SPLIT}.{FILEFORMAT}-{SHARD_X_OF_Y}",
-            "name": "train",
-            "numBytes": num_bytes.to_string(),
-            "shardLengths": vec![o.episodes_per_shard.to_string(); o.shards],
-        }],
-        "version": "1.0.0",
-    });
-    for (name, v) in [("features.json", &features), ("dataset_info.json", &info)] {
-        let p = dir.join(name);
-        std::fs::write(&p, serde_json::to_vec_pretty(v).expect("json")).map_err(io(&p))?;
-    }
+    out.finish(
+        &droid_features_json(o.height, o.width),
+        "flowret.synth",
+        "flowret synthetic dataset with DROID's feature spec",
+    )?;
     Ok(paths)
 }

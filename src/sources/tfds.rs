@@ -544,3 +544,115 @@ mod tests {
         assert!(err.to_string().contains("legacy"), "{err}");
     }
 }
+
+/// An error writing a TFDS version folder, naming the file.
+#[derive(Debug, thiserror::Error)]
+#[error("{path}: {source}")]
+pub struct WriteError {
+    pub path: PathBuf,
+    pub source: std::io::Error,
+}
+
+/// A `FeaturesDict` node of `features.json` holding `features` (a JSON object of nodes).
+pub fn features_dict(features: Value) -> Value {
+    serde_json::json!({
+        "pythonClassName": "tensorflow_datasets.core.features.features_dict.FeaturesDict",
+        "featuresDict": {"features": features},
+    })
+}
+
+/// Writes a TFDS version folder as TFDS lays it out: `train` shards named by
+/// [`DEFAULT_FILEPATH_TEMPLATE`], then `features.json` and a `dataset_info.json` whose
+/// `shardLengths` and `numBytes` (serialized sizes without framing) match what was written.
+/// Shards are written one at a time, so a large set never sits in memory.
+pub struct VersionDirWriter {
+    dir: PathBuf,
+    name: String,
+    shards: usize,
+    shard_lengths: Vec<u64>,
+    num_bytes: u64,
+}
+
+const WRITE_BUFFER_BYTES: usize = 1 << 20;
+
+impl VersionDirWriter {
+    /// Creates `dir` for dataset `name` with `shards` train shards.
+    pub fn create(dir: &Path, name: &str, shards: usize) -> Result<Self, WriteError> {
+        std::fs::create_dir_all(dir).map_err(|source| WriteError {
+            path: dir.to_path_buf(),
+            source,
+        })?;
+        Ok(VersionDirWriter {
+            dir: dir.to_path_buf(),
+            name: name.to_string(),
+            shards,
+            shard_lengths: Vec::new(),
+            num_bytes: 0,
+        })
+    }
+
+    /// Writes the next shard's records; returns its path.
+    pub fn write_shard<R: AsRef<[u8]>>(
+        &mut self,
+        records: impl IntoIterator<Item = R>,
+    ) -> Result<PathBuf, WriteError> {
+        let i = self.shard_lengths.len();
+        let path = self.dir.join(format!(
+            "{}-train.tfrecord-{i:05}-of-{:05}",
+            self.name, self.shards
+        ));
+        let err = |source| WriteError {
+            path: path.clone(),
+            source,
+        };
+        let file = std::fs::File::create(&path).map_err(err)?;
+        let mut w = super::tfrecord::RecordWriter::new(std::io::BufWriter::with_capacity(
+            WRITE_BUFFER_BYTES,
+            file,
+        ));
+        let mut n = 0;
+        for r in records {
+            self.num_bytes += r.as_ref().len() as u64;
+            w.write_record(r.as_ref()).map_err(err)?;
+            n += 1;
+        }
+        w.into_inner().map_err(err)?;
+        self.shard_lengths.push(n);
+        Ok(path)
+    }
+
+    /// Writes `features.json` and `dataset_info.json` (`module` and `release_note` describe the
+    /// writer).
+    pub fn finish(
+        self,
+        features: &Value,
+        module: &str,
+        release_note: &str,
+    ) -> Result<(), WriteError> {
+        let info = serde_json::json!({
+            "fileFormat": "tfrecord",
+            "moduleName": module,
+            "name": self.name,
+            "releaseNotes": {"1.0.0": release_note},
+            "splits": [{
+                "filepathTemplate": DEFAULT_FILEPATH_TEMPLATE,
+                "name": "train",
+                "numBytes": self.num_bytes.to_string(),
+                "shardLengths": self.shard_lengths.iter().map(u64::to_string).collect::<Vec<_>>(),
+            }],
+            "version": "1.0.0",
+        });
+        for (file, v) in [("features.json", features), ("dataset_info.json", &info)] {
+            let p = self.dir.join(file);
+            std::fs::write(
+                &p,
+                serde_json::to_vec_pretty(v).expect("JSON values serialize"),
+            )
+            .map_err(|source| WriteError {
+                path: p.clone(),
+                source,
+            })?;
+        }
+        Ok(())
+    }
+}
