@@ -171,20 +171,7 @@ fn libero_and_robomimic_files_ingest_exactly() {
         );
     }
 
-    let q = |sql: &str| {
-        String::from_utf8(
-            run_ok(&[
-                "sql",
-                "--root",
-                root.to_str().unwrap(),
-                "--format",
-                "csv",
-                sql,
-            ])
-            .stdout,
-        )
-        .unwrap()
-    };
+    let q = |sql: &str| sql_csv(&root, sql);
     // LIBERO: language from problem_info, else from the file name; attributes survive; the
     // opengl convention is recorded; ee_pos and the float64 source actions are kept.
     assert_eq!(

@@ -21,21 +21,6 @@ fn demo_data(out: &Path, scale: &str, seed: &str) -> serde_json::Value {
     serde_json::from_slice(&o.stdout).unwrap()
 }
 
-fn csv(root: &Path, sql: &str) -> String {
-    String::from_utf8(
-        run_ok(&[
-            "sql",
-            "--root",
-            root.to_str().unwrap(),
-            "--format",
-            "csv",
-            sql,
-        ])
-        .stdout,
-    )
-    .unwrap()
-}
-
 #[test]
 fn full_scale_ingests_to_410_labelled_episodes() {
     let tmp = tempfile::tempdir().unwrap();
@@ -47,20 +32,20 @@ fn full_scale_ingests_to_410_labelled_episodes() {
     let prior = ingest_json(&root, "prior", &[], &[&src.join("peg_world_prior/1.0.0")]);
     assert_eq!(prior["units_run"], 8, "one unit per prior shard");
     assert_eq!(
-        csv(&root, "SELECT dataset, \"episode_metadata/role\" AS role, \"episode_metadata/background\" AS bg, \"episode_metadata/target_peg\" AS peg, count(*) AS n, sum(CAST(\"episode_metadata/success\" AS INT)) AS ok FROM episodes GROUP BY 1, 2, 3, 4 ORDER BY 1, 2"),
+        sql_csv(&root, "SELECT dataset, \"episode_metadata/role\" AS role, \"episode_metadata/background\" AS bg, \"episode_metadata/target_peg\" AS peg, count(*) AS n, sum(CAST(\"episode_metadata/success\" AS INT)) AS ok FROM episodes GROUP BY 1, 2, 3, 4 ORDER BY 1, 2"),
         "dataset,role,bg,peg,n,ok\nprior,adversarial,A,round,200,0\nprior,useful,B,square,200,200\ntarget,target,A,square,10,10\n"
     );
     // Every frame is labelled with its role and one of the four phases, and every episode
     // passes through all four in order.
-    assert_eq!(csv(&root, "SELECT count(*) AS n FROM frames WHERE \"steps/label_phase\" NOT IN ('approach', 'grasp', 'transport', 'place') OR \"steps/label_role\" IS NULL"), "n\n0\n");
+    assert_eq!(sql_csv(&root, "SELECT count(*) AS n FROM frames WHERE \"steps/label_phase\" NOT IN ('approach', 'grasp', 'transport', 'place') OR \"steps/label_role\" IS NULL"), "n\n0\n");
     assert_eq!(
-        csv(&root, "SELECT count(*) AS n FROM (SELECT episode_id FROM frames GROUP BY dataset, episode_id HAVING count(DISTINCT \"steps/label_phase\") = 4)"),
+        sql_csv(&root, "SELECT count(*) AS n FROM (SELECT episode_id FROM frames GROUP BY dataset, episode_id HAVING count(DISTINCT \"steps/label_phase\") = 4)"),
         "n\n410\n"
     );
     // The nut moves only while grasped: between consecutive steps of an episode with the
     // gripper open on both, the nut stays put.
     assert_eq!(
-        csv(&root, "SELECT count(*) AS n FROM frames a JOIN frames b ON a.dataset = b.dataset AND a.episode_id = b.episode_id AND b.step = a.step + 1 \
+        sql_csv(&root, "SELECT count(*) AS n FROM frames a JOIN frames b ON a.dataset = b.dataset AND a.episode_id = b.episode_id AND b.step = a.step + 1 \
                     WHERE a.state[4] = 0 AND b.state[4] = 0 AND (a.state[5] <> b.state[5] OR a.state[6] <> b.state[6])"),
         "n\n0\n"
     );

@@ -54,6 +54,22 @@ pub fn ingest_json(
     serde_json::from_slice(&out.stdout).expect("ingest --json prints JSON")
 }
 
+/// Runs `flowret sql --format csv` on `root` and returns the CSV text.
+pub fn sql_csv(root: &Path, sql: &str) -> String {
+    String::from_utf8(
+        run_ok(&[
+            "sql",
+            "--root",
+            root.to_str().unwrap(),
+            "--format",
+            "csv",
+            sql,
+        ])
+        .stdout,
+    )
+    .unwrap()
+}
+
 /// The project's own committed fixtures.
 pub fn data_fixture(rel: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
