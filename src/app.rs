@@ -35,6 +35,8 @@ pub enum AppError {
     Pipeline(#[from] crate::pipeline::PipelineError),
     #[error(transparent)]
     Flow(#[from] crate::flow::eval::EvalError),
+    #[error("{0}")]
+    Estimator(String),
     #[error("--size {0:?}: expected WxH, e.g. 128x96")]
     Size(String),
 }
@@ -227,6 +229,68 @@ pub fn demo(root: &str) -> Result<String, AppError> {
     out.push('\n');
     out.push_str(&format_status(root, &status(root)?));
     Ok(out)
+}
+
+/// Named estimator settings (see [`crate::flow::dis::Dis`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DisPreset {
+    /// Search stops two pyramid levels above full resolution.
+    Fast,
+    /// Search stops one level above full resolution.
+    Default,
+    /// Search runs to full resolution.
+    Accurate,
+}
+
+/// Optical-flow estimator options shared by the flow commands and the `flow` stage: a preset,
+/// and overrides of its parameters.
+#[derive(Debug, Clone, clap::Args)]
+pub struct DisArgs {
+    /// Named setting the overrides below start from.
+    #[arg(long, value_enum, default_value_t = DisPreset::Default)]
+    pub preset: DisPreset,
+    /// Pyramid level the patch search stops at (0: full resolution).
+    #[arg(long)]
+    pub finest_level: Option<usize>,
+    /// Patch side, pixels.
+    #[arg(long)]
+    pub patch: Option<usize>,
+    /// Distance between patch origins, pixels.
+    #[arg(long)]
+    pub stride: Option<usize>,
+    /// Gauss-Newton iterations per patch.
+    #[arg(long)]
+    pub iterations: Option<usize>,
+    /// Variational refinement fixed-point iterations per level (0: off).
+    #[arg(long)]
+    pub refine_iterations: Option<usize>,
+}
+
+impl DisArgs {
+    /// The estimator these options describe.
+    pub fn build(&self) -> Result<crate::flow::dis::Dis, AppError> {
+        use crate::flow::dis::Dis;
+        let mut d = match self.preset {
+            DisPreset::Fast => Dis::fast(),
+            DisPreset::Default => Dis::default(),
+            DisPreset::Accurate => Dis::accurate(),
+        };
+        d.finest_level = self.finest_level.unwrap_or(d.finest_level);
+        d.patch = self.patch.unwrap_or(d.patch);
+        d.stride = self.stride.unwrap_or(d.stride);
+        d.iterations = self.iterations.unwrap_or(d.iterations);
+        if let Some(n) = self.refine_iterations {
+            d.refinement.fixed_point_iterations = n;
+        }
+        if d.patch < 2 || d.stride == 0 {
+            return Err(AppError::Estimator(format!(
+                "--patch {} --stride {}: the patch needs at least 2 pixels and the stride 1",
+                d.patch, d.stride
+            )));
+        }
+        Ok(d)
+    }
 }
 
 /// Folder under a demo root where `flowret demo` writes the peg-world source data.

@@ -126,6 +126,8 @@ enum Command {
         /// Resize both frames first (WxH).
         #[arg(long)]
         size: Option<String>,
+        #[command(flatten)]
+        dis: app::DisArgs,
     },
     /// Accuracy (mean EPE) and speed on ground-truth pairs, in the peer script's JSON fields.
     FlowEval {
@@ -137,6 +139,8 @@ enum Command {
         threads: usize,
         #[arg(long, default_value_t = 3)]
         repeat: usize,
+        #[command(flatten)]
+        dis: app::DisArgs,
     },
     /// Run every stage of a pipeline file, skipping what is done.
     Run {
@@ -277,9 +281,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             out,
             png,
             size,
+            dis,
         } => {
             let size = size.as_deref().map(app::parse_size).transpose()?;
-            let dis = flowret::flow::dis::Dis::default();
+            let dis = dis.build()?;
             let f = flowret::flow::eval::flow_pair(&dis, &a, &b, &out, png.as_deref(), size)
                 .map_err(app::AppError::from)?;
             println!("wrote {} ({}x{})", out.display(), f.width, f.height);
@@ -289,9 +294,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             size,
             threads,
             repeat,
+            dis,
         } => {
             let size = size.as_deref().map(app::parse_size).transpose()?;
-            let dis = flowret::flow::dis::Dis::default();
+            let dis = dis.build()?;
             let r = flowret::flow::eval::evaluate(&dis, &pairs, size, threads, repeat)
                 .map_err(app::AppError::from)?;
             println!("{}", serde_json::to_string(&r)?);

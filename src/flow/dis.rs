@@ -1,20 +1,29 @@
 //! DIS, Dense Inverse Search (Kroeger et al., ECCV 2016): coarse-to-fine, at each level a grid
 //! of patches finds its displacement by inverse-compositional Gauss-Newton on mean-normalised
-//! intensities, then patches are densified into a per-pixel field weighted by how well each
-//! explains the pixel. Tuned for robot frames of 64 to 256 px: the pyramid goes down to a
-//! coarsest level about [`COARSEST_SIDE`] pixels across (OpenCV's automatic choice stops far
-//! sooner on small frames) and runs to full resolution.
+//! intensities (starting from the coarser level's field), patches are densified into a per-pixel field weighted by how well each explains
+//! the pixel, and a variational refinement ([`super::variational`]) smooths it edge-aware.
+//!
+//! Tuned for robot frames of 64 to 256 px: the pyramid goes down to a coarsest level about
+//! [`COARSEST_SIDE`] pixels across (OpenCV's automatic choice stops far sooner on small
+//! frames), and the search stops [`FINEST_LEVEL`] levels above full resolution, from where the
+//! field is upsampled bilinearly: at these sizes the finest level costs three quarters of the
+//! time and, after refinement, buys little accuracy (see the README's flow figures).
 
+use super::variational::Refinement;
 use super::{FlowEstimator, FlowField, Gray};
 
 /// Patch side (pixels), as DIS's default 8.
 pub const PATCH: usize = 8;
 /// Distance between patch origins: half a patch (DIS's overlap 0.5).
 pub const STRIDE: usize = 4;
-/// Gauss-Newton iterations per patch.
+/// Gauss-Newton iterations per patch (DIS's default 16).
 pub const ITERATIONS: usize = 16;
 /// The pyramid stops once the smaller side would drop below this.
 pub const COARSEST_SIDE: usize = 16;
+/// Pyramid level the search stops at by default (0 is full resolution).
+pub const FINEST_LEVEL: usize = 1;
+/// Finest level of [`Dis::fast`].
+pub const FAST_FINEST_LEVEL: usize = 2;
 /// Smallest Hessian determinant treated as texture; flatter patches keep their initial flow,
 /// which is what keeps a uniform background at zero flow.
 const MIN_DET: f32 = 1e-3;
@@ -23,13 +32,22 @@ const MIN_INSIDE: f32 = 0.5;
 /// Densification weight of a patch that sends a pixel outside the second image: small, so
 /// patches that can see the pixel's match decide, but non-zero, so every pixel gets a flow.
 const OUTSIDE_WEIGHT: f32 = 1e-3;
+/// Gauss-Newton stops once a step is shorter than this (pixels, squared).
+const CONVERGED_STEP2: f32 = 1e-4;
 
 /// The DIS estimator with its parameters.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Dis {
+    /// Patch side, pixels.
     pub patch: usize,
+    /// Distance between patch origins, pixels.
     pub stride: usize,
+    /// Gauss-Newton iterations per patch.
     pub iterations: usize,
+    /// Pyramid level the search stops at (0: full resolution); the field is upsampled from it.
+    pub finest_level: usize,
+    /// Variational refinement after each level (`fixed_point_iterations = 0` turns it off).
+    pub refinement: Refinement,
 }
 
 impl Default for Dis {
@@ -38,6 +56,26 @@ impl Default for Dis {
             patch: PATCH,
             stride: STRIDE,
             iterations: ITERATIONS,
+            finest_level: FINEST_LEVEL,
+            refinement: Refinement::default(),
+        }
+    }
+}
+
+impl Dis {
+    /// The most accurate setting: search at full resolution.
+    pub fn accurate() -> Self {
+        Dis {
+            finest_level: 0,
+            ..Dis::default()
+        }
+    }
+
+    /// The fastest setting: search stops two levels above full resolution.
+    pub fn fast() -> Self {
+        Dis {
+            finest_level: FAST_FINEST_LEVEL,
+            ..Dis::default()
         }
     }
 }
@@ -68,10 +106,39 @@ fn origins(len: usize, patch: usize, stride: usize) -> Vec<usize> {
     v
 }
 
+/// Samples `b` at the patch `(x0, y0)` shifted by `(u, v)` into `out` when the whole patch
+/// lands inside `b` (returns false, writing nothing, otherwise). One bilinear weight set
+/// serves the whole patch, since the shift is the same for every pixel.
+#[inline(always)]
+fn warp_inside(b: &Gray, x0: usize, y0: usize, p: usize, u: f32, v: f32, out: &mut [f32]) -> bool {
+    let (w, h) = (b.width, b.height);
+    let (fx, fy) = (u.floor(), v.floor());
+    let (ax, ay) = (u - fx, v - fy);
+    let (ix, iy) = (x0 as i64 + fx as i64, y0 as i64 + fy as i64);
+    if ix < 0 || iy < 0 || ix + p as i64 >= w as i64 || iy + p as i64 >= h as i64 {
+        return false;
+    }
+    let (w00, w10, w01, w11) = (
+        (1.0 - ax) * (1.0 - ay),
+        ax * (1.0 - ay),
+        (1.0 - ax) * ay,
+        ax * ay,
+    );
+    let (ix, iy) = (ix as usize, iy as usize);
+    for (r, o) in out.chunks_exact_mut(p).take(p).enumerate() {
+        let top = &b.data[(iy + r) * w + ix..(iy + r) * w + ix + p + 1];
+        let bottom = &b.data[(iy + r + 1) * w + ix..(iy + r + 1) * w + ix + p + 1];
+        for c in 0..p {
+            o[c] = w00 * top[c] + w10 * top[c + 1] + w01 * bottom[c] + w11 * bottom[c + 1];
+        }
+    }
+    true
+}
+
 /// Samples `b` at the patch `(x0, y0)` shifted by `(u, v)` into `out`, marking in `valid` the
-/// samples that land inside `b`; returns how many do. One bilinear weight set serves the whole
-/// patch (the shift is the same for every pixel), and a patch fully inside takes a branch-free
-/// path.
+/// samples that land inside `b`; returns how many do.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
 fn warp(
     b: &Gray,
     x0: usize,
@@ -82,29 +149,11 @@ fn warp(
     out: &mut [f32],
     valid: &mut [bool],
 ) -> usize {
-    let (w, h) = (b.width, b.height);
-    let (fx, fy) = (u.floor(), v.floor());
-    let (ax, ay) = (u - fx, v - fy);
-    let (ix, iy) = (x0 as i64 + fx as i64, y0 as i64 + fy as i64);
-    if ix >= 0 && iy >= 0 && ix + (p as i64) < w as i64 && iy + (p as i64) < h as i64 {
-        let (w00, w10, w01, w11) = (
-            (1.0 - ax) * (1.0 - ay),
-            ax * (1.0 - ay),
-            (1.0 - ax) * ay,
-            ax * ay,
-        );
-        let (ix, iy) = (ix as usize, iy as usize);
-        for r in 0..p {
-            let top = &b.data[(iy + r) * w + ix..(iy + r) * w + ix + p + 1];
-            let bottom = &b.data[(iy + r + 1) * w + ix..(iy + r + 1) * w + ix + p + 1];
-            let o = &mut out[r * p..(r + 1) * p];
-            for c in 0..p {
-                o[c] = w00 * top[c] + w10 * top[c + 1] + w01 * bottom[c] + w11 * bottom[c + 1];
-            }
-        }
+    if warp_inside(b, x0, y0, p, u, v, out) {
         valid.iter_mut().for_each(|x| *x = true);
         return p * p;
     }
+    let (w, h) = (b.width, b.height);
     let mut k = 0;
     for r in 0..p {
         for c in 0..p {
@@ -120,30 +169,60 @@ fn warp(
 
 /// Mean-normalised SSD per valid sample between a template and a warped patch, or `None`
 /// when too few samples are valid.
+#[inline(always)]
 fn match_cost(t: &[f32], warped: &[f32], valid: &[bool], k: usize) -> Option<(f32, f32, f32)> {
     if (k as f32) < t.len() as f32 * MIN_INSIDE {
         return None;
     }
     let (mut mb, mut mt) = (0.0f32, 0.0f32);
     for i in 0..t.len() {
-        if valid[i] {
-            mb += warped[i];
-            mt += t[i];
-        }
+        let m = valid[i] as u8 as f32;
+        mb += m * warped[i];
+        mt += m * t[i];
     }
     let (mb, mt) = (mb / k as f32, mt / k as f32);
     let mut e = 0.0;
     for i in 0..t.len() {
-        if valid[i] {
-            let r = (warped[i] - mb) - (t[i] - mt);
-            e += r * r;
-        }
+        let m = valid[i] as u8 as f32;
+        let r = (warped[i] - mb) - (t[i] - mt);
+        e += m * r * r;
     }
     Some((e / k as f32, mb, mt))
 }
 
+/// Reusable per-patch buffers (one set per level, never per pixel).
+struct Scratch {
+    t: Vec<f32>,
+    tgx: Vec<f32>,
+    tgy: Vec<f32>,
+    warped: Vec<f32>,
+    valid: Vec<bool>,
+}
+
+impl Scratch {
+    fn new(n: usize) -> Self {
+        Scratch {
+            t: vec![0.0; n],
+            tgx: vec![0.0; n],
+            tgy: vec![0.0; n],
+            warped: vec![0.0; n],
+            valid: vec![false; n],
+        }
+    }
+
+    /// Cost of displacement `(u, v)` for the patch whose template is loaded.
+    #[inline(always)]
+    fn cost(&mut self, b: &Gray, x0: usize, y0: usize, p: usize, u: f32, v: f32) -> f32 {
+        let k = warp(b, x0, y0, p, u, v, &mut self.warped, &mut self.valid);
+        match_cost(&self.t, &self.warped, &self.valid, k)
+            .map(|c| c.0)
+            .unwrap_or(f32::INFINITY)
+    }
+}
+
 impl Dis {
-    /// One pyramid level: refine `init` (a dense field at this level) and densify.
+    /// One pyramid level: refine `init` (a dense field at this level) by patch search, densify.
+    #[inline(always)]
     fn level(&self, a: &Gray, b: &Gray, init: &FlowField) -> FlowField {
         let (w, h) = (a.width, a.height);
         let p = self.patch.min(w).min(h);
@@ -151,68 +230,68 @@ impl Dis {
         let xs = origins(w, p, self.stride);
         let ys = origins(h, p, self.stride);
         let n = (p * p) as f32;
-        let mut patches = Vec::with_capacity(xs.len() * ys.len());
-        let (mut t, mut tgx, mut tgy) = (
-            vec![0.0f32; p * p],
-            vec![0.0f32; p * p],
-            vec![0.0f32; p * p],
-        );
-        let (mut warped, mut valid) = (vec![0.0f32; p * p], vec![false; p * p]);
+        let mut patches: Vec<(usize, usize, f32, f32)> = Vec::with_capacity(xs.len() * ys.len());
+        let mut s = Scratch::new(p * p);
         for &y0 in &ys {
             for &x0 in &xs {
                 let c = 2 * ((y0 + p / 2).min(h - 1) * w + (x0 + p / 2).min(w - 1));
-                let (mut u, mut v) = (init.uv[c], init.uv[c + 1]);
                 // Template and its mean-normalised gradients; the 2x2 Hessian.
                 for r in 0..p {
-                    for q in 0..p {
-                        let i = (y0 + r) * w + x0 + q;
-                        t[r * p + q] = a.data[i];
-                        tgx[r * p + q] = gx[i];
-                        tgy[r * p + q] = gy[i];
-                    }
+                    let i = (y0 + r) * w + x0;
+                    s.t[r * p..(r + 1) * p].copy_from_slice(&a.data[i..i + p]);
+                    s.tgx[r * p..(r + 1) * p].copy_from_slice(&gx[i..i + p]);
+                    s.tgy[r * p..(r + 1) * p].copy_from_slice(&gy[i..i + p]);
                 }
-                let gxm = tgx.iter().sum::<f32>() / n;
-                let gym = tgy.iter().sum::<f32>() / n;
-                tgx.iter_mut().for_each(|g| *g -= gxm);
-                tgy.iter_mut().for_each(|g| *g -= gym);
+                let gxm = s.tgx.iter().sum::<f32>() / n;
+                let gym = s.tgy.iter().sum::<f32>() / n;
+                s.tgx.iter_mut().for_each(|g| *g -= gxm);
+                s.tgy.iter_mut().for_each(|g| *g -= gym);
                 let (mut hxx, mut hxy, mut hyy) = (0.0f32, 0.0f32, 0.0f32);
                 for i in 0..p * p {
-                    hxx += tgx[i] * tgx[i];
-                    hxy += tgx[i] * tgy[i];
-                    hyy += tgy[i] * tgy[i];
+                    hxx += s.tgx[i] * s.tgx[i];
+                    hxy += s.tgx[i] * s.tgy[i];
+                    hyy += s.tgy[i] * s.tgy[i];
                 }
                 let det = hxx * hyy - hxy * hxy;
+                let (mut u, mut v) = (init.uv[c], init.uv[c + 1]);
                 if det > MIN_DET * n * n {
+                    let best = s.cost(b, x0, y0, p, u, v);
                     let (u0, v0) = (u, v);
-                    let mut start = None;
                     for _ in 0..self.iterations {
-                        let k = warp(b, x0, y0, p, u, v, &mut warped, &mut valid);
-                        let Some((e, mb, mt)) = match_cost(&t, &warped, &valid, k) else {
-                            break;
-                        };
-                        start.get_or_insert(e);
-                        let (mut bx, mut by) = (0.0f32, 0.0f32);
-                        for i in 0..p * p {
-                            if valid[i] {
-                                let r = (warped[i] - mb) - (t[i] - mt);
-                                bx += tgx[i] * r;
-                                by += tgy[i] * r;
+                        // The template gradients sum to zero, so both means drop out of the
+                        // step wherever the whole patch is inside `b`.
+                        let (bx, by) = if warp_inside(b, x0, y0, p, u, v, &mut s.warped) {
+                            let (mut bx, mut by) = (0.0f32, 0.0f32);
+                            for i in 0..p * p {
+                                let r = s.warped[i] - s.t[i];
+                                bx += s.tgx[i] * r;
+                                by += s.tgy[i] * r;
                             }
-                        }
+                            (bx, by)
+                        } else {
+                            let k = warp(b, x0, y0, p, u, v, &mut s.warped, &mut s.valid);
+                            let Some((_, mb, mt)) = match_cost(&s.t, &s.warped, &s.valid, k) else {
+                                break;
+                            };
+                            let (mut bx, mut by) = (0.0f32, 0.0f32);
+                            for i in 0..p * p {
+                                let m = s.valid[i] as u8 as f32;
+                                let r = m * ((s.warped[i] - mb) - (s.t[i] - mt));
+                                bx += s.tgx[i] * r;
+                                by += s.tgy[i] * r;
+                            }
+                            (bx, by)
+                        };
                         let du = (hyy * bx - hxy * by) / det;
                         let dv = (hxx * by - hxy * bx) / det;
                         u -= du;
                         v -= dv;
-                        if du * du + dv * dv < 1e-4 {
+                        if du * du + dv * dv < CONVERGED_STEP2 {
                             break;
                         }
                     }
-                    // Keep the initial guess when the search made the match worse.
-                    let k = warp(b, x0, y0, p, u, v, &mut warped, &mut valid);
-                    let end = match_cost(&t, &warped, &valid, k)
-                        .map(|c| c.0)
-                        .unwrap_or(f32::INFINITY);
-                    if end > start.unwrap_or(f32::INFINITY) {
+                    // Keep the starting point when the search made the match worse.
+                    if s.cost(b, x0, y0, p, u, v) > best {
                         u = u0;
                         v = v0;
                     }
@@ -225,13 +304,13 @@ impl Dis {
         let mut acc = vec![0.0f32; w * h * 2];
         let mut wsum = vec![0.0f32; w * h];
         for &(x0, y0, u, v) in &patches {
-            warp(b, x0, y0, p, u, v, &mut warped, &mut valid);
+            warp(b, x0, y0, p, u, v, &mut s.warped, &mut s.valid);
             for r in 0..p {
                 for q in 0..p {
                     let i = (y0 + r) * w + x0 + q;
                     let j = r * p + q;
-                    let wt = if valid[j] {
-                        1.0 / (warped[j] - a.data[i]).abs().max(1.0)
+                    let wt = if s.valid[j] {
+                        1.0 / (s.warped[j] - a.data[i]).abs().max(1.0)
                     } else {
                         OUTSIDE_WEIGHT
                     };
@@ -250,6 +329,43 @@ impl Dis {
         }
         out
     }
+
+    #[inline(always)]
+    fn estimate_portable(&self, a: &Gray, b: &Gray) -> FlowField {
+        let mut pa = vec![a.clone()];
+        let mut pb = vec![b.clone()];
+        loop {
+            let last = pa.last().expect("level");
+            if last.width.min(last.height) / 2 < COARSEST_SIDE {
+                break;
+            }
+            let (na, nb) = (last.half(), pb.last().expect("level").half());
+            pa.push(na);
+            pb.push(nb);
+        }
+        let finest = self.finest_level.min(pa.len() - 1);
+        let top = pa.last().expect("level");
+        let mut flow = FlowField::zeros(top.width, top.height);
+        for (la, lb) in pa.iter().zip(&pb).skip(finest).rev() {
+            if flow.width != la.width || flow.height != la.height {
+                flow = flow.resized(la.width, la.height);
+            }
+            flow = self.level(la, lb, &flow);
+            self.refinement.refine(la, lb, &mut flow);
+        }
+        if finest > 0 {
+            flow = flow.resized(a.width, a.height);
+        }
+        flow
+    }
+
+    /// The same code compiled for AVX2 + FMA, chosen at run time (the shipped build targets
+    /// baseline x86-64, where the inner loops get only SSE2).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn estimate_avx2(&self, a: &Gray, b: &Gray) -> FlowField {
+        self.estimate_portable(a, b)
+    }
 }
 
 impl FlowEstimator for Dis {
@@ -258,38 +374,97 @@ impl FlowEstimator for Dis {
     }
 
     fn estimate(&self, a: &Gray, b: &Gray) -> FlowField {
-        let mut pa = vec![a.clone()];
-        let mut pb = vec![b.clone()];
-        while pa
-            .last()
-            .expect("level")
-            .width
-            .min(pa.last().expect("level").height)
-            / 2
-            >= COARSEST_SIDE
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
         {
-            let (na, nb) = (
-                pa.last().expect("level").half(),
-                pb.last().expect("level").half(),
-            );
-            pa.push(na);
-            pb.push(nb);
+            // SAFETY: the CPU supports the features the function was compiled for.
+            return unsafe { self.estimate_avx2(a, b) };
         }
-        let top = pa.last().expect("level");
-        let mut flow = FlowField::zeros(top.width, top.height);
-        for (la, lb) in pa.iter().zip(&pb).rev() {
-            if flow.width != la.width || flow.height != la.height {
-                flow = flow.resized(la.width, la.height);
-            }
-            flow = self.level(la, lb, &flow);
-        }
-        flow
+        self.estimate_portable(a, b)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn pattern(x: f32, y: f32) -> f32 {
+        128.0
+            + 50.0 * ((x * 0.21).sin() * (y * 0.17).cos())
+            + 30.0 * ((x * 0.05 + y * 0.09).sin())
+            + 20.0 * ((x * 0.37 - y * 0.29).cos())
+    }
+
+    /// EPE where the match lies inside the frame.
+    fn inner_epe(f: &FlowField, truth: &FlowField) -> f64 {
+        let mut inner = truth.clone();
+        for y in 0..truth.height {
+            for x in 0..truth.width {
+                let i = 2 * (y * truth.width + x);
+                let (mx, my) = (x as f32 + truth.uv[i], y as f32 + truth.uv[i + 1]);
+                if mx < 0.0
+                    || my < 0.0
+                    || mx > (truth.width - 1) as f32
+                    || my > (truth.height - 1) as f32
+                {
+                    inner.uv[i] = 2e9;
+                }
+            }
+        }
+        f.mean_epe(&inner)
+    }
+
+    #[test]
+    fn recovers_a_rotation_of_a_textured_image_with_every_preset() {
+        let (w, h) = (128usize, 96usize);
+        let (cx, cy) = (63.5f32, 47.5f32);
+        let angle = 4f32.to_radians();
+        let (sin, cos) = angle.sin_cos();
+        let a = Gray {
+            width: w,
+            height: h,
+            data: (0..h)
+                .flat_map(|y| (0..w).map(move |x| pattern(x as f32, y as f32)))
+                .collect(),
+        };
+        // b(q) = a(R^-1 (q - c) + c): every point p of `a` moves to R (p - c) + c.
+        let b = Gray {
+            width: w,
+            height: h,
+            data: (0..h)
+                .flat_map(|y| {
+                    (0..w).map(move |x| {
+                        let (qx, qy) = (x as f32 - cx, y as f32 - cy);
+                        pattern(cos * qx + sin * qy + cx, -sin * qx + cos * qy + cy)
+                    })
+                })
+                .collect(),
+        };
+        let truth = FlowField {
+            width: w,
+            height: h,
+            uv: (0..h)
+                .flat_map(|y| {
+                    (0..w).flat_map(move |x| {
+                        let (px, py) = (x as f32 - cx, y as f32 - cy);
+                        [cos * px - sin * py - px, sin * px + cos * py - py]
+                    })
+                })
+                .collect(),
+        };
+        // The fast preset searches at a quarter of the resolution, so it sees the rotation's
+        // gradient of displacement more coarsely.
+        for (name, dis, bound) in [
+            ("fast", Dis::fast(), 0.5),
+            ("default", Dis::default(), 0.3),
+            ("accurate", Dis::accurate(), 0.3),
+        ] {
+            let f = dis.estimate(&a, &b);
+            let epe = inner_epe(&f, &truth);
+            eprintln!("rotation 4 deg, {name}: EPE {epe:.3} where the match exists");
+            assert!(epe < bound, "rotation, {name}: EPE {epe}");
+        }
+    }
 
     fn texture(w: usize, h: usize, dx: f32, dy: f32) -> Gray {
         let f = |x: f32, y: f32| {
@@ -332,14 +507,15 @@ mod tests {
                 }
             }
             let inner_epe = f.mean_epe(&inner);
+            assert!((inner_epe - super::tests::inner_epe(&f, &truth)).abs() < 1e-9);
             eprintln!(
                 "translation ({dx}, {dy}): EPE {epe:.3}, where the match exists {inner_epe:.3}"
             );
             assert!(
-                inner_epe < 0.3,
+                inner_epe < 0.1,
                 "translation ({dx}, {dy}): EPE {inner_epe} where the match exists"
             );
-            assert!(epe < 1.5, "translation ({dx}, {dy}): EPE {epe} overall");
+            assert!(epe < 0.5, "translation ({dx}, {dy}): EPE {epe} overall");
         }
     }
 

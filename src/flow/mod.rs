@@ -4,6 +4,7 @@
 pub mod dis;
 pub mod eval;
 pub mod flo;
+pub mod variational;
 pub mod vis;
 
 /// A dense flow field: `uv[2 * (y * width + x)]` is u (x displacement, pixels), the next v.
@@ -41,24 +42,66 @@ impl FlowField {
         }
     }
 
-    /// The field resampled (nearest) to `w` x `h`, values scaled to the new pixel size.
+    /// The field resampled bilinearly (pixel centres aligned, borders replicated) to `w` x `h`,
+    /// values scaled to the new pixel size. A sample touching an unknown value is unknown.
     pub fn resized(&self, w: usize, h: usize) -> FlowField {
         let (sx, sy) = (w as f32 / self.width as f32, h as f32 / self.height as f32);
+        let xt = resample_taps(w, self.width);
+        let yt = resample_taps(h, self.height);
         let mut out = FlowField::zeros(w, h);
-        for y in 0..h {
-            let yy = (((y as f32 + 0.5) / sy) as usize).min(self.height - 1);
-            for x in 0..w {
-                let xx = (((x as f32 + 0.5) / sx) as usize).min(self.width - 1);
-                let i = 2 * (yy * self.width + xx);
-                let (u, v) = (self.uv[i], self.uv[i + 1]);
-                let known = u.abs() < flo::UNKNOWN_FLOW && v.abs() < flo::UNKNOWN_FLOW;
-                out.uv[2 * (y * w + x)] = if known { u * sx } else { u };
-                out.uv[2 * (y * w + x) + 1] = if known { v * sy } else { v };
+        let known = |u: f32| u.abs() < flo::UNKNOWN_FLOW;
+        for (y, &(y0, y1, fy)) in yt.iter().enumerate() {
+            let (r0, r1) = (
+                &self.uv[2 * y0 * self.width..],
+                &self.uv[2 * y1 * self.width..],
+            );
+            let row = &mut out.uv[2 * y * w..2 * (y + 1) * w];
+            for (o, &(x0, x1, fx)) in row.chunks_exact_mut(2).zip(&xt) {
+                for c in 0..2 {
+                    let taps = [
+                        r0[2 * x0 + c],
+                        r0[2 * x1 + c],
+                        r1[2 * x0 + c],
+                        r1[2 * x1 + c],
+                    ];
+                    let top = taps[0] + fx * (taps[1] - taps[0]);
+                    let bottom = taps[2] + fx * (taps[3] - taps[2]);
+                    o[c] = (top + fy * (bottom - top)) * if c == 0 { sx } else { sy };
+                }
+                // Unknown truth stays unknown: any tap that carries weight marks the sample.
+                let tap = |r: &[f32], x: usize, wt: f32| {
+                    wt > 0.0 && (!known(r[2 * x]) || !known(r[2 * x + 1]))
+                };
+                if tap(r0, x0, (1.0 - fx) * (1.0 - fy))
+                    || tap(r0, x1, fx * (1.0 - fy))
+                    || tap(r1, x0, (1.0 - fx) * fy)
+                    || tap(r1, x1, fx * fy)
+                {
+                    o.fill(UNKNOWN_VALUE);
+                }
             }
         }
         out
     }
 }
+
+/// For each of `dst` samples over `src` pixels (centres aligned, borders replicated): the
+/// two source indices and the weight of the second.
+fn resample_taps(dst: usize, src: usize) -> Vec<(usize, usize, f32)> {
+    let scale = src as f32 / dst as f32;
+    (0..dst)
+        .map(|d| {
+            let s = ((d as f32 + 0.5) * scale - 0.5).clamp(0.0, (src - 1) as f32);
+            // Non-negative after the clamp, so truncation is the floor.
+            let i0 = s as usize;
+            (i0, (i0 + 1).min(src - 1), s - i0 as f32)
+        })
+        .collect()
+}
+
+/// What [`FlowField::resized`] writes where the flow is unknown (above [`flo::UNKNOWN_FLOW`],
+/// as the Middlebury format's own unknown marker is).
+const UNKNOWN_VALUE: f32 = 1e10;
 
 /// A grayscale image with float intensities in `[0, 255]`.
 #[derive(Debug, Clone, PartialEq)]
@@ -82,11 +125,13 @@ impl Gray {
         }
     }
 
+    #[inline(always)]
     fn at(&self, x: usize, y: usize) -> f32 {
         self.data[y * self.width + x]
     }
 
     /// Bilinear sample with clamping at the borders.
+    #[inline(always)]
     pub fn sample(&self, x: f32, y: f32) -> f32 {
         let x = x.clamp(0.0, (self.width - 1) as f32);
         let y = y.clamp(0.0, (self.height - 1) as f32);
