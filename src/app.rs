@@ -35,6 +35,8 @@ pub enum AppError {
     Pipeline(#[from] crate::pipeline::PipelineError),
     #[error(transparent)]
     Flow(#[from] crate::flow::eval::EvalError),
+    #[error(transparent)]
+    FlowStage(#[from] crate::stages::flow::FlowStageError),
     #[error("{0}")]
     Estimator(String),
     #[error("--size {0:?}: expected WxH, e.g. 128x96")]
@@ -148,6 +150,43 @@ pub fn ingest(args: &IngestArgs) -> Result<IngestReport, AppError> {
     })
 }
 
+/// Arguments of `flowret flow`.
+#[derive(Debug, Clone)]
+pub struct FlowArgs {
+    pub root: String,
+    pub options: crate::stages::flow::FlowOptions,
+    pub dis: DisArgs,
+    pub shard: Option<String>,
+    pub on_error: OnError,
+    pub threads: Option<usize>,
+    pub progress: bool,
+    pub fsync: bool,
+}
+
+/// Runs the flow stage.
+pub fn flow(args: &FlowArgs) -> Result<RunSummary, AppError> {
+    let root = Root::open(&args.root)?.with_fsync(args.fsync);
+    let shard = ShardSpec::resolve(args.shard.as_deref(), |k| std::env::var(k).ok())?;
+    let opts = RunOptions {
+        shard,
+        on_error: args.on_error,
+        threads: args.threads,
+        progress: args.progress,
+    };
+    let dis = args.dis.build()?;
+    let config = format!("{dis:?}");
+    let stage = crate::stages::flow::FlowStage::new(&root, dis, config, args.options.clone())?;
+    Ok(job::run(&root, &stage, &opts)?)
+}
+
+/// Parses a flow resolution: `N` (N x N) or `WxH`.
+pub fn parse_flow_size(s: &str) -> Result<(u32, u32), AppError> {
+    match s.parse::<u32>() {
+        Ok(n) if n > 0 => Ok((n, n)),
+        _ => parse_size(s),
+    }
+}
+
 /// Runs one SQL query over the root and formats the result; warnings go to the second value.
 pub fn sql(
     root: &str,
@@ -192,20 +231,26 @@ pub fn format_status(root: &str, stages: &[StageStatus]) -> String {
 
 /// Renders an ingest report for a terminal.
 pub fn format_ingest(r: &IngestReport) -> String {
-    let s = &r.run;
+    let mut out = format_run(&r.run);
+    if !r.missing_shards.is_empty() {
+        out.push_str(&format!(
+            "warning: {} shard files listed in dataset_info.json are not present\n",
+            r.missing_shards.len()
+        ));
+    }
+    out
+}
+
+/// One line about a stage run, and where its quarantined records went.
+pub fn format_run(s: &RunSummary) -> String {
     let mut out = format!(
         "{} {}: {} units ({} owned by shard {}), {} already done, {} run, {} failed; {} rows written, {} records quarantined in {:.2}s\n",
         s.stage, s.scope, s.units_total, s.units_owned, s.shard, s.units_skipped, s.units_run, s.units_failed, s.rows_written, s.quarantined, s.seconds
     );
     if s.quarantined > 0 || s.units_failed > 0 {
-        out.push_str(
-            "see _jobs/ingest/errors.jsonl (or `flowret sql \"SELECT * FROM job_errors\"`)\n",
-        );
-    }
-    if !r.missing_shards.is_empty() {
         out.push_str(&format!(
-            "warning: {} shard files listed in dataset_info.json are not present\n",
-            r.missing_shards.len()
+            "see _jobs/{}/errors.jsonl (or `flowret sql \"SELECT * FROM job_errors\"`)\n",
+            s.stage
         ));
     }
     out

@@ -62,7 +62,45 @@ enum Command {
         #[arg(required = true)]
         paths: Vec<PathBuf>,
     },
-    /// Run SQL over the root's tables (frames, episodes, jobs, job_errors).
+    /// Optical flow of every frame of one camera (t to min(t+k, T-1)) into the flows table.
+    Flow {
+        /// Dataset root: a local folder or file://, s3://, gs://, az:// URL.
+        #[arg(long)]
+        root: String,
+        /// Datasets to process (repeatable; default: every dataset with frames).
+        #[arg(long)]
+        dataset: Vec<String>,
+        /// Camera column (default: each dataset's primary camera).
+        #[arg(long)]
+        camera: Option<String>,
+        /// Frame gap k.
+        #[arg(long, default_value_t = flowret::stages::flow::DEFAULT_K)]
+        k: usize,
+        /// Flow resolution: N (N x N) or WxH.
+        #[arg(long, default_value_t = flowret::stages::flow::DEFAULT_SIZE.to_string())]
+        size: String,
+        /// Number format of the stored field.
+        #[arg(long, value_enum, default_value_t = flowret::stages::flow::Precision::F16)]
+        precision: flowret::stages::flow::Precision,
+        #[command(flatten)]
+        dis: app::DisArgs,
+        /// This worker's share, i/n (also from JOB_COMPLETION_INDEX/COUNT or SLURM_ARRAY_TASK_ID/COUNT).
+        #[arg(long)]
+        shard: Option<String>,
+        /// What to do with a picture that does not decode: quarantine its episode, or stop.
+        #[arg(long, value_enum, default_value_t = OnError::Skip)]
+        on_error: OnError,
+        /// Worker threads (default: every core).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Flush each committed file to disk before it becomes visible.
+        #[arg(long)]
+        fsync: bool,
+        /// Print the run summary as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Run SQL over the root's tables (frames, episodes, flows, jobs, job_errors).
     Sql {
         #[arg(long)]
         root: String,
@@ -179,6 +217,30 @@ enum Bench {
         #[arg(long)]
         threads: Option<usize>,
     },
+    /// flowret's DIS presets beside OpenCV's (the peer script) on the same resized pairs:
+    /// EPE, and pairs per second on one and two threads.
+    Flow {
+        /// Ground-truth pairs (FlyingChairs `*-img0/*-img1/*-gt.flo` or mmflow naming).
+        #[arg(long, default_value = "../shared/fixtures/flow/flyingchairs")]
+        pairs: PathBuf,
+        /// Sizes (WxH), comma-separated.
+        #[arg(long, default_value = "128x128,256x256")]
+        sizes: String,
+        /// The peer script (OpenCV DIS).
+        #[arg(long, default_value = "../shared/peers/opencv_dis.py")]
+        peer: PathBuf,
+        /// Python with opencv-python-headless for the peer.
+        #[arg(long, env = "FLOWRET_PYTHON", default_value = "python3")]
+        python: String,
+        /// Run flowret alone.
+        #[arg(long)]
+        no_peer: bool,
+        /// Timed repetitions on each side (the best is kept).
+        #[arg(long, default_value_t = 20)]
+        repeat: usize,
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
@@ -217,6 +279,43 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 println!("{}", serde_json::to_string_pretty(&report)?);
             } else {
                 print!("{}", app::format_ingest(&report));
+            }
+        }
+        Command::Flow {
+            root,
+            dataset,
+            camera,
+            k,
+            size,
+            precision,
+            dis,
+            shard,
+            on_error,
+            threads,
+            fsync,
+            json,
+        } => {
+            let args = app::FlowArgs {
+                root,
+                options: flowret::stages::flow::FlowOptions {
+                    datasets: dataset,
+                    camera,
+                    k,
+                    size: app::parse_flow_size(&size)?,
+                    precision,
+                },
+                dis,
+                shard,
+                on_error,
+                threads,
+                progress: !json,
+                fsync,
+            };
+            let run = app::flow(&args)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&run)?);
+            } else {
+                print!("{}", app::format_run(&run));
             }
         }
         Command::Sql {
@@ -326,6 +425,31 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             };
             let report = flowret::bench::ingest::run(&exe, &o).map_err(app::AppError::from)?;
             println!("{}", serde_json::to_string_pretty(&report)?);
+        }
+        Command::Bench(Bench::Flow {
+            pairs,
+            sizes,
+            peer,
+            python,
+            no_peer,
+            repeat,
+            json,
+        }) => {
+            let o = flowret::bench::flow::FlowBenchOptions {
+                pairs,
+                sizes: sizes
+                    .split(',')
+                    .map(app::parse_size)
+                    .collect::<Result<_, _>>()?,
+                peer: (!no_peer).then_some((python, peer)),
+                repeat,
+            };
+            let report = flowret::bench::flow::run(&o).map_err(app::AppError::from)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                print!("{}", flowret::bench::flow::format(&report));
+            }
         }
     }
     Ok(())

@@ -1,5 +1,6 @@
 //! Benchmarks, each run beside a peer in the same run and reported as a ratio.
 
+pub mod flow;
 pub mod ingest;
 
 /// Errors of a benchmark.

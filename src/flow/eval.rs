@@ -36,22 +36,19 @@ pub enum EvalError {
     },
 }
 
-/// Loads an image as grayscale, resized to `size` (width, height) if given.
+/// Loads an image as grayscale, resized to `size` (width, height) if given, by area
+/// averaging (as the peer's `INTER_AREA`).
 pub fn load_gray(path: &Path, size: Option<(u32, u32)>) -> Result<Gray, EvalError> {
     let img = image::open(path).map_err(|e| EvalError::Image {
         path: path.to_path_buf(),
         message: e.to_string(),
     })?;
-    let img = match size {
-        Some((w, h)) => img.resize_exact(w, h, image::imageops::FilterType::Triangle),
-        None => img,
-    };
     let rgb = img.to_rgb8();
-    Ok(Gray::from_rgb(
-        rgb.as_raw(),
-        rgb.width() as usize,
-        rgb.height() as usize,
-    ))
+    let g = Gray::from_rgb(rgb.as_raw(), rgb.width() as usize, rgb.height() as usize);
+    Ok(match size {
+        Some((w, h)) => g.resampled(w as usize, h as usize),
+        None => g,
+    })
 }
 
 /// The peer's pair naming, sorted.

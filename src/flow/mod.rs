@@ -143,6 +143,37 @@ impl Gray {
         top * (1.0 - fy) + bottom * fy
     }
 
+    /// Resampled to `w` x `h`: area averaging along an axis that shrinks (every source pixel
+    /// counts by how much of it an output pixel covers, as OpenCV's `INTER_AREA`), bilinear
+    /// along one that grows.
+    pub fn resampled(&self, w: usize, h: usize) -> Gray {
+        if (w, h) == (self.width, self.height) {
+            return self.clone();
+        }
+        let xw = axis_weights(self.width, w);
+        let yw = axis_weights(self.height, h);
+        let mut rows = vec![0.0f32; w * self.height];
+        for y in 0..self.height {
+            let src = &self.data[y * self.width..(y + 1) * self.width];
+            for (x, taps) in xw.iter().enumerate() {
+                rows[y * w + x] = taps.iter().map(|&(i, wt)| wt * src[i]).sum();
+            }
+        }
+        let mut data = vec![0.0f32; w * h];
+        for (y, taps) in yw.iter().enumerate() {
+            let out = &mut data[y * w..(y + 1) * w];
+            for &(i, wt) in taps {
+                let src = &rows[i * w..(i + 1) * w];
+                out.iter_mut().zip(src).for_each(|(o, s)| *o += wt * s);
+            }
+        }
+        Gray {
+            width: w,
+            height: h,
+            data,
+        }
+    }
+
     /// Half resolution by 2x2 averaging (odd edges clamped).
     pub fn half(&self) -> Gray {
         let (w, h) = (self.width.div_ceil(2), self.height.div_ceil(2));
@@ -162,6 +193,34 @@ impl Gray {
             data,
         }
     }
+}
+
+/// For each of `dst` output pixels along an axis of `src` pixels, the source pixels and weights
+/// (summing to 1) that make it: the covered share of each source pixel when shrinking, the two
+/// bilinear neighbours (centres aligned) when growing.
+fn axis_weights(src: usize, dst: usize) -> Vec<Vec<(usize, f32)>> {
+    if dst >= src {
+        return resample_taps(dst, src)
+            .into_iter()
+            .map(|(i0, i1, f)| vec![(i0, 1.0 - f), (i1, f)])
+            .collect();
+    }
+    let scale = src as f64 / dst as f64;
+    (0..dst)
+        .map(|d| {
+            let (start, end) = (d as f64 * scale, (d + 1) as f64 * scale);
+            let mut taps = Vec::new();
+            let mut i = start.floor() as usize;
+            while (i as f64) < end && i < src {
+                let cover = (end.min(i as f64 + 1.0) - start.max(i as f64)) / scale;
+                if cover > 0.0 {
+                    taps.push((i, cover as f32));
+                }
+                i += 1;
+            }
+            taps
+        })
+        .collect()
 }
 
 /// An optical-flow estimator: a learned one can sit behind the same trait.

@@ -99,6 +99,37 @@ pub fn image_type() -> DataType {
 /// Width of `ee_pos`.
 pub const EE_POS_WIDTH: usize = 3;
 
+/// The columns of a flows file, in order: the frame key, the camera, the effective gap, the
+/// field's size, the field (`item` is Float16 or Float32; `2 * height * width` values,
+/// row-major, `u` then `v` per pixel) and its largest and mean magnitude.
+pub fn flow_fields(item: DataType, width: u32, height: u32) -> Vec<Field> {
+    let n = 2 * width as i32 * height as i32;
+    vec![
+        Field::new("split", DataType::Utf8, false),
+        Field::new("episode_id", DataType::Utf8, false),
+        Field::new("step", DataType::UInt32, false),
+        Field::new("camera", DataType::Utf8, false),
+        Field::new("k_effective", DataType::UInt32, false),
+        Field::new("height", DataType::UInt32, false),
+        Field::new("width", DataType::UInt32, false),
+        Field::new(
+            "flow",
+            DataType::FixedSizeList(Arc::new(Field::new_list_field(item, true)), n),
+            false,
+        ),
+        Field::new("max_magnitude", DataType::Float32, false),
+        Field::new("mean_magnitude", DataType::Float32, false),
+    ]
+}
+
+/// The flows columns without the field: what an empty `flows` table shows.
+pub fn flow_key_fields() -> Vec<Field> {
+    flow_fields(DataType::Float32, 1, 1)
+        .into_iter()
+        .filter(|f| f.name() != "flow")
+        .collect()
+}
+
 /// A documented canonical column: name, type and nullability, as `schemas/*.md` lists them.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct DocumentedColumn {
@@ -179,6 +210,17 @@ pub fn documented_columns(table: &str) -> Vec<DocumentedColumn> {
             cols
         }
         "episodes" => episode_key_fields().iter().map(doc).collect(),
+        "flows" => flow_fields(DataType::Float16, 1, 1)
+            .iter()
+            .map(|f| match f.name().as_str() {
+                "flow" => DocumentedColumn {
+                    name: "flow".into(),
+                    ty: "FixedSizeList<Float16 or Float32, 2 * height * width>".into(),
+                    nullable: false,
+                },
+                _ => doc(f),
+            })
+            .collect(),
         _ => vec![],
     }
 }

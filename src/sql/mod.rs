@@ -410,6 +410,7 @@ pub async fn session(
         register_table(&ctx, root, layout::FRAMES, schema::frame_key_fields()).await?;
     warnings
         .extend(register_table(&ctx, root, layout::EPISODES, schema::episode_key_fields()).await?);
+    warnings.extend(register_table(&ctx, root, layout::FLOWS, schema::flow_key_fields()).await?);
     let LedgerTables { jobs, errors } = ledger;
     ctx.register_table(
         "jobs",

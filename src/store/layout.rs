@@ -6,6 +6,8 @@
 pub const FRAMES: &str = "frames";
 /// Folder of the episodes table.
 pub const EPISODES: &str = "episodes";
+/// Folder of the flows table.
+pub const FLOWS: &str = "flows";
 /// Folder of the job ledgers.
 pub const JOBS: &str = "_jobs";
 /// Staged files start with this, so every Parquet reader skips them (hidden files).

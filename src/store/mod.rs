@@ -52,11 +52,13 @@ pub fn runtime() -> &'static tokio::runtime::Runtime {
     })
 }
 
-/// An object under the root: its path relative to the root and its size.
+/// An object under the root: its path relative to the root, its size, and a version that
+/// changes when it is rewritten (the store's ETag, else its modification time).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ObjectInfo {
     pub rel: String,
     pub size: u64,
+    pub version: String,
 }
 
 /// A dataset root.
@@ -270,6 +272,10 @@ impl Root {
                     .map_ok(|m| ObjectInfo {
                         rel: self.rel_of(&m.location),
                         size: m.size,
+                        version: m
+                            .e_tag
+                            .clone()
+                            .unwrap_or_else(|| m.last_modified.to_rfc3339()),
                     })
                     .try_collect(),
             )
