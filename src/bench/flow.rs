@@ -37,7 +37,7 @@ pub struct FlowBenchRow {
     pub pairs_per_s_2_threads: f64,
 }
 
-/// A flowret preset against the fastest peer preset of equal or worse accuracy.
+/// A flowret preset against the peer preset that just matches its accuracy.
 #[derive(Debug, Clone, Serialize)]
 pub struct FlowBenchMatch {
     pub width: u32,
@@ -167,8 +167,8 @@ pub fn run(o: &FlowBenchOptions) -> Result<FlowBenchReport, BenchError> {
     })
 }
 
-/// For each flowret row, the fastest (one thread) peer row of the same size whose EPE is equal
-/// or worse.
+/// For each flowret row, the peer row of the same size closest in accuracy among those whose
+/// EPE is equal or worse (the peer setting that just matches it).
 fn matches(rows: &[FlowBenchRow]) -> Vec<FlowBenchMatch> {
     let ours = rows.iter().filter(|r| r.estimator.starts_with("flowret"));
     ours.filter_map(|r| {
@@ -179,7 +179,11 @@ fn matches(rows: &[FlowBenchRow]) -> Vec<FlowBenchMatch> {
                 !p.estimator.starts_with("flowret") && (p.width, p.height) == (r.width, r.height)
             })
             .filter(|p| p.mean_epe.is_some_and(|e| e >= epe))
-            .max_by(|a, b| a.pairs_per_s_1_thread.total_cmp(&b.pairs_per_s_1_thread));
+            .min_by(|a, b| {
+                a.mean_epe
+                    .unwrap_or(f64::INFINITY)
+                    .total_cmp(&b.mean_epe.unwrap_or(f64::INFINITY))
+            });
         Some(FlowBenchMatch {
             width: r.width,
             height: r.height,
@@ -214,7 +218,7 @@ pub fn format(r: &FlowBenchReport) -> String {
             row.pairs_per_s_2_threads
         ));
     }
-    out.push_str("\nflowret preset vs the fastest OpenCV preset of equal or worse EPE:\n");
+    out.push_str("\nflowret preset vs the closest OpenCV preset of equal or worse EPE:\n");
     for m in &r.matches {
         match (
             &m.peer_preset,
@@ -233,7 +237,7 @@ pub fn format(r: &FlowBenchReport) -> String {
                 r2
             )),
             _ => out.push_str(&format!(
-                "  {}x{} {:<9} EPE {:.3}: more accurate than every OpenCV preset\n",
+                "  {}x{} {:<9} EPE {:.3}: every OpenCV preset is more accurate\n",
                 m.width, m.height, m.flowret_preset, m.flowret_epe
             )),
         }

@@ -19,7 +19,7 @@ pub const STRIDE: usize = 4;
 /// Gauss-Newton iterations per patch (DIS's default 16).
 pub const ITERATIONS: usize = 16;
 /// The pyramid stops once the smaller side would drop below this.
-pub const COARSEST_SIDE: usize = 16;
+pub const COARSEST_SIDE: usize = 24;
 /// Pyramid level the search stops at by default (0 is full resolution).
 pub const FINEST_LEVEL: usize = 1;
 /// Finest level of [`Dis::fast`].
@@ -32,6 +32,9 @@ const MIN_INSIDE: f32 = 0.5;
 /// Densification weight of a patch that sends a pixel outside the second image: small, so
 /// patches that can see the pixel's match decide, but non-zero, so every pixel gets a flow.
 const OUTSIDE_WEIGHT: f32 = 1e-3;
+/// Border around each level's second image beyond one patch, in pixels: displacements that
+/// leave the image by up to a patch and this much are still sampled by the fast loop.
+const BORDER_MARGIN: usize = 4;
 /// Gauss-Newton stops once a step is shorter than this (pixels, squared).
 const CONVERGED_STEP2: f32 = 1e-4;
 
@@ -106,33 +109,98 @@ fn origins(len: usize, patch: usize, stride: usize) -> Vec<usize> {
     v
 }
 
-/// Samples `b` at the patch `(x0, y0)` shifted by `(u, v)` into `out` when the whole patch
-/// lands inside `b` (returns false, writing nothing, otherwise). One bilinear weight set
-/// serves the whole patch, since the shift is the same for every pixel.
-#[inline(always)]
-fn warp_inside(b: &Gray, x0: usize, y0: usize, p: usize, u: f32, v: f32, out: &mut [f32]) -> bool {
-    let (w, h) = (b.width, b.height);
-    let (fx, fy) = (u.floor(), v.floor());
-    let (ax, ay) = (u - fx, v - fy);
-    let (ix, iy) = (x0 as i64 + fx as i64, y0 as i64 + fy as i64);
-    if ix < 0 || iy < 0 || ix + p as i64 >= w as i64 || iy + p as i64 >= h as i64 {
-        return false;
-    }
-    let (w00, w10, w01, w11) = (
-        (1.0 - ax) * (1.0 - ay),
-        ax * (1.0 - ay),
-        (1.0 - ax) * ay,
-        ax * ay,
-    );
-    let (ix, iy) = (ix as usize, iy as usize);
-    for (r, o) in out.chunks_exact_mut(p).take(p).enumerate() {
-        let top = &b.data[(iy + r) * w + ix..(iy + r) * w + ix + p + 1];
-        let bottom = &b.data[(iy + r + 1) * w + ix..(iy + r + 1) * w + ix + p + 1];
-        for c in 0..p {
-            o[c] = w00 * top[c] + w10 * top[c + 1] + w01 * bottom[c] + w11 * bottom[c + 1];
+/// A level's second image with a border of replicated pixels, so patches displaced across the
+/// edge are still sampled by the branch-free loop; which samples fall inside the image proper
+/// is a rectangle of the patch, computed rather than tested per pixel.
+struct Bordered {
+    w: usize,
+    h: usize,
+    pad: usize,
+    stride: usize,
+    rows: usize,
+    data: Vec<f32>,
+}
+
+impl Bordered {
+    fn new(b: &Gray, pad: usize) -> Self {
+        let (stride, rows) = (b.width + 2 * pad, b.height + 2 * pad);
+        let mut data = Vec::with_capacity(stride * rows);
+        for y in 0..rows {
+            let sy = y.saturating_sub(pad).min(b.height - 1);
+            let row = &b.data[sy * b.width..(sy + 1) * b.width];
+            data.extend(std::iter::repeat_n(row[0], pad));
+            data.extend_from_slice(row);
+            data.extend(std::iter::repeat_n(row[b.width - 1], pad));
+        }
+        Bordered {
+            w: b.width,
+            h: b.height,
+            pad,
+            stride,
+            rows,
+            data,
         }
     }
-    true
+
+    /// Bilinear samples of the patch at `(x0, y0)` shifted by `(u, v)` into `out`; false
+    /// (nothing written) when the shift leaves even the border. One weight set serves the whole
+    /// patch, since the shift is the same for every pixel.
+    #[inline(always)]
+    fn patch(&self, x0: usize, y0: usize, p: usize, u: f32, v: f32, out: &mut [f32]) -> bool {
+        let (fx, fy) = (u.floor(), v.floor());
+        let (ax, ay) = (u - fx, v - fy);
+        let pad = self.pad as i64;
+        let (ix, iy) = (x0 as i64 + fx as i64 + pad, y0 as i64 + fy as i64 + pad);
+        if ix < 0
+            || iy < 0
+            || ix + p as i64 >= self.stride as i64
+            || iy + p as i64 >= self.rows as i64
+        {
+            return false;
+        }
+        let (w00, w10, w01, w11) = (
+            (1.0 - ax) * (1.0 - ay),
+            ax * (1.0 - ay),
+            (1.0 - ax) * ay,
+            ax * ay,
+        );
+        let (ix, iy, s) = (ix as usize, iy as usize, self.stride);
+        for (r, o) in out.chunks_exact_mut(p).take(p).enumerate() {
+            let top = &self.data[(iy + r) * s + ix..(iy + r) * s + ix + p + 1];
+            let bottom = &self.data[(iy + r + 1) * s + ix..(iy + r + 1) * s + ix + p + 1];
+            for c in 0..p {
+                o[c] = w00 * top[c] + w10 * top[c + 1] + w01 * bottom[c] + w11 * bottom[c + 1];
+            }
+        }
+        true
+    }
+
+    /// The half-open column and row ranges of the patch whose samples lie inside the image.
+    #[inline(always)]
+    fn inside(&self, x0: usize, y0: usize, p: usize, u: f32, v: f32) -> [(usize, usize); 2] {
+        let range = |o: usize, d: f32, len: usize| {
+            // Sample i sits at o + i + d, inside when 0 <= o + i + d <= len - 1; negative
+            // bounds saturate to 0 in the casts.
+            let lo = (-(o as f32) - d).ceil().max(0.0) as usize;
+            let hi = (((len - 1) as f32 - o as f32 - d).floor() + 1.0).max(0.0) as usize;
+            (lo.min(p), hi.min(p).max(lo.min(p)))
+        };
+        [range(x0, u, self.w), range(y0, v, self.h)]
+    }
+
+    /// The patch sampled into `out` when every sample lies inside the image.
+    #[inline(always)]
+    fn patch_inside(
+        &self,
+        x0: usize,
+        y0: usize,
+        p: usize,
+        u: f32,
+        v: f32,
+        out: &mut [f32],
+    ) -> bool {
+        self.inside(x0, y0, p, u, v) == [(0, p), (0, p)] && self.patch(x0, y0, p, u, v, out)
+    }
 }
 
 /// Samples `b` at the patch `(x0, y0)` shifted by `(u, v)` into `out`, marking in `valid` the
@@ -140,6 +208,7 @@ fn warp_inside(b: &Gray, x0: usize, y0: usize, p: usize, u: f32, v: f32, out: &m
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn warp(
+    bp: &Bordered,
     b: &Gray,
     x0: usize,
     y0: usize,
@@ -149,9 +218,15 @@ fn warp(
     out: &mut [f32],
     valid: &mut [bool],
 ) -> usize {
-    if warp_inside(b, x0, y0, p, u, v, out) {
-        valid.iter_mut().for_each(|x| *x = true);
-        return p * p;
+    if bp.patch(x0, y0, p, u, v, out) {
+        let [(c0, c1), (r0, r1)] = bp.inside(x0, y0, p, u, v);
+        for (r, row) in valid.chunks_exact_mut(p).take(p).enumerate() {
+            let in_row = (r0..r1).contains(&r);
+            for (c, m) in row.iter_mut().enumerate() {
+                *m = in_row && (c0..c1).contains(&c);
+            }
+        }
+        return (c1 - c0) * (r1 - r0);
     }
     let (w, h) = (b.width, b.height);
     let mut k = 0;
@@ -212,8 +287,18 @@ impl Scratch {
 
     /// Cost of displacement `(u, v)` for the patch whose template is loaded.
     #[inline(always)]
-    fn cost(&mut self, b: &Gray, x0: usize, y0: usize, p: usize, u: f32, v: f32) -> f32 {
-        let k = warp(b, x0, y0, p, u, v, &mut self.warped, &mut self.valid);
+    #[allow(clippy::too_many_arguments)]
+    fn cost(
+        &mut self,
+        bp: &Bordered,
+        b: &Gray,
+        x0: usize,
+        y0: usize,
+        p: usize,
+        u: f32,
+        v: f32,
+    ) -> f32 {
+        let k = warp(bp, b, x0, y0, p, u, v, &mut self.warped, &mut self.valid);
         match_cost(&self.t, &self.warped, &self.valid, k)
             .map(|c| c.0)
             .unwrap_or(f32::INFINITY)
@@ -227,6 +312,7 @@ impl Dis {
         let (w, h) = (a.width, a.height);
         let p = self.patch.min(w).min(h);
         let (gx, gy) = gradients(a);
+        let bp = Bordered::new(b, p + BORDER_MARGIN);
         let xs = origins(w, p, self.stride);
         let ys = origins(h, p, self.stride);
         let n = (p * p) as f32;
@@ -255,12 +341,12 @@ impl Dis {
                 let det = hxx * hyy - hxy * hxy;
                 let (mut u, mut v) = (init.uv[c], init.uv[c + 1]);
                 if det > MIN_DET * n * n {
-                    let best = s.cost(b, x0, y0, p, u, v);
+                    let best = s.cost(&bp, b, x0, y0, p, u, v);
                     let (u0, v0) = (u, v);
                     for _ in 0..self.iterations {
                         // The template gradients sum to zero, so both means drop out of the
                         // step wherever the whole patch is inside `b`.
-                        let (bx, by) = if warp_inside(b, x0, y0, p, u, v, &mut s.warped) {
+                        let (bx, by) = if bp.patch_inside(x0, y0, p, u, v, &mut s.warped) {
                             let (mut bx, mut by) = (0.0f32, 0.0f32);
                             for i in 0..p * p {
                                 let r = s.warped[i] - s.t[i];
@@ -269,7 +355,7 @@ impl Dis {
                             }
                             (bx, by)
                         } else {
-                            let k = warp(b, x0, y0, p, u, v, &mut s.warped, &mut s.valid);
+                            let k = warp(&bp, b, x0, y0, p, u, v, &mut s.warped, &mut s.valid);
                             let Some((_, mb, mt)) = match_cost(&s.t, &s.warped, &s.valid, k) else {
                                 break;
                             };
@@ -291,7 +377,7 @@ impl Dis {
                         }
                     }
                     // Keep the starting point when the search made the match worse.
-                    if s.cost(b, x0, y0, p, u, v) > best {
+                    if s.cost(&bp, b, x0, y0, p, u, v) > best {
                         u = u0;
                         v = v0;
                     }
@@ -304,7 +390,7 @@ impl Dis {
         let mut acc = vec![0.0f32; w * h * 2];
         let mut wsum = vec![0.0f32; w * h];
         for &(x0, y0, u, v) in &patches {
-            warp(b, x0, y0, p, u, v, &mut s.warped, &mut s.valid);
+            warp(&bp, b, x0, y0, p, u, v, &mut s.warped, &mut s.valid);
             for r in 0..p {
                 for q in 0..p {
                     let i = (y0 + r) * w + x0 + q;

@@ -50,6 +50,8 @@ impl FlowField {
         let yt = resample_taps(h, self.height);
         let mut out = FlowField::zeros(w, h);
         let known = |u: f32| u.abs() < flo::UNKNOWN_FLOW;
+        // Estimates never hold unknown values; only ground truth pays for the tap checks.
+        let all_known = self.uv.iter().all(|&u| known(u));
         for (y, &(y0, y1, fy)) in yt.iter().enumerate() {
             let (r0, r1) = (
                 &self.uv[2 * y0 * self.width..],
@@ -67,6 +69,9 @@ impl FlowField {
                     let top = taps[0] + fx * (taps[1] - taps[0]);
                     let bottom = taps[2] + fx * (taps[3] - taps[2]);
                     o[c] = (top + fy * (bottom - top)) * if c == 0 { sx } else { sy };
+                }
+                if all_known {
+                    continue;
                 }
                 // Unknown truth stays unknown: any tap that carries weight marks the sample.
                 let tap = |r: &[f32], x: usize, wt: f32| {
