@@ -179,6 +179,127 @@ pub fn flow(args: &FlowArgs) -> Result<RunSummary, AppError> {
     Ok(job::run(&root, &stage, &opts)?)
 }
 
+/// `flowret flow-vis`: one stored flow as a PNG of four panels side by side: frame `t`, frame
+/// `t + k_effective` (both at the flow resolution), the flow's Middlebury colours laid over
+/// frame `t`, and the colours alone. Returns the PNG's width and height.
+pub fn flow_vis(
+    root: &str,
+    dataset: &str,
+    episode_id: &str,
+    step: u32,
+    out: &std::path::Path,
+) -> Result<(u32, u32), AppError> {
+    use arrow::array::{Array, AsArray};
+    let root = Root::open(root)?;
+    let ledger = sql::ledger_tables(&root)?;
+    let lit = |s: &str| format!("'{}'", s.replace('\'', "''"));
+    let vis_err = |m: String| AppError::Estimator(format!("flow-vis: {m}"));
+    let frames = crate::store::runtime()
+        .block_on(async { Ok::<_, sql::SqlError>(sql::session(&root, ledger).await?.0) })?;
+    let batches = crate::store::runtime().block_on(sql::query(
+        &frames,
+        &format!(
+            "SELECT camera, k_effective, width, height, flow FROM flows \
+             WHERE dataset = {} AND episode_id = {} AND step = {step}",
+            lit(dataset),
+            lit(episode_id)
+        ),
+    ))?;
+    let row = batches.iter().find(|b| b.num_rows() > 0).ok_or_else(|| {
+        vis_err(format!(
+            "no flow for dataset {dataset} episode {episode_id} step {step}"
+        ))
+    })?;
+    let camera = row.column(0).as_string::<i32>().value(0).to_string();
+    let gap = row
+        .column(1)
+        .as_primitive::<arrow::datatypes::UInt32Type>()
+        .value(0);
+    let w = row
+        .column(2)
+        .as_primitive::<arrow::datatypes::UInt32Type>()
+        .value(0);
+    let h = row
+        .column(3)
+        .as_primitive::<arrow::datatypes::UInt32Type>()
+        .value(0);
+    let list = row.column(4).as_fixed_size_list().value(0);
+    let uv: Vec<f32> = match list.data_type() {
+        arrow::datatypes::DataType::Float16 => list
+            .as_primitive::<arrow::datatypes::Float16Type>()
+            .values()
+            .iter()
+            .map(|v| v.to_f32())
+            .collect(),
+        _ => list
+            .as_primitive::<arrow::datatypes::Float32Type>()
+            .values()
+            .to_vec(),
+    };
+    let field = crate::flow::FlowField {
+        width: w as usize,
+        height: h as usize,
+        uv,
+    };
+    let pictures = crate::store::runtime().block_on(sql::query(
+        &frames,
+        &format!(
+            "SELECT step, \"{camera}\" FROM frames WHERE dataset = {} AND episode_id = {} AND step IN ({step}, {}) ORDER BY step",
+            lit(dataset),
+            lit(episode_id),
+            step + gap
+        ),
+    ))?;
+    let mut rgb: Vec<Vec<u8>> = Vec::new();
+    for b in &pictures {
+        let images = b.column(1).as_struct();
+        let bytes = images
+            .column_by_name("bytes")
+            .ok_or_else(|| vis_err(format!("camera {camera} has no bytes")))?
+            .as_binary::<i32>();
+        for i in 0..b.num_rows() {
+            let img = image::load_from_memory(bytes.value(i))
+                .map_err(|e| vis_err(format!("episode {episode_id}: {camera}: {e}")))?
+                .resize_exact(w, h, image::imageops::FilterType::Triangle)
+                .to_rgb8();
+            rgb.push(img.into_raw());
+        }
+    }
+    if gap == 0 {
+        rgb.push(rgb.first().cloned().unwrap_or_default());
+    }
+    if rgb.len() != 2 {
+        return Err(vis_err(format!(
+            "frames of episode {episode_id} steps {step} and {} not found",
+            step + gap
+        )));
+    }
+    let panels = [
+        rgb[0].clone(),
+        rgb[1].clone(),
+        crate::flow::vis::overlay(&rgb[0], &field),
+        crate::flow::vis::colorize(&field),
+    ];
+    let (pw, ph) = (w as usize * panels.len(), h as usize);
+    let mut sheet = vec![0u8; pw * ph * 3];
+    for (k, p) in panels.iter().enumerate() {
+        for y in 0..ph {
+            let src = &p[y * w as usize * 3..(y + 1) * w as usize * 3];
+            let dst = (y * pw + k * w as usize) * 3;
+            sheet[dst..dst + src.len()].copy_from_slice(src);
+        }
+    }
+    image::save_buffer(
+        out,
+        &sheet,
+        pw as u32,
+        ph as u32,
+        image::ExtendedColorType::Rgb8,
+    )
+    .map_err(|e| vis_err(format!("{}: {e}", out.display())))?;
+    Ok((pw as u32, ph as u32))
+}
+
 /// Parses a flow resolution: `N` (N x N) or `WxH`.
 pub fn parse_flow_size(s: &str) -> Result<(u32, u32), AppError> {
     match s.parse::<u32>() {

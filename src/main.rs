@@ -167,6 +167,19 @@ enum Command {
         #[command(flatten)]
         dis: app::DisArgs,
     },
+    /// One stored flow as a PNG: frame t, frame t+k, the flow laid over frame t, the flow alone.
+    FlowVis {
+        #[arg(long)]
+        root: String,
+        #[arg(long)]
+        dataset: String,
+        #[arg(long)]
+        episode_id: String,
+        #[arg(long)]
+        step: u32,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Accuracy (mean EPE) and speed on ground-truth pairs, in the peer script's JSON fields.
     FlowEval {
         #[arg(long)]
@@ -387,6 +400,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let f = flowret::flow::eval::flow_pair(&dis, &a, &b, &out, png.as_deref(), size)
                 .map_err(app::AppError::from)?;
             println!("wrote {} ({}x{})", out.display(), f.width, f.height);
+        }
+        Command::FlowVis {
+            root,
+            dataset,
+            episode_id,
+            step,
+            out,
+        } => {
+            let (w, h) = app::flow_vis(&root, &dataset, &episode_id, step, &out)?;
+            println!("wrote {} ({w}x{h})", out.display());
         }
         Command::FlowEval {
             pairs,

@@ -188,3 +188,151 @@ fn libero_copy_of_the_target_set_matches_the_rlds_one_pixel_for_pixel() {
         "actions and ee_pos agree too: {q}"
     );
 }
+
+/// Flow of the peg world's transport phase follows the nut: the mean flow over the nut's
+/// pixels is its displacement in the state, and the static table around it stays at zero.
+/// `k = 2`: peg world moves up to 5% of the frame a step, so at `k = 8` the 18-pixel nut
+/// travels 40 pixels, beyond what DIS (ours or OpenCV's, measured) can follow; at `k = 2` its
+/// motion matches what real robots show at `k = 8`.
+#[test]
+fn transport_flow_follows_the_nut() {
+    use arrow::array::AsArray;
+    use flowret::sim::world::NUT_HALF;
+    const K: u32 = 2;
+    let tmp = tempfile::tempdir().unwrap();
+    let src = tmp.path().join("src");
+    demo_data(&src, "small", "0");
+    let root = tmp.path().join("root");
+    ingest_json(&root, "target", &[], &[&src.join("peg_world_target/1.0.0")]);
+    run_ok(&[
+        "flow",
+        "--root",
+        root.to_str().unwrap(),
+        "--k",
+        &K.to_string(),
+    ]);
+    let csv = sql_csv(
+        &root,
+        &format!(
+            "SELECT f.episode_id, f.step, f.state[5], f.state[6], f.state[7], n.state[5], n.state[6], \
+                    f.state[1], f.state[2], n.state[1], n.state[2] \
+             FROM frames f JOIN frames n ON n.episode_id = f.episode_id AND n.step = f.step + {K} \
+             WHERE f.\"steps/label_phase\" = 'transport' AND n.\"steps/label_phase\" = 'transport' ORDER BY 1, 2"
+        ),
+    );
+    let flows = read_table(&root, "flows", "target");
+    let ids = flows
+        .column_by_name("episode_id")
+        .unwrap()
+        .as_string::<i32>();
+    let steps = flows
+        .column_by_name("step")
+        .unwrap()
+        .as_primitive::<arrow::datatypes::UInt32Type>();
+    let field = flows.column_by_name("flow").unwrap().as_fixed_size_list();
+    let n = 128usize;
+    let (mut rel_errors, mut background) = (Vec::new(), Vec::new());
+    let (mut cosines, mut ratios) = (Vec::new(), Vec::new());
+    for line in csv.lines().skip(1) {
+        let c: Vec<&str> = line.split(',').collect();
+        let v: Vec<f32> = c[2..].iter().map(|x| x.parse().unwrap()).collect();
+        let (nut, angle, nut_next) = ((v[0], v[1]), v[2], (v[3], v[4]));
+        let (grip, grip_next) = ((v[5], v[6]), (v[7], v[8]));
+        let row = (0..flows.num_rows())
+            .find(|&r| ids.value(r) == c[0] && steps.value(r) == c[1].parse::<u32>().unwrap())
+            .expect("a flow row for every frame");
+        let uv: Vec<f32> = field
+            .value(row)
+            .as_primitive::<arrow::datatypes::Float16Type>()
+            .values()
+            .iter()
+            .map(|x| x.to_f32())
+            .collect();
+        let (ca, sa) = (angle.cos(), angle.sin());
+        let (mut sum, mut count) = ((0.0f32, 0.0f32), 0.0f32);
+        let (mut bg_sum, mut bg_count) = (0.0f32, 0.0f32);
+        for py in 0..n {
+            for px in 0..n {
+                let (x, y) = ((px as f32 + 0.5) / n as f32, (py as f32 + 0.5) / n as f32);
+                let (rx, ry) = (x - nut.0, y - nut.1);
+                let m = (ca * rx + sa * ry).abs().max((-sa * rx + ca * ry).abs());
+                let i = 2 * (py * n + px);
+                if m < NUT_HALF && m > NUT_HALF * 0.45 {
+                    sum = (sum.0 + uv[i], sum.1 + uv[i + 1]);
+                    count += 1.0;
+                }
+                let far = |p: (f32, f32)| ((x - p.0).powi(2) + (y - p.1).powi(2)).sqrt() > 0.3;
+                if far(nut) && far(nut_next) && far(grip) && far(grip_next) {
+                    bg_sum += (uv[i] * uv[i] + uv[i + 1] * uv[i + 1]).sqrt();
+                    bg_count += 1.0;
+                }
+            }
+        }
+        let mean = (sum.0 / count, sum.1 / count);
+        let want = (
+            (nut_next.0 - nut.0) * n as f32,
+            (nut_next.1 - nut.1) * n as f32,
+        );
+        let norm = (want.0.powi(2) + want.1.powi(2)).sqrt();
+        if norm > 1.0 {
+            let err = ((mean.0 - want.0).powi(2) + (mean.1 - want.1).powi(2)).sqrt();
+            rel_errors.push(err / norm);
+            let got = (mean.0.powi(2) + mean.1.powi(2)).sqrt().max(1e-6);
+            cosines.push((mean.0 * want.0 + mean.1 * want.1) / (got * norm));
+            ratios.push(got / norm);
+        }
+        if bg_count > 0.0 {
+            background.push(bg_sum / bg_count);
+        }
+    }
+    assert!(
+        rel_errors.len() >= 20,
+        "{} moving transport frames",
+        rel_errors.len()
+    );
+    let median = |v: &mut Vec<f32>| {
+        v.sort_by(f32::total_cmp);
+        v[v.len() / 2]
+    };
+    let (err, cos, ratio) = (
+        median(&mut rel_errors),
+        median(&mut cosines),
+        median(&mut ratios),
+    );
+    let bg = background.iter().sum::<f32>() / background.len() as f32;
+    eprintln!(
+        "transport over {} frames, medians: direction cosine {cos:.3}, speed ratio {ratio:.3}, \
+         relative error {err:.3}; static table {bg:.3} px",
+        rel_errors.len()
+    );
+    // The nut's flow points where the nut goes; DIS underestimates its speed (patches mix the
+    // small ring with the static striped table), hence the loose bound on the ratio.
+    assert!(cos > 0.9, "median direction cosine {cos}");
+    assert!(ratio > 0.3, "median speed ratio {ratio}");
+    assert!(bg < 0.25, "static table moves {bg} px on average");
+
+    let png = tmp.path().join("transport.png");
+    let (episode, step) = csv
+        .lines()
+        .nth(1 + rel_errors.len() / 2)
+        .map(|l| {
+            let c: Vec<&str> = l.split(',').collect();
+            (c[0].to_string(), c[1].to_string())
+        })
+        .unwrap();
+    run_ok(&[
+        "flow-vis",
+        "--root",
+        root.to_str().unwrap(),
+        "--dataset",
+        "target",
+        "--episode-id",
+        &episode,
+        "--step",
+        &step,
+        "--out",
+        png.to_str().unwrap(),
+    ]);
+    let img = image::open(&png).unwrap();
+    assert_eq!((img.width(), img.height()), (4 * 128, 128));
+}

@@ -60,3 +60,37 @@ pub fn colorize(f: &FlowField) -> Vec<u8> {
     }
     out
 }
+
+/// Share of the flow colour over the frame where the motion is the field's largest; static
+/// pixels show the frame as it is.
+const OVERLAY_MAX_ALPHA: f32 = 0.85;
+
+/// The field's Middlebury colours laid over a frame (RGB bytes of the field's size): each pixel
+/// blends towards its flow colour in proportion to its motion, so what moves is coloured by
+/// direction and the scene around it stays readable.
+pub fn overlay(frame_rgb: &[u8], f: &FlowField) -> Vec<u8> {
+    let colours = colorize(f);
+    let mags: Vec<f32> =
+        f.uv.chunks_exact(2)
+            .map(|p| (p[0] * p[0] + p[1] * p[1]).sqrt())
+            .collect();
+    let max = mags
+        .iter()
+        .copied()
+        .filter(|m| m.is_finite())
+        .fold(0.0f32, f32::max)
+        .max(1e-6);
+    let mut out = Vec::with_capacity(colours.len());
+    for (i, m) in mags.iter().enumerate() {
+        let a = if m.is_finite() {
+            OVERLAY_MAX_ALPHA * (m / max).min(1.0)
+        } else {
+            0.0
+        };
+        for c in 0..3 {
+            let (bg, fg) = (frame_rgb[3 * i + c] as f32, colours[3 * i + c] as f32);
+            out.push((bg + a * (fg - bg)).round() as u8);
+        }
+    }
+    out
+}
