@@ -38,6 +38,61 @@ pub struct Pipeline {
     /// Ingest jobs, in order.
     #[serde(default)]
     pub ingest: Vec<Ingest>,
+    /// Flow jobs, in order, after every ingest.
+    #[serde(default)]
+    pub flow: Vec<Flow>,
+}
+
+/// A `[[flow]]` table: `flowret flow` with its options.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Flow {
+    /// Datasets (default: every dataset with frames).
+    #[serde(default)]
+    pub datasets: Vec<String>,
+    pub camera: Option<String>,
+    #[serde(default = "default_k")]
+    pub k: usize,
+    /// `N` or `WxH`.
+    #[serde(default = "default_flow_size")]
+    pub size: String,
+    #[serde(default = "default_precision")]
+    pub precision: PrecisionName,
+    #[serde(default = "default_preset")]
+    pub preset: PresetName,
+}
+
+/// `f16` or `f32`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PrecisionName {
+    F16,
+    F32,
+}
+
+/// `fast`, `default` or `accurate`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PresetName {
+    Fast,
+    Default,
+    Accurate,
+}
+
+fn default_k() -> usize {
+    crate::stages::flow::DEFAULT_K
+}
+
+fn default_flow_size() -> String {
+    crate::stages::flow::DEFAULT_SIZE.to_string()
+}
+
+fn default_precision() -> PrecisionName {
+    PrecisionName::F16
+}
+
+fn default_preset() -> PresetName {
+    PresetName::Default
 }
 
 /// Generators of source data.
@@ -195,6 +250,39 @@ pub fn run(pipeline: &Pipeline, file: &Path, root: Option<&str>) -> Result<Strin
         };
         out.push_str(&app::format_ingest(&app::ingest(&args)?));
     }
+    for f in &pipeline.flow {
+        let args = app::FlowArgs {
+            root: root.clone(),
+            options: crate::stages::flow::FlowOptions {
+                datasets: f.datasets.clone(),
+                camera: f.camera.clone(),
+                k: f.k,
+                size: app::parse_flow_size(&f.size)?,
+                precision: match f.precision {
+                    PrecisionName::F16 => crate::stages::flow::Precision::F16,
+                    PrecisionName::F32 => crate::stages::flow::Precision::F32,
+                },
+            },
+            dis: app::DisArgs {
+                preset: match f.preset {
+                    PresetName::Fast => app::DisPreset::Fast,
+                    PresetName::Default => app::DisPreset::Default,
+                    PresetName::Accurate => app::DisPreset::Accurate,
+                },
+                finest_level: None,
+                patch: None,
+                stride: None,
+                iterations: None,
+                refine_iterations: None,
+            },
+            shard: None,
+            on_error: OnError::Skip,
+            threads: None,
+            progress: true,
+            fsync: false,
+        };
+        out.push_str(&app::format_run(&app::flow(&args)?));
+    }
     Ok(out)
 }
 
@@ -206,6 +294,7 @@ mod tests {
     fn the_shipped_demo_pipeline_parses() {
         let p = Pipeline::parse(DEMO_PIPELINE, Path::new("pipelines/demo.toml")).unwrap();
         assert_eq!(p.ingest.len(), 2);
+        assert_eq!(p.flow.len(), 1);
         assert_eq!(p.generate[0].kind, GeneratorKind::PegWorld);
     }
 
