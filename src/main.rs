@@ -80,7 +80,7 @@ enum Command {
         #[arg(long, default_value_t = flowret::stages::flow::DEFAULT_SIZE.to_string())]
         size: String,
         /// Number format of the stored field.
-        #[arg(long, value_enum, default_value_t = flowret::stages::flow::Precision::F16)]
+        #[arg(long, value_enum, default_value_t = flowret::stages::flow::Precision::F32)]
         precision: flowret::stages::flow::Precision,
         #[command(flatten)]
         dis: app::DisArgs,

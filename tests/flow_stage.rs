@@ -86,7 +86,8 @@ fn every_bridge_frame_gets_one_flow_with_the_clipped_gap() {
     let Some(root) = bridge_root(tmp.path()) else {
         return;
     };
-    let s = flow_json(&root, &[]);
+    // Half precision here (the default is f32, used by the other tests).
+    let s = flow_json(&root, &["--precision", "f16"]);
     assert_eq!(s["units_run"], 2, "{s}");
     assert_eq!(s["rows_written"], 500);
     // One flow row per frame, joined on the frame key, with k_effective = min(k, T-1-t).
@@ -125,7 +126,7 @@ fn every_bridge_frame_gets_one_flow_with_the_clipped_gap() {
     assert!(row[1].parse::<u64>().unwrap() >= 90, "{csv}");
     assert_eq!(&row[2..], ["true", "true"], "{csv}");
 
-    // The stored field is what the estimator gives for that pair, in f16.
+    // The stored field is f16, as asked.
     let batch = read_table(&root, "flows", "bridge");
     let flow = batch.column_by_name("flow").unwrap().as_fixed_size_list();
     assert_eq!(flow.value_length(), 2 * 128 * 128);
@@ -134,7 +135,7 @@ fn every_bridge_frame_gets_one_flow_with_the_clipped_gap() {
         &arrow::datatypes::DataType::Float16
     );
 
-    let again = flow_json(&root, &[]);
+    let again = flow_json(&root, &["--precision", "f16"]);
     assert_eq!(again["units_run"], 0);
     assert_eq!(again["units_skipped"], 2);
 
@@ -160,6 +161,9 @@ fn every_bridge_frame_gets_one_flow_with_the_clipped_gap() {
             String::from_utf8_lossy(&out.stderr)
         );
     }
+    // Another precision is another configuration: every unit runs again.
+    let f32 = flow_json(&root, &[]);
+    assert_eq!(f32["units_run"], 2);
 }
 
 #[test]

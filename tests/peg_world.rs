@@ -243,11 +243,9 @@ fn transport_flow_follows_the_nut() {
             .expect("a flow row for every frame");
         let uv: Vec<f32> = field
             .value(row)
-            .as_primitive::<arrow::datatypes::Float16Type>()
+            .as_primitive::<arrow::datatypes::Float32Type>()
             .values()
-            .iter()
-            .map(|x| x.to_f32())
-            .collect();
+            .to_vec();
         let (ca, sa) = (angle.cos(), angle.sin());
         let (mut sum, mut count) = ((0.0f32, 0.0f32), 0.0f32);
         let (mut bg_sum, mut bg_count) = (0.0f32, 0.0f32);

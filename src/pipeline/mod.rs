@@ -88,7 +88,7 @@ fn default_flow_size() -> String {
 }
 
 fn default_precision() -> PrecisionName {
-    PrecisionName::F16
+    PrecisionName::F32
 }
 
 fn default_preset() -> PresetName {

@@ -39,6 +39,9 @@ pub const FLOW_OUTPUT_VERSION: u32 = 1;
 pub const DEFAULT_K: usize = 8;
 /// Flow resolution of FlowRetrieval (fields stored at 128x128, method.md stage 1).
 pub const DEFAULT_SIZE: u32 = 128;
+/// Memory the Parquet writer holds per pending f16 value (a `ByteArray` of 2 bytes with its
+/// shared-buffer handle), for sizing row groups.
+const F16_WRITER_BYTES_PER_VALUE: usize = 32;
 /// Rows read from a frames file per batch (one batch of encoded pictures in memory at a time).
 const READ_BATCH_ROWS: usize = 256;
 
@@ -46,10 +49,10 @@ const READ_BATCH_ROWS: usize = 256;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Precision {
-    /// IEEE half precision: 3 significant digits, a quarter pixel of resolution up to 512 px
-    /// displacements; half the storage.
+    /// IEEE half precision: half the storage (steps of 1/32 px below 64 px of motion); slower
+    /// to write (Parquet stores it as 2-byte fixed-length byte arrays).
     F16,
-    /// Single precision.
+    /// Single precision (the default): exact, fastest to write and read.
     F32,
 }
 
@@ -562,12 +565,16 @@ impl RowsBuilder {
         self.step.len()
     }
 
+    /// What the pending rows cost the Parquet writer: f16 values go through its
+    /// fixed-length-byte-array path, one small buffer per value, so they count far more than
+    /// their two bytes (measured: peak memory 416 MB for f16 against 175 MB for f32 on the
+    /// Bridge fixture with 64 MiB row groups).
     fn approx_bytes(&self) -> usize {
-        let item = match self.precision {
-            Precision::F16 => 2,
+        let per_value = match self.precision {
+            Precision::F16 => F16_WRITER_BYTES_PER_VALUE,
             Precision::F32 => 4,
         };
-        self.values.len() * item
+        self.values.len() * per_value
     }
 
     fn push(&mut self, ep: &Episode, flows: Vec<(u32, FlowField)>) {

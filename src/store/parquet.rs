@@ -20,6 +20,9 @@ use super::{Root, StagedFile, StoreError};
 /// blocks; we take the low end because robot frames are wide and workers hold one in memory).
 pub const ROW_GROUP_TARGET_BYTES: usize = 64 << 20;
 
+/// Fixed-size lists at least this wide are written without dictionary or statistics.
+pub const WIDE_LIST: usize = 256;
+
 /// zstd level for numeric and string columns: level 3 is zstd's own default, the usual
 /// speed/ratio balance.
 pub const ZSTD_LEVEL: i32 = 3;
@@ -52,6 +55,16 @@ pub fn writer_properties(schema: &Schema) -> WriterProperties {
                         binary_paths.push(vec![f.name().clone(), c.name().clone()]);
                     }
                 }
+            }
+            // Wide numeric lists (flow fields, embeddings): per-value dictionaries and min/max
+            // statistics over thousands of values a row cost the writer most of its time
+            // (measured: half the flow stage on f16 fields) and help no reader.
+            DataType::FixedSizeList(item, n) if *n as usize >= WIDE_LIST => {
+                let col =
+                    ColumnPath::new(vec![f.name().clone(), "list".into(), item.name().clone()]);
+                b = b
+                    .set_column_dictionary_enabled(col.clone(), false)
+                    .set_column_statistics_enabled(col, EnabledStatistics::None);
             }
             _ => {}
         }
