@@ -251,25 +251,10 @@ fn new_frames_run_alone_and_workers_or_threads_change_nothing() {
     let two = tmp.path().join("two");
     ingest_json(&two, "a", &["--mapping", "droid"], &[&a]);
     ingest_json(&two, "b", &["--mapping", "droid"], &[&b]);
-    let wa = flowret()
-        .args(flow_args(&two, &["--shard", "0/2", "--threads", "1"]))
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let wb = flowret()
-        .args(flow_args(&two, &["--threads", "1"]))
-        .env("JOB_COMPLETION_INDEX", "1")
-        .env("JOB_COMPLETION_COUNT", "2")
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let (oa, ob) = (
-        wa.wait_with_output().unwrap(),
-        wb.wait_with_output().unwrap(),
+    let (sa, sb) = two_workers(
+        &flow_args(&two, &["--shard", "0/2", "--threads", "1"]),
+        &flow_args(&two, &["--threads", "1"]),
     );
-    assert!(oa.status.success() && ob.status.success());
-    let sa: serde_json::Value = serde_json::from_slice(&oa.stdout).unwrap();
-    let sb: serde_json::Value = serde_json::from_slice(&ob.stdout).unwrap();
     assert_eq!(sa["units_run"], SHARDS);
     assert_eq!(sb["units_run"], SHARDS);
     assert_eq!(flows(&two), want, "two workers equal one");

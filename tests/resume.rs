@@ -208,25 +208,8 @@ fn two_workers_equal_one() {
     let (_, want) = reference(tmp.path(), &data);
     let root = tmp.path().join("two");
     let a = ingest_args(&root, &data, &["--shard", "0/2", "--threads", "1"]);
-    // The second worker takes its share from a Kubernetes Indexed Job's environment.
     let b = ingest_args(&root, &data, &["--threads", "1"]);
-    let wa = flowret().args(&a).stdout(Stdio::piped()).spawn().unwrap();
-    let wb = flowret()
-        .args(&b)
-        .env("JOB_COMPLETION_INDEX", "1")
-        .env("JOB_COMPLETION_COUNT", "2")
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let (oa, ob) = (
-        wa.wait_with_output().unwrap(),
-        wb.wait_with_output().unwrap(),
-    );
-    assert!(oa.status.success() && ob.status.success());
-    let (sa, sb): (serde_json::Value, serde_json::Value) = (
-        serde_json::from_slice(&oa.stdout).unwrap(),
-        serde_json::from_slice(&ob.stdout).unwrap(),
-    );
+    let (sa, sb) = two_workers(&a, &b);
     assert_eq!(
         (sa["units_run"].as_u64(), sb["units_run"].as_u64()),
         (Some(SHARDS as u64 / 2), Some(SHARDS as u64 / 2))

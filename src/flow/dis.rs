@@ -112,7 +112,8 @@ fn origins(len: usize, patch: usize, stride: usize) -> Vec<usize> {
 /// A level's second image with a border of replicated pixels, so patches displaced across the
 /// edge are still sampled by the branch-free loop; which samples fall inside the image proper
 /// is a rectangle of the patch, computed rather than tested per pixel.
-struct Bordered {
+struct Bordered<'a> {
+    src: &'a Gray,
     w: usize,
     h: usize,
     pad: usize,
@@ -121,8 +122,8 @@ struct Bordered {
     data: Vec<f32>,
 }
 
-impl Bordered {
-    fn new(b: &Gray, pad: usize) -> Self {
+impl<'a> Bordered<'a> {
+    fn new(b: &'a Gray, pad: usize) -> Self {
         let (stride, rows) = (b.width + 2 * pad, b.height + 2 * pad);
         let mut data = Vec::with_capacity(stride * rows);
         for y in 0..rows {
@@ -133,6 +134,7 @@ impl Bordered {
             data.extend(std::iter::repeat_n(row[b.width - 1], pad));
         }
         Bordered {
+            src: b,
             w: b.width,
             h: b.height,
             pad,
@@ -201,45 +203,44 @@ impl Bordered {
     ) -> bool {
         self.inside(x0, y0, p, u, v) == [(0, p), (0, p)] && self.patch(x0, y0, p, u, v, out)
     }
-}
 
-/// Samples `b` at the patch `(x0, y0)` shifted by `(u, v)` into `out`, marking in `valid` the
-/// samples that land inside `b`; returns how many do.
-#[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn warp(
-    bp: &Bordered,
-    b: &Gray,
-    x0: usize,
-    y0: usize,
-    p: usize,
-    u: f32,
-    v: f32,
-    out: &mut [f32],
-    valid: &mut [bool],
-) -> usize {
-    if bp.patch(x0, y0, p, u, v, out) {
-        let [(c0, c1), (r0, r1)] = bp.inside(x0, y0, p, u, v);
-        for (r, row) in valid.chunks_exact_mut(p).take(p).enumerate() {
-            let in_row = (r0..r1).contains(&r);
-            for (c, m) in row.iter_mut().enumerate() {
-                *m = in_row && (c0..c1).contains(&c);
+    /// Samples the patch at `(x0, y0)` shifted by `(u, v)` into `out`, marking in `valid` the
+    /// samples that land inside the image; returns how many do.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn warp(
+        &self,
+        x0: usize,
+        y0: usize,
+        p: usize,
+        u: f32,
+        v: f32,
+        out: &mut [f32],
+        valid: &mut [bool],
+    ) -> usize {
+        if self.patch(x0, y0, p, u, v, out) {
+            let [(c0, c1), (r0, r1)] = self.inside(x0, y0, p, u, v);
+            for (r, row) in valid.chunks_exact_mut(p).take(p).enumerate() {
+                let in_row = (r0..r1).contains(&r);
+                for (c, m) in row.iter_mut().enumerate() {
+                    *m = in_row && (c0..c1).contains(&c);
+                }
+            }
+            return (c1 - c0) * (r1 - r0);
+        }
+        let (w, h) = (self.w, self.h);
+        let mut k = 0;
+        for r in 0..p {
+            for c in 0..p {
+                let (sx, sy) = ((x0 + c) as f32 + u, (y0 + r) as f32 + v);
+                let inside = sx >= 0.0 && sy >= 0.0 && sx <= (w - 1) as f32 && sy <= (h - 1) as f32;
+                valid[r * p + c] = inside;
+                out[r * p + c] = self.src.sample(sx, sy);
+                k += inside as usize;
             }
         }
-        return (c1 - c0) * (r1 - r0);
+        k
     }
-    let (w, h) = (b.width, b.height);
-    let mut k = 0;
-    for r in 0..p {
-        for c in 0..p {
-            let (sx, sy) = ((x0 + c) as f32 + u, (y0 + r) as f32 + v);
-            let inside = sx >= 0.0 && sy >= 0.0 && sx <= (w - 1) as f32 && sy <= (h - 1) as f32;
-            valid[r * p + c] = inside;
-            out[r * p + c] = b.sample(sx, sy);
-            k += inside as usize;
-        }
-    }
-    k
 }
 
 /// Mean-normalised SSD per valid sample between a template and a warped patch, or `None`
@@ -287,18 +288,8 @@ impl Scratch {
 
     /// Cost of displacement `(u, v)` for the patch whose template is loaded.
     #[inline(always)]
-    #[allow(clippy::too_many_arguments)]
-    fn cost(
-        &mut self,
-        bp: &Bordered,
-        b: &Gray,
-        x0: usize,
-        y0: usize,
-        p: usize,
-        u: f32,
-        v: f32,
-    ) -> f32 {
-        let k = warp(bp, b, x0, y0, p, u, v, &mut self.warped, &mut self.valid);
+    fn cost(&mut self, bp: &Bordered, x0: usize, y0: usize, p: usize, u: f32, v: f32) -> f32 {
+        let k = bp.warp(x0, y0, p, u, v, &mut self.warped, &mut self.valid);
         match_cost(&self.t, &self.warped, &self.valid, k)
             .map(|c| c.0)
             .unwrap_or(f32::INFINITY)
@@ -341,7 +332,7 @@ impl Dis {
                 let det = hxx * hyy - hxy * hxy;
                 let (mut u, mut v) = (init.uv[c], init.uv[c + 1]);
                 if det > MIN_DET * n * n {
-                    let best = s.cost(&bp, b, x0, y0, p, u, v);
+                    let best = s.cost(&bp, x0, y0, p, u, v);
                     let (u0, v0) = (u, v);
                     for _ in 0..self.iterations {
                         // The template gradients sum to zero, so both means drop out of the
@@ -355,7 +346,7 @@ impl Dis {
                             }
                             (bx, by)
                         } else {
-                            let k = warp(&bp, b, x0, y0, p, u, v, &mut s.warped, &mut s.valid);
+                            let k = bp.warp(x0, y0, p, u, v, &mut s.warped, &mut s.valid);
                             let Some((_, mb, mt)) = match_cost(&s.t, &s.warped, &s.valid, k) else {
                                 break;
                             };
@@ -377,7 +368,7 @@ impl Dis {
                         }
                     }
                     // Keep the starting point when the search made the match worse.
-                    if s.cost(&bp, b, x0, y0, p, u, v) > best {
+                    if s.cost(&bp, x0, y0, p, u, v) > best {
                         u = u0;
                         v = v0;
                     }
@@ -390,7 +381,7 @@ impl Dis {
         let mut acc = vec![0.0f32; w * h * 2];
         let mut wsum = vec![0.0f32; w * h];
         for &(x0, y0, u, v) in &patches {
-            warp(&bp, b, x0, y0, p, u, v, &mut s.warped, &mut s.valid);
+            bp.warp(x0, y0, p, u, v, &mut s.warped, &mut s.valid);
             for r in 0..p {
                 for q in 0..p {
                     let i = (y0 + r) * w + x0 + q;

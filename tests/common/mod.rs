@@ -215,3 +215,32 @@ pub fn python_with_readers() -> Option<String> {
     eprintln!("SKIPPED: {py} lacks pyarrow and duckdb (set FLOWRET_PYTHON)");
     None
 }
+
+/// Runs two flowret workers at once: the first with `first` (which names its share with
+/// `--shard 0/2`), the second with `second` and its share from a Kubernetes Indexed Job's
+/// environment (`JOB_COMPLETION_INDEX=1`, `JOB_COMPLETION_COUNT=2`). Both must succeed; returns
+/// their `--json` summaries.
+pub fn two_workers(first: &[String], second: &[String]) -> (serde_json::Value, serde_json::Value) {
+    use std::process::Stdio;
+    let wa = flowret()
+        .args(first)
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let wb = flowret()
+        .args(second)
+        .env("JOB_COMPLETION_INDEX", "1")
+        .env("JOB_COMPLETION_COUNT", "2")
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let (oa, ob) = (
+        wa.wait_with_output().unwrap(),
+        wb.wait_with_output().unwrap(),
+    );
+    assert!(oa.status.success() && ob.status.success());
+    (
+        serde_json::from_slice(&oa.stdout).unwrap(),
+        serde_json::from_slice(&ob.stdout).unwrap(),
+    )
+}
