@@ -37,26 +37,12 @@ enum Command {
         /// Mapping to canonical columns (droid, bridge, generic); default: from the dataset's name.
         #[arg(long)]
         mapping: Option<String>,
-        /// This worker's share, i/n (also from JOB_COMPLETION_INDEX/COUNT or SLURM_ARRAY_TASK_ID/COUNT).
-        #[arg(long)]
-        shard: Option<String>,
-        /// What to do with a bad record: quarantine it and go on, or stop.
-        #[arg(long, value_enum, default_value_t = OnError::Skip)]
-        on_error: OnError,
-        /// Worker threads (default: every core).
-        #[arg(long)]
-        threads: Option<usize>,
-        /// Flush each committed file to disk before it becomes visible (power-loss durability
-        /// on local roots; commits are atomic against crashes without it).
-        #[arg(long)]
-        fsync: bool,
         /// HDF5: flip camera pictures vertically (LIBERO stores them upside down, opengl
         /// convention). Off by default: pixels are kept as stored and the convention recorded.
         #[arg(long)]
         flip_images: bool,
-        /// Print the run summary as JSON.
-        #[arg(long)]
-        json: bool,
+        #[command(flatten)]
+        job: JobArgs,
         /// RLDS: TFDS version folders (dataset_info.json, features.json, shards). HDF5: files or
         /// folders of *.hdf5.
         #[arg(required = true)]
@@ -84,21 +70,8 @@ enum Command {
         precision: flowret::stages::flow::Precision,
         #[command(flatten)]
         dis: app::DisArgs,
-        /// This worker's share, i/n (also from JOB_COMPLETION_INDEX/COUNT or SLURM_ARRAY_TASK_ID/COUNT).
-        #[arg(long)]
-        shard: Option<String>,
-        /// What to do with a picture that does not decode: quarantine its episode, or stop.
-        #[arg(long, value_enum, default_value_t = OnError::Skip)]
-        on_error: OnError,
-        /// Worker threads (default: every core).
-        #[arg(long)]
-        threads: Option<usize>,
-        /// Flush each committed file to disk before it becomes visible.
-        #[arg(long)]
-        fsync: bool,
-        /// Print the run summary as JSON.
-        #[arg(long)]
-        json: bool,
+        #[command(flatten)]
+        job: JobArgs,
     },
     /// Run SQL over the root's tables (frames, episodes, flows, jobs, job_errors).
     Sql {
@@ -211,6 +184,28 @@ enum Command {
     Bench(Bench),
 }
 
+/// Options every job stage takes.
+#[derive(clap::Args)]
+struct JobArgs {
+    /// This worker's share, i/n (also from JOB_COMPLETION_INDEX/COUNT or SLURM_ARRAY_TASK_ID/COUNT).
+    #[arg(long)]
+    shard: Option<String>,
+    /// What to do with bad input (a record, a picture): quarantine it with its episode and go
+    /// on, or stop.
+    #[arg(long, value_enum, default_value_t = OnError::Skip)]
+    on_error: OnError,
+    /// Worker threads (default: every core).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Flush each committed file to disk before it becomes visible (power-loss durability on
+    /// local roots; commits are atomic against crashes without it).
+    #[arg(long)]
+    fsync: bool,
+    /// Print the run summary as JSON.
+    #[arg(long)]
+    json: bool,
+}
+
 #[derive(Subcommand)]
 enum Bench {
     /// Ingest throughput on a generated RLDS set beside `cat` of the same files.
@@ -263,25 +258,22 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             dataset,
             format,
             mapping,
-            shard,
-            on_error,
-            threads,
-            fsync,
             flip_images,
-            json,
+            job,
             paths,
         } => {
+            let json = job.json;
             let args = app::IngestArgs {
-                fsync,
+                fsync: job.fsync,
                 flip_images,
                 root,
                 dataset,
                 format,
                 paths,
                 mapping,
-                shard,
-                on_error,
-                threads,
+                shard: job.shard,
+                on_error: job.on_error,
+                threads: job.threads,
                 progress: !json,
             };
             let report = app::ingest(&args)?;
@@ -302,12 +294,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             size,
             precision,
             dis,
-            shard,
-            on_error,
-            threads,
-            fsync,
-            json,
+            job,
         } => {
+            let json = job.json;
             let args = app::FlowArgs {
                 root,
                 options: flowret::stages::flow::FlowOptions {
@@ -318,11 +307,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     precision,
                 },
                 dis,
-                shard,
-                on_error,
-                threads,
+                shard: job.shard,
+                on_error: job.on_error,
+                threads: job.threads,
                 progress: !json,
-                fsync,
+                fsync: job.fsync,
             };
             let run = app::flow(&args)?;
             if json {
