@@ -14,8 +14,9 @@ use super::{FlowEstimator, FlowField, Gray};
 
 /// Patch side (pixels), as DIS's default 8.
 pub const PATCH: usize = 8;
-/// Distance between patch origins: half a patch (DIS's overlap 0.5).
-pub const STRIDE: usize = 4;
+/// Distance between patch origins: 3 px (overlap 5/8, denser than DIS's default of half a
+/// patch): measured more accurate on every fixture and at every size, for ~20% more time.
+pub const STRIDE: usize = 3;
 /// Gauss-Newton iterations per patch (DIS's default 16).
 pub const ITERATIONS: usize = 16;
 /// The pyramid stops once the smaller side would drop below this.
