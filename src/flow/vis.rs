@@ -53,8 +53,8 @@ pub fn colorize(f: &FlowField) -> Vec<u8> {
         let k0 = fk.floor() as usize % colors.len();
         let k1 = (k0 + 1) % colors.len();
         let t = fk - fk.floor();
-        for c in 0..3 {
-            let col = ((1.0 - t) * colors[k0][c] + t * colors[k1][c]) / 255.0;
+        for (c0, c1) in colors[k0].iter().zip(&colors[k1]) {
+            let col = ((1.0 - t) * c0 + t * c1) / 255.0;
             out.push((255.0 * (1.0 - rad * (1.0 - col))) as u8);
         }
     }

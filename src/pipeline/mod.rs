@@ -286,6 +286,10 @@ pub fn run(pipeline: &Pipeline, file: &Path, root: Option<&str>) -> Result<Strin
     Ok(out)
 }
 
+/// The demo pipeline shipped in `pipelines/demo.toml`, built in so `flowret demo` runs from any
+/// folder.
+pub const DEMO_PIPELINE: &str = include_str!("../../pipelines/demo.toml");
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -325,7 +329,3 @@ mod tests {
         );
     }
 }
-
-/// The demo pipeline shipped in `pipelines/demo.toml`, built in so `flowret demo` runs from any
-/// folder.
-pub const DEMO_PIPELINE: &str = include_str!("../../pipelines/demo.toml");
