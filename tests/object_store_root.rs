@@ -1,6 +1,7 @@
 //! An `s3://` dataset root, against a real S3-protocol server on loopback (moto's
 //! `moto_server`, from PyPI): ingest commits through multipart uploads, `flowret sql` reads
-//! through DataFusion's object-store registry, re-runs skip done units, `status` reads the
+//! through DataFusion's object-store registry, the flow stage reads frames from and writes
+//! flows to the bucket, re-runs skip done units, `status` reads the
 //! ledger. Skipped (with a SKIPPED line) where no `moto_server` is installed, unless
 //! `FLOWRET_REQUIRE_MOTO=1` (as `.ci/run` sets it when it could install moto).
 
@@ -143,10 +144,33 @@ fn s3_root_ingests_queries_and_resumes() {
         (Some(0), Some(2))
     );
 
+    // The flow stage reads frames from the bucket and commits flows to it; a re-run skips.
+    let flow = || -> serde_json::Value {
+        serde_json::from_str(&ok(flowret_s3(
+            port,
+            &["flow", "--root", root, "--size", "32", "--json"],
+        )))
+        .unwrap()
+    };
+    let f = flow();
+    assert_eq!(
+        (f["units_run"].as_u64(), f["rows_written"].as_u64()),
+        (Some(2), Some(18))
+    );
+    let csv = ok(flowret_s3(port, &["sql", "--root", root, "--format", "csv", "SELECT count(*) AS n, min(width) AS w FROM frames f JOIN flows fl USING (dataset, split, episode_id, step)"]));
+    assert_eq!(csv, "n,w\n18,32\n");
+    assert_eq!(flow()["units_skipped"], 2);
+
     let status: serde_json::Value =
         serde_json::from_str(&ok(flowret_s3(port, &["status", "--root", root, "--json"]))).unwrap();
-    assert_eq!(status["stages"][0]["done"], 2);
-    assert_eq!(status["stages"][0]["rows"], 18);
+    let ingest = status["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["stage"] == "ingest")
+        .unwrap();
+    assert_eq!(ingest["done"], 2);
+    assert_eq!(ingest["rows"], 18);
 
     // Credentials never appear in what flowret prints.
     let bad = flowret_s3(port, &["sql", "--root", root, "SELECT nope FROM frames"]);
