@@ -124,6 +124,11 @@ fn peer_run(
 pub fn run(o: &FlowBenchOptions) -> Result<FlowBenchReport, BenchError> {
     let mut rows = Vec::new();
     let mut pairs = 0;
+    // One untimed pass first, so the first timed row does not pay for cold caches and clocks.
+    if let Some(&size) = o.sizes.first() {
+        evaluate(&Dis::fast(), &o.pairs, Some(size), 1, o.repeat)
+            .map_err(|e| BenchError::Failed(e.to_string()))?;
+    }
     for &(w, h) in &o.sizes {
         for preset in FLOWRET_PRESETS {
             let dis = dis_preset(preset);

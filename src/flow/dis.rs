@@ -301,8 +301,20 @@ impl Dis {
     /// One pyramid level: refine `init` (a dense field at this level) by patch search, densify.
     #[inline(always)]
     fn level(&self, a: &Gray, b: &Gray, init: &FlowField) -> FlowField {
+        // The default patch gets its own copy with the side a constant, so every per-patch loop
+        // has a known trip count and is unrolled and vectorised whole.
+        if self.patch.min(a.width).min(a.height) == PATCH {
+            self.level_with::<PATCH>(a, b, init)
+        } else {
+            self.level_with::<0>(a, b, init)
+        }
+    }
+
+    /// [`Dis::level`] for patch side `P`, or for the configured side when `P` is 0.
+    #[inline(always)]
+    fn level_with<const P: usize>(&self, a: &Gray, b: &Gray, init: &FlowField) -> FlowField {
         let (w, h) = (a.width, a.height);
-        let p = self.patch.min(w).min(h);
+        let p = if P > 0 { P } else { self.patch.min(w).min(h) };
         let (gx, gy) = gradients(a);
         let bp = Bordered::new(b, p + BORDER_MARGIN);
         let xs = origins(w, p, self.stride);
