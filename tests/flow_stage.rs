@@ -6,9 +6,8 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::Stdio;
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use arrow::array::{Array, AsArray, BinaryArray, RecordBatch, StructArray};
 use common::*;
@@ -179,23 +178,9 @@ fn killed_flow_resumes_to_identical_output() {
     let want = flows(&reference);
 
     let args = flow_args(&root, &["--threads", "1"]);
-    let mut child = flowret()
-        .args(&args)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let deadline = Instant::now() + Duration::from_secs(120);
-    while done_records(&root, "ds") < 2 {
-        assert!(Instant::now() < deadline, "flow made no progress");
-        assert!(
-            child.try_wait().unwrap().is_none(),
-            "flow finished before it could be killed: make the set larger"
-        );
-        std::thread::sleep(Duration::from_millis(2));
-    }
-    child.kill().unwrap(); // SIGKILL
-    child.wait().unwrap();
+    kill_once(&args, Duration::from_secs(120), || {
+        done_records(&root, "ds") >= 2
+    });
     let done_at_kill = done_records(&root, "ds");
     assert!(
         done_at_kill < SHARDS,

@@ -99,21 +99,24 @@ fn s3_root_ingests_queries_and_resumes() {
 
     let root = "s3://flowret-ci/datasets/root";
     let droid = data_fixture("droid/1.0.0");
-    let s: serde_json::Value = serde_json::from_str(&ok(flowret_s3(
-        port,
-        &[
-            "ingest",
-            "--root",
-            root,
-            "--dataset",
-            "droid",
-            "--format",
-            "rlds",
-            "--json",
-            droid.to_str().unwrap(),
-        ],
-    )))
-    .unwrap();
+    let ingest = || -> serde_json::Value {
+        serde_json::from_str(&ok(flowret_s3(
+            port,
+            &[
+                "ingest",
+                "--root",
+                root,
+                "--dataset",
+                "droid",
+                "--format",
+                "rlds",
+                "--json",
+                droid.to_str().unwrap(),
+            ],
+        )))
+        .unwrap()
+    };
+    let s = ingest();
     assert_eq!(
         (s["units_run"].as_u64(), s["rows_written"].as_u64()),
         (Some(2), Some(18))
@@ -124,21 +127,7 @@ fn s3_root_ingests_queries_and_resumes() {
     let joined = ok(flowret_s3(port, &["sql", "--root", root, "--format", "csv", "SELECT count(*) AS n FROM frames f JOIN episodes e USING (dataset, episode_id) WHERE e.mapping = 'droid'"]));
     assert_eq!(joined, "n\n18\n");
 
-    let again: serde_json::Value = serde_json::from_str(&ok(flowret_s3(
-        port,
-        &[
-            "ingest",
-            "--root",
-            root,
-            "--dataset",
-            "droid",
-            "--format",
-            "rlds",
-            "--json",
-            droid.to_str().unwrap(),
-        ],
-    )))
-    .unwrap();
+    let again = ingest();
     assert_eq!(
         (again["units_run"].as_u64(), again["units_skipped"].as_u64()),
         (Some(0), Some(2))

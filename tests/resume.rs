@@ -5,8 +5,7 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::Stdio;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use common::*;
 
@@ -92,23 +91,7 @@ fn killed_ingest_resumes_to_identical_output_and_reruns_do_nothing() {
 
     let root = tmp.path().join("killed");
     let args = ingest_args(&root, &data, &["--threads", "1"]);
-    let mut child = flowret()
-        .args(&args)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let deadline = Instant::now() + Duration::from_secs(60);
-    while done_records(&root) < 2 {
-        assert!(Instant::now() < deadline, "ingest made no progress");
-        assert!(
-            child.try_wait().unwrap().is_none(),
-            "ingest finished before it could be killed: make the set larger"
-        );
-        std::thread::sleep(Duration::from_millis(2));
-    }
-    child.kill().unwrap(); // SIGKILL
-    child.wait().unwrap();
+    kill_once(&args, Duration::from_secs(60), || done_records(&root) >= 2);
     let done_at_kill = done_records(&root);
     assert!(
         done_at_kill < SHARDS,

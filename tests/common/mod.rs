@@ -244,3 +244,29 @@ pub fn two_workers(first: &[String], second: &[String]) -> (serde_json::Value, s
         serde_json::from_slice(&ob.stdout).unwrap(),
     )
 }
+
+/// Starts flowret with `args` and SIGKILLs it once `progressed()` holds (polled every 2 ms),
+/// failing if it makes no progress within `timeout` or finishes before it can be killed.
+pub fn kill_once(args: &[String], timeout: std::time::Duration, progressed: impl Fn() -> bool) {
+    use std::process::Stdio;
+    let mut child = flowret()
+        .args(args)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let deadline = std::time::Instant::now() + timeout;
+    while !progressed() {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "{args:?} made no progress"
+        );
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "{args:?} finished before it could be killed: make the set larger"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+}
