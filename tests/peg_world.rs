@@ -211,6 +211,14 @@ fn transport_flow_follows_the_nut() {
         "--k",
         &K.to_string(),
     ]);
+    assert_eq!(
+        sql_csv(
+            &root,
+            "SELECT (SELECT count(*) FROM frames) AS frames, (SELECT count(*) FROM flows) AS flows"
+        ),
+        "frames,flows\n367,367\n",
+        "one flow row per frame"
+    );
     let csv = sql_csv(
         &root,
         &format!(
