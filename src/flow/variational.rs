@@ -152,6 +152,23 @@ fn sor_row(out_u: &mut [f32], out_v: &mut [f32], r: &SorRow<'_>, omega: f32) {
     }
 }
 
+/// The plane's values `start + d .. end + d`: a whole-plane view shifted by `d` pixels.
+#[inline(always)]
+fn shifted(start: usize, end: usize, p: &Padded, d: isize) -> &[f32] {
+    let (a, b) = ((start as isize + d) as usize, (end as isize + d) as usize);
+    &p.data[a..b]
+}
+
+/// `dst` takes `src` where `mask` is 1 and keeps its value where it is 0.
+#[inline(always)]
+fn blend(dst: &mut [f32], src: &[f32], mask: &[f32]) {
+    let n = dst.len();
+    let (src, mask) = (&src[..n], &mask[..n]);
+    for j in 0..n {
+        dst[j] += mask[j] * (src[j] - dst[j]);
+    }
+}
+
 /// The linearised data terms of one row (pixels `row` of `d`) into `[a11, a12, a22, b1, b2]`.
 #[inline(always)]
 fn data_row(
@@ -256,8 +273,20 @@ impl Refinement {
         let (mut a11, mut a12, mut a22, mut b1, mut b2) = (z(), z(), z(), z(), z());
         // Weight of the edge to the right of / below each pixel (zero at the last column/row).
         let (mut right, mut below) = (Padded::new(w, h), Padded::new(w, h));
-        let (mut inv1, mut inv2, mut c1, mut c2) = (z(), z(), z(), z());
-        let (mut tmp_u, mut tmp_v) = (vec![0.0f32; w], vec![0.0f32; w]);
+        // The SOR's per-pixel constants live in padded planes too: zero on the border, so a
+        // half-sweep can run over the whole plane in one pass and leave the border at zero.
+        let pad = || Padded::new(w, h);
+        let (mut inv1, mut inv2, mut c1, mut c2, mut a12p) = (pad(), pad(), pad(), pad(), pad());
+        let mut colour_masks = [pad(), pad()];
+        for (c, mask) in colour_masks.iter_mut().enumerate() {
+            for y in 0..h {
+                for (x, m) in mask.row_mut(y).iter_mut().enumerate() {
+                    *m = ((x + y) % 2 == c) as u8 as f32;
+                }
+            }
+        }
+        let plane = (w + 2) * (h + 2);
+        let (mut tmp_u, mut tmp_v) = (vec![0.0f32; plane], vec![0.0f32; plane]);
         let mut wrow = vec![0.0f32; w];
         for _ in 0..self.fixed_point_iterations {
             // Data terms, linearised around the current increment.
@@ -345,64 +374,63 @@ impl Refinement {
                     base_v.row(y, 0, -1),
                     base_v.row(y, 0, 1),
                 );
+                let row = y * w..(y + 1) * w;
+                let (a11, a22, a12, b1, b2) = (
+                    &a11[row.clone()],
+                    &a22[row.clone()],
+                    &a12[row.clone()],
+                    &b1[row.clone()],
+                    &b2[row],
+                );
+                let (i1, i2) = (inv1.row_mut(y), inv2.row_mut(y));
                 for x in 0..w {
-                    let i = y * w + x;
                     let s = wr[x] + wl[x] + wd[x] + wu[x];
-                    inv1[i] = 1.0 / (a11[i] + s);
-                    inv2[i] = 1.0 / (a22[i] + s);
-                    c1[i] =
-                        b1[i] + wr[x] * bur[x] + wl[x] * bul[x] + wd[x] * bud[x] + wu[x] * buu[x]
+                    i1[x] = 1.0 / (a11[x] + s);
+                    i2[x] = 1.0 / (a22[x] + s);
+                }
+                let k1 = c1.row_mut(y);
+                for x in 0..w {
+                    let s = wr[x] + wl[x] + wd[x] + wu[x];
+                    k1[x] =
+                        b1[x] + wr[x] * bur[x] + wl[x] * bul[x] + wd[x] * bud[x] + wu[x] * buu[x]
                             - s * bu[x];
-                    c2[i] =
-                        b2[i] + wr[x] * bvr[x] + wl[x] * bvl[x] + wd[x] * bvd[x] + wu[x] * bvu[x]
+                }
+                let k2 = c2.row_mut(y);
+                for x in 0..w {
+                    let s = wr[x] + wl[x] + wd[x] + wu[x];
+                    k2[x] =
+                        b2[x] + wr[x] * bvr[x] + wl[x] * bvl[x] + wd[x] * bvd[x] + wu[x] * bvu[x]
                             - s * bv[x];
                 }
+                a12p.row_mut(y).copy_from_slice(a12);
             }
+            // Red-black SOR: every pixel's update from the current field, into `tmp`, then
+            // only this colour's pixels take theirs; one pass over the whole padded plane.
+            let (start, end, pw) = (w + 2, (w + 2) * (h + 1), w + 2);
             for _ in 0..self.sor_iterations {
-                for colour in 0..2 {
-                    for y in 0..h {
-                        let row = y * w..(y + 1) * w;
-                        sor_row(
-                            &mut tmp_u,
-                            &mut tmp_v,
-                            &SorRow {
-                                wr: right.row(y, 0, 0),
-                                wl: right.row(y, -1, 0),
-                                wd: below.row(y, 0, 0),
-                                wu: below.row(y, 0, -1),
-                                u: [
-                                    du.row(y, 0, 0),
-                                    du.row(y, -1, 0),
-                                    du.row(y, 1, 0),
-                                    du.row(y, 0, -1),
-                                    du.row(y, 0, 1),
-                                ],
-                                v: [
-                                    dv.row(y, 0, 0),
-                                    dv.row(y, -1, 0),
-                                    dv.row(y, 1, 0),
-                                    dv.row(y, 0, -1),
-                                    dv.row(y, 0, 1),
-                                ],
-                                inv1: &inv1[row.clone()],
-                                inv2: &inv2[row.clone()],
-                                c1: &c1[row.clone()],
-                                c2: &c2[row.clone()],
-                                a12: &a12[row],
-                            },
-                            self.omega,
-                        );
-                        // Only this colour's pixels take their update.
-                        let first = (y + colour) % 2;
-                        let (ru, rv) = (du.row_mut(y), &mut tmp_v);
-                        for x in (first..w).step_by(2) {
-                            ru[x] = tmp_u[x];
-                        }
-                        let cvm = dv.row_mut(y);
-                        for x in (first..w).step_by(2) {
-                            cvm[x] = rv[x];
-                        }
-                    }
+                for mask in &colour_masks {
+                    let pwi = pw as isize;
+                    sor_row(
+                        &mut tmp_u[start..end],
+                        &mut tmp_v[start..end],
+                        &SorRow {
+                            wr: shifted(start, end, &right, 0),
+                            wl: shifted(start, end, &right, -1),
+                            wd: shifted(start, end, &below, 0),
+                            wu: shifted(start, end, &below, -pwi),
+                            u: [0, -1, 1, -pwi, pwi].map(|d| shifted(start, end, &du, d)),
+                            v: [0, -1, 1, -pwi, pwi].map(|d| shifted(start, end, &dv, d)),
+                            inv1: shifted(start, end, &inv1, 0),
+                            inv2: shifted(start, end, &inv2, 0),
+                            c1: shifted(start, end, &c1, 0),
+                            c2: shifted(start, end, &c2, 0),
+                            a12: shifted(start, end, &a12p, 0),
+                        },
+                        self.omega,
+                    );
+                    let m = &mask.data[start..end];
+                    blend(&mut du.data[start..end], &tmp_u[start..end], m);
+                    blend(&mut dv.data[start..end], &tmp_v[start..end], m);
                 }
             }
         }
