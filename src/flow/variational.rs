@@ -249,7 +249,7 @@ impl Refinement {
     /// Refines `flow` (from `a` to `b`, all the same size) in place.
     ///
     /// The increment is solved by red-black SOR (pixels of one checkerboard colour depend only
-    /// on the other's), so each half-sweep is a data-parallel pass over whole rows.
+    /// on the other's), so each half-sweep is one data-parallel pass over the whole plane.
     #[inline(always)]
     pub fn refine(&self, a: &Gray, b: &Gray, flow: &mut FlowField) {
         if self.fixed_point_iterations == 0 || a.width < 2 || a.height < 2 {
