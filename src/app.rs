@@ -39,6 +39,8 @@ pub enum AppError {
     FlowStage(#[from] crate::stages::flow::FlowStageError),
     #[error("{0}")]
     Estimator(String),
+    #[error("flow-vis: {0}")]
+    FlowVis(String),
     #[error("--size {0:?}: expected WxH, e.g. 128x96")]
     Size(String),
 }
@@ -193,7 +195,7 @@ pub fn flow_vis(
     let root = Root::open(root)?;
     let ledger = sql::ledger_tables(&root)?;
     let lit = |s: &str| format!("'{}'", s.replace('\'', "''"));
-    let vis_err = |m: String| AppError::Estimator(format!("flow-vis: {m}"));
+    let vis_err = AppError::FlowVis;
     let frames = crate::store::runtime()
         .block_on(async { Ok::<_, sql::SqlError>(sql::session(&root, ledger).await?.0) })?;
     let batches = crate::store::runtime().block_on(sql::query(
