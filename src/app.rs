@@ -400,25 +400,13 @@ pub fn demo(root: &str) -> Result<String, AppError> {
     Ok(out)
 }
 
-/// Named estimator settings (see [`crate::flow::dis::Dis`]).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum DisPreset {
-    /// Search stops two pyramid levels above full resolution.
-    Fast,
-    /// Search stops one level above full resolution.
-    Default,
-    /// Search runs to full resolution.
-    Accurate,
-}
-
 /// Optical-flow estimator options shared by the flow commands and the `flow` stage: a preset,
 /// and overrides of its parameters.
 #[derive(Debug, Clone, clap::Args)]
 pub struct DisArgs {
     /// Named setting the overrides below start from.
-    #[arg(long, value_enum, default_value_t = DisPreset::Default)]
-    pub preset: DisPreset,
+    #[arg(long, value_enum, default_value_t = crate::flow::dis::Preset::Default)]
+    pub preset: crate::flow::dis::Preset,
     /// Pyramid level the patch search stops at (0: full resolution).
     #[arg(long)]
     pub finest_level: Option<usize>,
@@ -437,14 +425,21 @@ pub struct DisArgs {
 }
 
 impl DisArgs {
+    /// A preset with no overrides.
+    pub fn preset(preset: crate::flow::dis::Preset) -> Self {
+        DisArgs {
+            preset,
+            finest_level: None,
+            patch: None,
+            stride: None,
+            iterations: None,
+            refine_iterations: None,
+        }
+    }
+
     /// The estimator these options describe.
     pub fn build(&self) -> Result<crate::flow::dis::Dis, AppError> {
-        use crate::flow::dis::Dis;
-        let mut d = match self.preset {
-            DisPreset::Fast => Dis::fast(),
-            DisPreset::Default => Dis::default(),
-            DisPreset::Accurate => Dis::accurate(),
-        };
+        let mut d = self.preset.dis();
         d.finest_level = self.finest_level.unwrap_or(d.finest_level);
         d.patch = self.patch.unwrap_or(d.patch);
         d.stride = self.stride.unwrap_or(d.stride);

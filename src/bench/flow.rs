@@ -9,7 +9,7 @@ use std::process::{Command, Stdio};
 use serde::Serialize;
 
 use super::BenchError;
-use crate::flow::dis::Dis;
+use crate::flow::dis::Preset;
 use crate::flow::eval::evaluate;
 
 /// Options of the flow benchmark.
@@ -62,18 +62,8 @@ pub struct FlowBenchReport {
     pub matches: Vec<FlowBenchMatch>,
 }
 
-/// flowret's presets, by name.
-pub const FLOWRET_PRESETS: [&str; 3] = ["fast", "default", "accurate"];
 /// The peer's presets.
 pub const PEER_PRESETS: [&str; 3] = ["ultrafast", "fast", "medium"];
-
-fn dis_preset(name: &str) -> Dis {
-    match name {
-        "fast" => Dis::fast(),
-        "accurate" => Dis::accurate(),
-        _ => Dis::default(),
-    }
-}
 
 fn peer_run(
     python: &str,
@@ -126,12 +116,12 @@ pub fn run(o: &FlowBenchOptions) -> Result<FlowBenchReport, BenchError> {
     let mut pairs = 0;
     // One untimed pass first, so the first timed row does not pay for cold caches and clocks.
     if let Some(&size) = o.sizes.first() {
-        evaluate(&Dis::fast(), &o.pairs, Some(size), 1, o.repeat)
+        evaluate(&Preset::Fast.dis(), &o.pairs, Some(size), 1, o.repeat)
             .map_err(|e| BenchError::Failed(e.to_string()))?;
     }
     for &(w, h) in &o.sizes {
-        for preset in FLOWRET_PRESETS {
-            let dis = dis_preset(preset);
+        for preset in Preset::ALL {
+            let dis = preset.dis();
             let one = evaluate(&dis, &o.pairs, Some((w, h)), 1, o.repeat)
                 .map_err(|e| BenchError::Failed(e.to_string()))?;
             let two = evaluate(&dis, &o.pairs, Some((w, h)), 2, o.repeat)
@@ -139,7 +129,7 @@ pub fn run(o: &FlowBenchOptions) -> Result<FlowBenchReport, BenchError> {
             pairs = one.pairs;
             rows.push(FlowBenchRow {
                 estimator: "flowret DIS".into(),
-                preset: preset.into(),
+                preset: preset.name().into(),
                 width: w,
                 height: h,
                 mean_epe: one.mean_epe,

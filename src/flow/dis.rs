@@ -23,7 +23,7 @@ pub const ITERATIONS: usize = 16;
 pub const COARSEST_SIDE: usize = 24;
 /// Pyramid level the search stops at by default (0 is full resolution).
 pub const FINEST_LEVEL: usize = 1;
-/// Finest level of [`Dis::fast`].
+/// Finest level of [`Preset::Fast`].
 pub const FAST_FINEST_LEVEL: usize = 2;
 /// Smallest Hessian determinant treated as texture; flatter patches keep their initial flow,
 /// which is what keeps a uniform background at zero flow.
@@ -66,19 +66,40 @@ impl Default for Dis {
     }
 }
 
-impl Dis {
-    /// The most accurate setting: search at full resolution.
-    pub fn accurate() -> Self {
-        Dis {
-            finest_level: 0,
-            ..Dis::default()
+/// The named settings: where the patch search stops, everything else as [`Dis::default`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Preset {
+    /// Search stops two pyramid levels above full resolution.
+    Fast,
+    /// Search stops one level above full resolution.
+    Default,
+    /// Search runs to full resolution.
+    Accurate,
+}
+
+impl Preset {
+    /// Every preset, fastest first.
+    pub const ALL: [Preset; 3] = [Preset::Fast, Preset::Default, Preset::Accurate];
+
+    /// The preset's name as the command line and pipeline files spell it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Preset::Fast => "fast",
+            Preset::Default => "default",
+            Preset::Accurate => "accurate",
         }
     }
 
-    /// The fastest setting: search stops two levels above full resolution.
-    pub fn fast() -> Self {
+    /// The estimator of this preset.
+    pub fn dis(self) -> Dis {
+        let finest_level = match self {
+            Preset::Fast => FAST_FINEST_LEVEL,
+            Preset::Default => FINEST_LEVEL,
+            Preset::Accurate => 0,
+        };
         Dis {
-            finest_level: FAST_FINEST_LEVEL,
+            finest_level,
             ..Dis::default()
         }
     }
@@ -545,9 +566,9 @@ mod tests {
         // The fast preset searches at a quarter of the resolution, so it sees the rotation's
         // gradient of displacement more coarsely.
         for (name, dis, bound) in [
-            ("fast", Dis::fast(), 0.5),
-            ("default", Dis::default(), 0.3),
-            ("accurate", Dis::accurate(), 0.3),
+            ("fast", Preset::Fast.dis(), 0.5),
+            ("default", Preset::Default.dis(), 0.3),
+            ("accurate", Preset::Accurate.dis(), 0.3),
         ] {
             let f = dis.estimate(&a, &b);
             let epe = inner_epe(&f, &truth);

@@ -8,7 +8,9 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 
 use crate::app::{self, AppError, IngestArgs, Scale};
+use crate::flow::dis::Preset;
 use crate::job::OnError;
+use crate::stages::flow::Precision;
 use crate::stages::ingest::SourceFormat;
 
 /// Errors reading a pipeline file.
@@ -57,26 +59,9 @@ pub struct Flow {
     #[serde(default = "default_flow_size")]
     pub size: String,
     #[serde(default = "default_precision")]
-    pub precision: PrecisionName,
+    pub precision: Precision,
     #[serde(default = "default_preset")]
-    pub preset: PresetName,
-}
-
-/// `f16` or `f32`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum PrecisionName {
-    F16,
-    F32,
-}
-
-/// `fast`, `default` or `accurate`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum PresetName {
-    Fast,
-    Default,
-    Accurate,
+    pub preset: Preset,
 }
 
 fn default_k() -> usize {
@@ -87,12 +72,12 @@ fn default_flow_size() -> String {
     crate::stages::flow::DEFAULT_SIZE.to_string()
 }
 
-fn default_precision() -> PrecisionName {
-    PrecisionName::F32
+fn default_precision() -> Precision {
+    Precision::F32
 }
 
-fn default_preset() -> PresetName {
-    PresetName::Default
+fn default_preset() -> Preset {
+    Preset::Default
 }
 
 /// Generators of source data.
@@ -258,23 +243,9 @@ pub fn run(pipeline: &Pipeline, file: &Path, root: Option<&str>) -> Result<Strin
                 camera: f.camera.clone(),
                 k: f.k,
                 size: app::parse_flow_size(&f.size)?,
-                precision: match f.precision {
-                    PrecisionName::F16 => crate::stages::flow::Precision::F16,
-                    PrecisionName::F32 => crate::stages::flow::Precision::F32,
-                },
+                precision: f.precision,
             },
-            dis: app::DisArgs {
-                preset: match f.preset {
-                    PresetName::Fast => app::DisPreset::Fast,
-                    PresetName::Default => app::DisPreset::Default,
-                    PresetName::Accurate => app::DisPreset::Accurate,
-                },
-                finest_level: None,
-                patch: None,
-                stride: None,
-                iterations: None,
-                refine_iterations: None,
-            },
+            dis: app::DisArgs::preset(f.preset),
             shard: None,
             on_error: OnError::Skip,
             threads: None,

@@ -46,7 +46,7 @@ const F16_WRITER_BYTES_PER_VALUE: usize = 32;
 const READ_BATCH_ROWS: usize = 256;
 
 /// Number format of the stored field.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Precision {
     /// IEEE half precision: half the storage (steps of 1/32 px below 64 px of motion); slower
