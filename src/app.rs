@@ -176,8 +176,7 @@ pub fn flow(args: &FlowArgs) -> Result<RunSummary, AppError> {
         progress: args.progress,
     };
     let dis = args.dis.build()?;
-    let config = format!("{dis:?}");
-    let stage = crate::stages::flow::FlowStage::new(&root, dis, config, args.options.clone())?;
+    let stage = crate::stages::flow::FlowStage::new(&root, dis, args.options.clone())?;
     Ok(job::run(&root, &stage, &opts)?)
 }
 

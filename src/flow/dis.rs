@@ -484,6 +484,10 @@ impl FlowEstimator for Dis {
         "dis"
     }
 
+    fn config(&self) -> String {
+        format!("{self:?}")
+    }
+
     fn estimate(&self, a: &Gray, b: &Gray) -> FlowField {
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")

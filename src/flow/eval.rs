@@ -43,12 +43,26 @@ pub fn load_gray(path: &Path, size: Option<(u32, u32)>) -> Result<Gray, EvalErro
         path: path.to_path_buf(),
         message: e.to_string(),
     })?;
-    let rgb = img.to_rgb8();
-    let g = Gray::from_rgb(rgb.as_raw(), rgb.width() as usize, rgb.height() as usize);
-    Ok(match size {
-        Some((w, h)) => g.resampled(w as usize, h as usize),
-        None => g,
-    })
+    Ok(Gray::from_image(
+        &img,
+        size.map(|(w, h)| (w as usize, h as usize)),
+    ))
+}
+
+/// Loads the two frames of a pair, which must come out the same size.
+fn load_pair(a: &Path, b: &Path, size: Option<(u32, u32)>) -> Result<(Gray, Gray), EvalError> {
+    let (ga, gb) = (load_gray(a, size)?, load_gray(b, size)?);
+    if (ga.width, ga.height) != (gb.width, gb.height) {
+        return Err(EvalError::SizeMismatch {
+            a: a.into(),
+            b: b.into(),
+            wa: ga.width,
+            ha: ga.height,
+            wb: gb.width,
+            hb: gb.height,
+        });
+    }
+    Ok((ga, gb))
 }
 
 /// The peer's pair naming, sorted.
@@ -106,17 +120,7 @@ pub fn evaluate(
 ) -> Result<EvalReport, EvalError> {
     let mut jobs = Vec::new();
     for (a, b, gt) in find_pairs(dir)? {
-        let (ga, gb) = (load_gray(&a, size)?, load_gray(&b, size)?);
-        if (ga.width, ga.height) != (gb.width, gb.height) {
-            return Err(EvalError::SizeMismatch {
-                a,
-                b,
-                wa: ga.width,
-                ha: ga.height,
-                wb: gb.width,
-                hb: gb.height,
-            });
-        }
+        let (ga, gb) = load_pair(&a, &b, size)?;
         let truth = if gt.exists() {
             Some(flo::read(&gt)?.resized(ga.width, ga.height))
         } else {
@@ -168,17 +172,7 @@ pub fn flow_pair(
     png: Option<&Path>,
     size: Option<(u32, u32)>,
 ) -> Result<FlowField, EvalError> {
-    let (ga, gb) = (load_gray(a, size)?, load_gray(b, size)?);
-    if (ga.width, ga.height) != (gb.width, gb.height) {
-        return Err(EvalError::SizeMismatch {
-            a: a.into(),
-            b: b.into(),
-            wa: ga.width,
-            ha: ga.height,
-            wb: gb.width,
-            hb: gb.height,
-        });
-    }
+    let (ga, gb) = load_pair(a, b, size)?;
     let f = est.estimate(&ga, &gb);
     flo::write(out, &f)?;
     if let Some(p) = png {

@@ -130,6 +130,16 @@ impl Gray {
         }
     }
 
+    /// Luma of a decoded picture, at `size` (width, height; area averaging) when given.
+    pub fn from_image(img: &image::DynamicImage, size: Option<(usize, usize)>) -> Self {
+        let rgb = img.to_rgb8();
+        let g = Gray::from_rgb(rgb.as_raw(), rgb.width() as usize, rgb.height() as usize);
+        match size {
+            Some((w, h)) => g.resampled(w, h),
+            None => g,
+        }
+    }
+
     #[inline(always)]
     fn at(&self, x: usize, y: usize) -> f32 {
         self.data[y * self.width + x]
@@ -232,6 +242,9 @@ fn axis_weights(src: usize, dst: usize) -> Vec<Vec<(usize, f32)>> {
 pub trait FlowEstimator: Sync {
     /// Name for reports.
     fn name(&self) -> &str;
+    /// Every parameter that changes the estimates, as text: what the flow stage hashes to
+    /// decide that stored flows are out of date, and records in each file.
+    fn config(&self) -> String;
     /// Flow from `a` to `b` (same size), in pixels of that size.
     fn estimate(&self, a: &Gray, b: &Gray) -> FlowField;
 }

@@ -100,8 +100,6 @@ struct FramesPart {
 pub struct FlowStage<E: FlowEstimator> {
     root: Root,
     estimator: E,
-    /// The estimator's parameters as they enter the config hash and the file metadata.
-    estimator_config: String,
     opts: FlowOptions,
     parts: Vec<FramesPart>,
 }
@@ -127,12 +125,7 @@ fn dataset_of(rel: &str) -> Option<(&str, &str)> {
 
 impl<E: FlowEstimator> FlowStage<E> {
     /// Lists the frames files of the chosen datasets.
-    pub fn new(
-        root: &Root,
-        estimator: E,
-        estimator_config: String,
-        opts: FlowOptions,
-    ) -> Result<Self, FlowStageError> {
+    pub fn new(root: &Root, estimator: E, opts: FlowOptions) -> Result<Self, FlowStageError> {
         if opts.k == 0 {
             return Err(FlowStageError::Gap(opts.k));
         }
@@ -173,7 +166,6 @@ impl<E: FlowEstimator> FlowStage<E> {
         Ok(FlowStage {
             root: root.clone(),
             estimator,
-            estimator_config,
             opts,
             parts,
         })
@@ -188,7 +180,7 @@ impl<E: FlowEstimator> FlowStage<E> {
             "flow_output_version": FLOW_OUTPUT_VERSION,
             "schema_version": schema::SCHEMA_VERSION,
             "estimator": self.estimator.name(),
-            "estimator_config": self.estimator_config,
+            "estimator_config": self.estimator.config(),
             "camera": self.opts.camera,
             "k": self.opts.k,
             "width": self.opts.size.0,
@@ -197,15 +189,20 @@ impl<E: FlowEstimator> FlowStage<E> {
         })
     }
 
-    fn open_frames(
-        &self,
-        p: &FramesPart,
-    ) -> Result<ParquetRecordBatchReaderBuilder<FileOrBytes>, String> {
-        let display = format!(
+    /// The frames file as the user sees it, for messages.
+    fn display(&self, p: &FramesPart) -> String {
+        format!(
             "{}/{}",
             self.root.display().trim_end_matches('/'),
             p.info.rel
-        );
+        )
+    }
+
+    fn open_frames(
+        &self,
+        p: &FramesPart,
+        display: &str,
+    ) -> Result<ParquetRecordBatchReaderBuilder<FileOrBytes>, String> {
         let input = match self.root.local_path() {
             Some(dir) => FileOrBytes::File(
                 File::open(dir.join(&p.info.rel)).map_err(|e| format!("{display}: {e}"))?,
@@ -223,12 +220,8 @@ impl<E: FlowEstimator> FlowStage<E> {
 
     fn run_part(&self, p: &FramesPart, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
         let fail = UnitFailure::Failed;
-        let display = format!(
-            "{}/{}",
-            self.root.display().trim_end_matches('/'),
-            p.info.rel
-        );
-        let builder = self.open_frames(p).map_err(fail)?;
+        let display = self.display(p);
+        let builder = self.open_frames(p, &display).map_err(fail)?;
         let arrow_schema = builder.schema().clone();
         schema::check_version(&display, arrow_schema.metadata())
             .map_err(|e| fail(e.to_string()))?;
@@ -371,8 +364,7 @@ pub const META_FLOW: &str = "flowret.flow";
 
 fn decode_gray(bytes: &[u8], w: usize, h: usize) -> Result<Gray, String> {
     let img = image::load_from_memory(bytes).map_err(|e| e.to_string())?;
-    let rgb = img.to_rgb8();
-    Ok(Gray::from_rgb(rgb.as_raw(), rgb.width() as usize, rgb.height() as usize).resampled(w, h))
+    Ok(Gray::from_image(&img, Some((w, h))))
 }
 
 /// A local file or an object's bytes, both readable by the Parquet reader.
