@@ -14,22 +14,8 @@ use common::*;
 
 const SHARDS: usize = 8;
 
-fn synth(dir: &Path, name: &str, seed: u64) {
-    run_ok(&[
-        "synth-rlds",
-        "--out",
-        dir.to_str().unwrap(),
-        "--shards",
-        &SHARDS.to_string(),
-        "--episodes-per-shard",
-        "2",
-        "--steps",
-        "30",
-        "--name",
-        name,
-        "--seed",
-        &seed.to_string(),
-    ]);
+fn synth(dir: &Path, seed: u64) {
+    synth_rlds(dir, SHARDS, 2, 30, seed);
 }
 
 fn flow_args(root: &Path, extra: &[&str]) -> Vec<String> {
@@ -169,7 +155,7 @@ fn every_bridge_frame_gets_one_flow_with_the_clipped_gap() {
 fn killed_flow_resumes_to_identical_output() {
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("data");
-    synth(&data, "synthetic_droid", 3);
+    synth(&data, 3);
     let reference = tmp.path().join("ref");
     ingest_json(&reference, "ds", &["--mapping", "droid"], &[&data]);
     let root = tmp.path().join("killed");
@@ -204,8 +190,8 @@ fn killed_flow_resumes_to_identical_output() {
 fn new_frames_run_alone_and_workers_or_threads_change_nothing() {
     let tmp = tempfile::tempdir().unwrap();
     let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
-    synth(&a, "synthetic_droid", 1);
-    synth(&b, "synthetic_droid", 2);
+    synth(&a, 1);
+    synth(&b, 2);
     // Reference: both datasets, one run, every core.
     let reference = tmp.path().join("ref");
     ingest_json(&reference, "a", &["--mapping", "droid"], &[&a]);

@@ -12,19 +12,7 @@ use common::*;
 const SHARDS: usize = 12;
 
 fn synth(dir: &Path) {
-    run_ok(&[
-        "synth-rlds",
-        "--out",
-        dir.to_str().unwrap(),
-        "--shards",
-        &SHARDS.to_string(),
-        "--episodes-per-shard",
-        "3",
-        "--steps",
-        "40",
-        "--seed",
-        "7",
-    ]);
+    synth_rlds(dir, SHARDS, 3, 40, 7);
 }
 
 /// Relative path -> bytes of every Parquet file under the root.

@@ -270,3 +270,20 @@ pub fn kill_once(args: &[String], timeout: std::time::Duration, progressed: impl
     child.kill().unwrap(); // SIGKILL
     child.wait().unwrap();
 }
+
+/// Writes a synthetic DROID-spec RLDS set (`flowret synth-rlds`) into `dir`.
+pub fn synth_rlds(dir: &Path, shards: usize, episodes_per_shard: usize, steps: usize, seed: u64) {
+    run_ok(&[
+        "synth-rlds",
+        "--out",
+        dir.to_str().unwrap(),
+        "--shards",
+        &shards.to_string(),
+        "--episodes-per-shard",
+        &episodes_per_shard.to_string(),
+        "--steps",
+        &steps.to_string(),
+        "--seed",
+        &seed.to_string(),
+    ]);
+}
