@@ -270,13 +270,14 @@ impl Refinement {
             }
         }
         let (mut du, mut dv) = (Padded::new(w, h), Padded::new(w, h));
-        let (mut a11, mut a12, mut a22, mut b1, mut b2) = (z(), z(), z(), z(), z());
+        let (mut a11, mut a22, mut b1, mut b2) = (z(), z(), z(), z());
         // Weight of the edge to the right of / below each pixel (zero at the last column/row).
         let (mut right, mut below) = (Padded::new(w, h), Padded::new(w, h));
-        // The SOR's per-pixel constants live in padded planes too: zero on the border, so a
-        // half-sweep can run over the whole plane in one pass and leave the border at zero.
+        // The SOR's per-pixel constants (and the coupling term a12, which it reads as is) live
+        // in padded planes too: zero on the border, so a half-sweep can run over the whole plane
+        // in one pass and leave the border at zero.
         let pad = || Padded::new(w, h);
-        let (mut inv1, mut inv2, mut c1, mut c2, mut a12p) = (pad(), pad(), pad(), pad(), pad());
+        let (mut inv1, mut inv2, mut c1, mut c2, mut a12) = (pad(), pad(), pad(), pad(), pad());
         let mut colour_masks = [pad(), pad()];
         for (c, mask) in colour_masks.iter_mut().enumerate() {
             for y in 0..h {
@@ -295,7 +296,7 @@ impl Refinement {
                 data_row(
                     [
                         &mut a11[row.clone()],
-                        &mut a12[row.clone()],
+                        a12.row_mut(y),
                         &mut a22[row.clone()],
                         &mut b1[row.clone()],
                         &mut b2[row.clone()],
@@ -375,10 +376,9 @@ impl Refinement {
                     base_v.row(y, 0, 1),
                 );
                 let row = y * w..(y + 1) * w;
-                let (a11, a22, a12, b1, b2) = (
+                let (a11, a22, b1, b2) = (
                     &a11[row.clone()],
                     &a22[row.clone()],
-                    &a12[row.clone()],
                     &b1[row.clone()],
                     &b2[row],
                 );
@@ -402,7 +402,6 @@ impl Refinement {
                         b2[x] + wr[x] * bvr[x] + wl[x] * bvl[x] + wd[x] * bvd[x] + wu[x] * bvu[x]
                             - s * bv[x];
                 }
-                a12p.row_mut(y).copy_from_slice(a12);
             }
             // Red-black SOR: every pixel's update from the current field, into `tmp`, then
             // only this colour's pixels take theirs; one pass over the whole padded plane.
@@ -424,7 +423,7 @@ impl Refinement {
                             inv2: shifted(start, end, &inv2, 0),
                             c1: shifted(start, end, &c1, 0),
                             c2: shifted(start, end, &c2, 0),
-                            a12: shifted(start, end, &a12p, 0),
+                            a12: shifted(start, end, &a12, 0),
                         },
                         self.omega,
                     );
