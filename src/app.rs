@@ -190,15 +190,15 @@ pub fn flow_vis(
     step: u32,
     out: &std::path::Path,
 ) -> Result<(u32, u32), AppError> {
-    use arrow::array::{Array, AsArray};
+    use arrow::array::AsArray;
     let root = Root::open(root)?;
     let ledger = sql::ledger_tables(&root)?;
     let lit = |s: &str| format!("'{}'", s.replace('\'', "''"));
     let vis_err = AppError::FlowVis;
-    let frames = crate::store::runtime()
+    let ctx = crate::store::runtime()
         .block_on(async { Ok::<_, sql::SqlError>(sql::session(&root, ledger).await?.0) })?;
     let batches = crate::store::runtime().block_on(sql::query(
-        &frames,
+        &ctx,
         &format!(
             "SELECT camera, k_effective, width, height, flow FROM flows \
              WHERE dataset = {} AND episode_id = {} AND step = {step}",
@@ -224,26 +224,32 @@ pub fn flow_vis(
         .column(3)
         .as_primitive::<arrow::datatypes::UInt32Type>()
         .value(0);
-    let list = row.column(4).as_fixed_size_list().value(0);
-    let uv: Vec<f32> = match list.data_type() {
-        arrow::datatypes::DataType::Float16 => list
-            .as_primitive::<arrow::datatypes::Float16Type>()
-            .values()
-            .iter()
-            .map(|v| v.to_f32())
-            .collect(),
-        _ => list
-            .as_primitive::<arrow::datatypes::Float32Type>()
-            .values()
-            .to_vec(),
-    };
+    // As stored (f16 or f32, fixed-size) or as SQL shows it when datasets' field sizes differ
+    // (a variable-size list): one cast reads them all.
+    let as_f32_list = arrow::datatypes::DataType::List(std::sync::Arc::new(
+        arrow::datatypes::Field::new_list_field(arrow::datatypes::DataType::Float32, true),
+    ));
+    let flow = arrow::compute::cast(row.column(4), &as_f32_list)
+        .map_err(|e| vis_err(format!("the flow column cannot be read as floats: {e}")))?;
+    let uv = flow
+        .as_list::<i32>()
+        .value(0)
+        .as_primitive::<arrow::datatypes::Float32Type>()
+        .values()
+        .to_vec();
+    if uv.len() != 2 * w as usize * h as usize {
+        return Err(vis_err(format!(
+            "episode {episode_id} step {step}: the field holds {} values, not 2 x {w} x {h}",
+            uv.len()
+        )));
+    }
     let field = crate::flow::FlowField {
         width: w as usize,
         height: h as usize,
         uv,
     };
     let pictures = crate::store::runtime().block_on(sql::query(
-        &frames,
+        &ctx,
         &format!(
             "SELECT step, \"{camera}\" FROM frames WHERE dataset = {} AND episode_id = {} AND step IN ({step}, {}) ORDER BY step",
             lit(dataset),
