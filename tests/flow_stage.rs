@@ -344,3 +344,34 @@ fn an_unknown_camera_or_dataset_is_named_with_what_exists() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("\"droid\"") && err.contains("bridge"), "{err}");
 }
+
+#[test]
+fn flow_vis_draws_fields_of_any_stored_size_and_precision() {
+    let tmp = tempfile::tempdir().unwrap();
+    let Some(root) = bridge_root(tmp.path()) else {
+        return;
+    };
+    let src = shared_fixture("bridge_dataset/1.0.0").unwrap();
+    ingest_json(&root, "small", &[], &[&src]);
+    flow_json(&root, &["--dataset", "bridge", "--precision", "f16"]);
+    flow_json(&root, &["--dataset", "small", "--size", "64x48"]);
+    // Two field sizes in one root: SQL shows the column as a variable-size list.
+    for (dataset, (w, h)) in [("bridge", (128, 128)), ("small", (64, 48))] {
+        let png = tmp.path().join(format!("{dataset}.png"));
+        run_ok(&[
+            "flow-vis",
+            "--root",
+            root.to_str().unwrap(),
+            "--dataset",
+            dataset,
+            "--episode-id",
+            "bridge_dataset-train.tfrecord-00000-of-00001#0",
+            "--step",
+            "3",
+            "--out",
+            png.to_str().unwrap(),
+        ]);
+        let img = image::open(&png).unwrap();
+        assert_eq!((img.width(), img.height()), (4 * w, h), "{dataset}");
+    }
+}
