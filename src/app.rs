@@ -37,6 +37,12 @@ pub enum AppError {
     Flow(#[from] crate::flow::eval::EvalError),
     #[error(transparent)]
     FlowStage(#[from] crate::stages::flow::FlowStageError),
+    #[error(transparent)]
+    TrainVae(#[from] crate::stages::train_vae::TrainVaeError),
+    #[error(transparent)]
+    Embed(#[from] crate::stages::embed::EmbedError),
+    #[error(transparent)]
+    Models(#[from] crate::model::store::ModelStoreError),
     #[error("{0}")]
     Estimator(String),
     #[error("flow-vis: {0}")]
@@ -178,6 +184,106 @@ pub fn flow(args: &FlowArgs) -> Result<RunSummary, AppError> {
     let dis = args.dis.build()?;
     let stage = crate::stages::flow::FlowStage::new(&root, dis, args.options.clone())?;
     Ok(job::run(&root, &stage, &opts)?)
+}
+
+/// Common job settings of a command: sharding, error policy, threads, durability, output.
+#[derive(Debug, Clone, Default)]
+pub struct JobSettings {
+    pub shard: Option<String>,
+    pub on_error: OnError,
+    pub threads: Option<usize>,
+    pub progress: bool,
+    pub fsync: bool,
+}
+
+impl JobSettings {
+    fn run_options(&self) -> Result<RunOptions, AppError> {
+        Ok(RunOptions {
+            shard: ShardSpec::resolve(self.shard.as_deref(), |k| std::env::var(k).ok())?,
+            on_error: self.on_error,
+            threads: self.threads,
+            progress: self.progress,
+        })
+    }
+}
+
+/// What `flowret train-vae` did: the engine's summary and the model it trained (read back
+/// from the model's `model.json`, also when the run was already done).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct TrainReport {
+    pub run: RunSummary,
+    pub run_id: String,
+    pub model: Option<crate::stages::train_vae::ModelInfo>,
+}
+
+/// Runs (or resumes, or skips) a VAE training run.
+pub fn train_vae(
+    root: &str,
+    options: crate::stages::train_vae::TrainVaeOptions,
+    job: &JobSettings,
+) -> Result<TrainReport, AppError> {
+    use crate::stages::train_vae::{trained_model, TrainVaeStage};
+    let root = Root::open(root)?.with_fsync(job.fsync);
+    let stage = TrainVaeStage::new(&root, options, job.progress)?;
+    let run = job::run(&root, &stage, &job.run_options()?)?;
+    let run_id = stage.run_id().to_string();
+    let model = match trained_model(&root, &run_id)? {
+        Some(id) => crate::model::store::read_info(&root, &id)?,
+        None => None,
+    };
+    Ok(TrainReport { run, run_id, model })
+}
+
+/// Human-readable lines for a training report.
+pub fn format_train(r: &TrainReport) -> String {
+    let mut out = format_run(&r.run);
+    if let Some(m) = &r.model {
+        out.push_str(&format!(
+            "model {} ({} parameters, {} MFLOP forward per sample, input {}x{} from {}x{} flows): final train loss {:.5}",
+            m.model_id,
+            m.parameters,
+            m.forward_flops_per_sample / 1_000_000,
+            m.config.input_size().1,
+            m.config.input_size().0,
+            m.config.flow_width,
+            m.config.flow_height,
+            m.final_train_loss
+        ));
+        if let (Some(v), Some(b)) = (m.val_mse_px2, m.baseline_mse_px2) {
+            out.push_str(&format!(
+                "; validation MSE {v:.4} px² vs {b:.4} px² for the mean field ({:.1}% of it) over {} rows",
+                100.0 * v / b,
+                m.validation_rows
+            ));
+        }
+        out.push_str(&format!(
+            "\nloss log: vae_loss/model={0}/loss.parquet (SQL table vae_loss), curve: models/{0}/loss.png\n",
+            m.model_id
+        ));
+    }
+    out
+}
+
+/// Embeds flows with a model (`None`: the latest trained).
+pub fn embed(
+    root: &str,
+    model: Option<&str>,
+    datasets: &[String],
+    job: &JobSettings,
+) -> Result<RunSummary, AppError> {
+    let root = Root::open(root)?.with_fsync(job.fsync);
+    let stage = crate::stages::embed::EmbedStage::new(&root, model, datasets)?;
+    Ok(job::run(&root, &stage, &job.run_options()?)?)
+}
+
+/// Removes embeddings of models other than `keep` (default: the latest trained).
+pub fn gc(
+    root: &str,
+    keep: &[String],
+    dry_run: bool,
+) -> Result<crate::stages::embed::GcSummary, AppError> {
+    let root = Root::open(root)?;
+    Ok(crate::stages::embed::gc(&root, keep, dry_run)?)
 }
 
 /// `flowret flow-vis`: one stored flow as a PNG of four panels side by side: frame `t`, frame

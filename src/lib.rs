@@ -8,18 +8,22 @@
 //! - [`store`]: the dataset root (local or object store), layout and atomic Parquet writes.
 //! - [`flow`]: dense optical flow (DIS), `.flo` files, the Middlebury colour coding.
 //! - [`job`]: the resumable, shardable job engine and its ledger.
+//! - [`model`]: the motion VAE on candle, with its fused CPU convolution and optimiser.
 //! - [`stages`]: the pipeline stages (`ingest`, ...), each a [`job::Stage`].
 //! - [`sql`]: DataFusion over the root's tables.
 //! - [`sim`]: peg world, the simulator behind the embedded demo data.
 //! - [`pipeline`]: pipeline files (`pipelines/*.toml`) run by `flowret run`.
 //! - [`bench`]: benchmarks run beside a peer in the same run.
+//! - [`report`]: charts (loss curves) and reports.
 //! - [`app`]: one function per CLI command, called by `main`.
 
 pub mod app;
 pub mod bench;
 pub mod flow;
 pub mod job;
+pub mod model;
 pub mod pipeline;
+pub mod report;
 pub mod schema;
 pub mod sim;
 pub mod sources;

@@ -73,6 +73,92 @@ enum Command {
         #[command(flatten)]
         job: JobArgs,
     },
+    /// Train the motion VAE on the flows table (checkpointed: a killed run resumes).
+    TrainVae {
+        /// Dataset root: a local folder or file://, s3://, gs://, az:// URL.
+        #[arg(long)]
+        root: String,
+        /// Datasets to train on (repeatable; default: every dataset with flows).
+        #[arg(long)]
+        dataset: Vec<String>,
+        #[arg(long, default_value_t = 1000)]
+        steps: u64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value_t = 64)]
+        batch: usize,
+        #[arg(long, value_enum, default_value_t = flowret::model::vae::Arch::Small)]
+        arch: flowret::model::vae::Arch,
+        /// Latent dimension D of the embedding.
+        #[arg(long, default_value_t = 64)]
+        latent: usize,
+        /// Encoder widths, comma-separated (default 32,64,128,256; the decoder mirrors them).
+        #[arg(long, value_delimiter = ',')]
+        channels: Option<Vec<usize>>,
+        /// Average-pooling factor from stored flows to the model input (default: down to 64 px).
+        #[arg(long)]
+        pool: Option<usize>,
+        /// Multiplier of flow values before the encoder (default: 1 / RMS of training flows).
+        #[arg(long)]
+        input_scale: Option<f32>,
+        #[arg(long, default_value_t = 3e-4)]
+        lr: f64,
+        /// Linear warm-up steps (default: 5% of --steps, at most 2000).
+        #[arg(long)]
+        warmup_steps: Option<u64>,
+        /// Decoupled weight decay (AdamW; 0 = Adam).
+        #[arg(long, default_value_t = 0.0)]
+        weight_decay: f64,
+        /// KL weight.
+        #[arg(long, default_value_t = flowret::model::vae::DEFAULT_BETA)]
+        beta: f64,
+        #[arg(long, default_value_t = 100)]
+        checkpoint_every: u64,
+        #[arg(long, default_value_t = 100)]
+        eval_every: u64,
+        /// Share of episodes held out for validation.
+        #[arg(long, default_value_t = 0.1)]
+        val_fraction: f64,
+        /// Most validation rows evaluated.
+        #[arg(long, default_value_t = 2048)]
+        val_rows: usize,
+        /// Memory for buffered training rows, MiB.
+        #[arg(long, default_value_t = 512)]
+        buffer_mib: usize,
+        /// Threads (default: every core).
+        #[arg(long)]
+        threads: Option<usize>,
+        #[arg(long)]
+        fsync: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Embed every flows row with a trained VAE (posterior mean) into the embeddings table.
+    Embed {
+        #[arg(long)]
+        root: String,
+        /// Model id (default: the latest trained).
+        #[arg(long)]
+        model: Option<String>,
+        /// Datasets to embed (repeatable; default: every dataset with flows).
+        #[arg(long)]
+        dataset: Vec<String>,
+        #[command(flatten)]
+        job: JobArgs,
+    },
+    /// Remove the embeddings of models other than the kept ones (default: the latest trained).
+    Gc {
+        #[arg(long)]
+        root: String,
+        /// Model ids whose embeddings stay (repeatable).
+        #[arg(long)]
+        keep_model: Vec<String>,
+        /// Only list what would be removed.
+        #[arg(long)]
+        dry_run: bool,
+        #[arg(long)]
+        json: bool,
+    },
     /// Run SQL over the root's tables (frames, episodes, flows, jobs, job_errors).
     Sql {
         #[arg(long)]
@@ -206,6 +292,18 @@ struct JobArgs {
     json: bool,
 }
 
+impl JobArgs {
+    fn settings(&self) -> app::JobSettings {
+        app::JobSettings {
+            shard: self.shard.clone(),
+            on_error: self.on_error,
+            threads: self.threads,
+            progress: !self.json,
+            fsync: self.fsync,
+        }
+    }
+}
+
 #[derive(Subcommand)]
 enum Bench {
     /// Ingest throughput on a generated RLDS set beside `cat` of the same files.
@@ -246,6 +344,34 @@ enum Bench {
         /// Timed repetitions on each side (the best is kept).
         #[arg(long, default_value_t = 20)]
         repeat: usize,
+        #[arg(long)]
+        json: bool,
+    },
+    /// The motion VAE's training samples/s and encoding frames/s on 1 and 2 threads beside the
+    /// JAX/Flax peer (the same network) at each flow size.
+    Vae {
+        /// Flow sizes (square), comma-separated.
+        #[arg(long, default_value = "64,128", value_delimiter = ',')]
+        sizes: Vec<usize>,
+        #[arg(long, default_value_t = 64)]
+        latent: usize,
+        #[arg(long, default_value_t = 256)]
+        batch: usize,
+        /// Timed steps per measurement.
+        #[arg(long, default_value_t = 10)]
+        steps: usize,
+        /// Thread counts, comma-separated.
+        #[arg(long, default_value = "1,2", value_delimiter = ',')]
+        threads: Vec<usize>,
+        /// The peer script (JAX/Flax).
+        #[arg(long, default_value = "../shared/peers/jax_vae.py")]
+        peer: PathBuf,
+        /// Python with jax, flax and optax for the peer.
+        #[arg(long, env = "FLOWRET_PYTHON", default_value = "python3")]
+        python: String,
+        /// Run flowret alone.
+        #[arg(long)]
+        no_peer: bool,
         #[arg(long)]
         json: bool,
     },
@@ -318,6 +444,99 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 println!("{}", serde_json::to_string_pretty(&run)?);
             } else {
                 print!("{}", app::format_run(&run));
+            }
+        }
+        Command::TrainVae {
+            root,
+            dataset,
+            steps,
+            seed,
+            batch,
+            arch,
+            latent,
+            channels,
+            pool,
+            input_scale,
+            lr,
+            warmup_steps,
+            weight_decay,
+            beta,
+            checkpoint_every,
+            eval_every,
+            val_fraction,
+            val_rows,
+            buffer_mib,
+            threads,
+            fsync,
+            json,
+        } => {
+            let options = flowret::stages::train_vae::TrainVaeOptions {
+                datasets: dataset,
+                steps,
+                seed,
+                batch,
+                arch,
+                latent,
+                channels,
+                pool,
+                input_scale,
+                lr,
+                warmup_steps,
+                weight_decay,
+                beta,
+                checkpoint_every,
+                eval_every,
+                val_fraction,
+                val_rows,
+                buffer_mib,
+            };
+            // One unit: a failed training is the command's failure.
+            let settings = app::JobSettings {
+                threads,
+                progress: !json,
+                fsync,
+                on_error: flowret::job::OnError::Fail,
+                ..Default::default()
+            };
+            let report = app::train_vae(&root, options, &settings)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                print!("{}", app::format_train(&report));
+            }
+        }
+        Command::Embed {
+            root,
+            model,
+            dataset,
+            job,
+        } => {
+            let json = job.json;
+            let run = app::embed(&root, model.as_deref(), &dataset, &job.settings())?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&run)?);
+            } else {
+                print!("{}", app::format_run(&run));
+            }
+        }
+        Command::Gc {
+            root,
+            keep_model,
+            dry_run,
+            json,
+        } => {
+            let s = app::gc(&root, &keep_model, dry_run)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&s)?);
+            } else {
+                let verb = if dry_run { "would remove" } else { "removed" };
+                println!(
+                    "kept embeddings of {:?}; {verb} {} files ({} bytes) and {} ledger records",
+                    s.kept_models,
+                    s.removed_files.len(),
+                    s.bytes,
+                    s.removed_records
+                );
             }
         }
         Command::Sql {
@@ -461,6 +680,32 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 println!("{}", serde_json::to_string_pretty(&report)?);
             } else {
                 print!("{}", flowret::bench::flow::format(&report));
+            }
+        }
+        Command::Bench(Bench::Vae {
+            sizes,
+            latent,
+            batch,
+            steps,
+            threads,
+            peer,
+            python,
+            no_peer,
+            json,
+        }) => {
+            let o = flowret::bench::vae::VaeBenchOptions {
+                sizes,
+                latent,
+                batch,
+                steps,
+                threads,
+                peer: (!no_peer).then_some((python, peer)),
+            };
+            let report = flowret::bench::vae::run(&o).map_err(app::AppError::from)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                print!("{}", flowret::bench::vae::format(&report));
             }
         }
     }

@@ -26,7 +26,7 @@ fn doc_table(table: &str) -> Vec<DocumentedColumn> {
 
 #[test]
 fn documented_columns_match_the_code() {
-    for table in ["frames", "episodes"] {
+    for table in ["frames", "episodes", "flows", "embeddings", "vae_loss"] {
         assert_eq!(
             doc_table(table),
             documented_columns(table),

@@ -2,6 +2,7 @@
 
 pub mod flow;
 pub mod ingest;
+pub mod vae;
 
 /// Errors of a benchmark.
 #[derive(Debug, thiserror::Error)]

@@ -43,6 +43,23 @@ pub struct Pipeline {
     /// Flow jobs, in order, after every ingest.
     #[serde(default)]
     pub flow: Vec<Flow>,
+    /// VAE trainings, in order, after every flow job (keys: the `train-vae` options).
+    #[serde(default)]
+    pub train_vae: Vec<crate::stages::train_vae::TrainVaeOptions>,
+    /// Embedding jobs, after every training.
+    #[serde(default)]
+    pub embed: Vec<Embed>,
+}
+
+/// An `[[embed]]` table: `flowret embed` with its options.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Embed {
+    /// Model id (default: the model the last `[[train_vae]]` of this file trained).
+    pub model: Option<String>,
+    /// Datasets (default: every dataset with flows).
+    #[serde(default)]
+    pub datasets: Vec<String>,
 }
 
 /// A `[[flow]]` table: `flowret flow` with its options.
@@ -253,6 +270,29 @@ pub fn run(pipeline: &Pipeline, file: &Path, root: Option<&str>) -> Result<Strin
             fsync: false,
         };
         out.push_str(&app::format_run(&app::flow(&args)?));
+    }
+    let job = app::JobSettings {
+        progress: true,
+        ..Default::default()
+    };
+    let mut trained = None;
+    for t in &pipeline.train_vae {
+        let train_job = app::JobSettings {
+            on_error: OnError::Fail,
+            ..job.clone()
+        };
+        let report = app::train_vae(&root, t.clone(), &train_job)?;
+        out.push_str(&app::format_train(&report));
+        trained = report.model.map(|m| m.model_id);
+    }
+    for e in &pipeline.embed {
+        let model = e.model.clone().or_else(|| trained.clone());
+        out.push_str(&app::format_run(&app::embed(
+            &root,
+            model.as_deref(),
+            &e.datasets,
+            &job,
+        )?));
     }
     Ok(out)
 }

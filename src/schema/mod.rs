@@ -130,6 +130,46 @@ pub fn flow_key_fields() -> Vec<Field> {
         .collect()
 }
 
+/// The columns of an embeddings file: the flows row's key, its gap and motion summary (so
+/// retrieval filters small motion without a join), the model id and the embedding `z`
+/// (the VAE's posterior mean, `latent` values).
+pub fn embedding_fields(latent: usize) -> Vec<Field> {
+    vec![
+        Field::new("split", DataType::Utf8, false),
+        Field::new("episode_id", DataType::Utf8, false),
+        Field::new("step", DataType::UInt32, false),
+        Field::new("camera", DataType::Utf8, false),
+        Field::new("k_effective", DataType::UInt32, false),
+        Field::new("max_magnitude", DataType::Float32, false),
+        Field::new("mean_magnitude", DataType::Float32, false),
+        Field::new("model_id", DataType::Utf8, false),
+        Field::new("z", vector_type(latent), false),
+    ]
+}
+
+/// The embeddings columns without `z`: what an empty `embeddings` table shows.
+pub fn embedding_key_fields() -> Vec<Field> {
+    embedding_fields(1)
+        .into_iter()
+        .filter(|f| f.name() != "z")
+        .collect()
+}
+
+/// The columns of a VAE's loss log (`models/<id>/loss.parquet`): one row per training step
+/// and one per validation pass.
+pub fn vae_loss_fields() -> Vec<Field> {
+    vec![
+        Field::new("model_id", DataType::Utf8, false),
+        Field::new("step", DataType::UInt64, false),
+        Field::new("split", DataType::Utf8, false),
+        Field::new("lr", DataType::Float64, true),
+        Field::new("loss", DataType::Float32, false),
+        Field::new("mse", DataType::Float32, false),
+        Field::new("kl", DataType::Float32, false),
+        Field::new("mse_px2", DataType::Float32, false),
+    ]
+}
+
 /// A documented canonical column: name, type and nullability, as `schemas/*.md` lists them.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct DocumentedColumn {
@@ -221,6 +261,18 @@ pub fn documented_columns(table: &str) -> Vec<DocumentedColumn> {
                 _ => doc(f),
             })
             .collect(),
+        "embeddings" => embedding_fields(1)
+            .iter()
+            .map(|f| match f.name().as_str() {
+                "z" => DocumentedColumn {
+                    name: "z".into(),
+                    ty: "FixedSizeList<Float32, latent>".into(),
+                    nullable: false,
+                },
+                _ => doc(f),
+            })
+            .collect(),
+        "vae_loss" => vae_loss_fields().iter().map(doc).collect(),
         _ => vec![],
     }
 }

@@ -1,6 +1,7 @@
 //! `flowret sql`: DataFusion over a dataset root, with every table of the root registered.
 //!
-//! Tables: `frames` and `episodes` (Hive-partitioned by `dataset`), `jobs` (one row per unit
+//! Tables: `frames`, `episodes` and `flows` (Hive-partitioned by `dataset`), `embeddings`
+//! (by `model` and `dataset`), `vae_loss` (every model's loss log), `jobs` (one row per unit
 //! ledger record) and `job_errors` (every quarantined record). Datasets may differ in their
 //! source columns and vector widths; the table schema is the union of the datasets' columns, a
 //! column missing from a dataset reads as NULL, and vector columns whose width differs between
@@ -191,11 +192,12 @@ async fn footer_schema(
     Ok(Arc::new(schema))
 }
 
-/// Per-dataset file schemas of a Hive-partitioned table folder (one schema per dataset,
-/// merged over its files).
+/// Per-partition file schemas of a Hive-partitioned table folder (one schema per value of the
+/// `partitions` columns, e.g. per dataset, merged over its files).
 async fn table_schemas(
     root: &Root,
     table: &str,
+    partitions: &[&str],
 ) -> Result<(Vec<(String, SchemaRef)>, Vec<String>), SqlError> {
     let store = root.object_store();
     let base = ObjectPath::from_url_path(root.url().path()).map_err(|e| SqlError::Object {
@@ -226,8 +228,11 @@ async fn table_schemas(
                 .prefix_match(&prefix)?
                 .map(|p| p.as_ref().to_string())
                 .collect();
-            let dataset = rel.first()?.strip_prefix("dataset=")?.to_string();
-            Some((dataset, m.location, m.size))
+            let mut group = Vec::new();
+            for (i, p) in partitions.iter().enumerate() {
+                group.push(rel.get(i)?.strip_prefix(&format!("{p}="))?.to_string());
+            }
+            Some((group.join("/"), m.location, m.size))
         })
         .collect();
     files.sort_by(|a, b| (&a.0, a.1.as_ref()).cmp(&(&b.0, b.1.as_ref())));
@@ -277,9 +282,25 @@ async fn register_table(
     table: &str,
     empty: Vec<Field>,
 ) -> Result<Vec<String>, SqlError> {
-    let (parts, mut warnings) = table_schemas(root, table).await?;
+    register_partitioned(ctx, root, table, table, &["dataset"], empty).await
+}
+
+/// Registers the Parquet files under `folder` as `table`, with Hive partition columns
+/// `partitions` (outermost first); an empty folder gives an empty table of `empty` columns.
+async fn register_partitioned(
+    ctx: &SessionContext,
+    root: &Root,
+    table: &str,
+    folder: &str,
+    partitions: &[&str],
+    empty: Vec<Field>,
+) -> Result<Vec<String>, SqlError> {
+    let (parts, mut warnings) = table_schemas(root, folder, partitions).await?;
     if parts.is_empty() {
-        let mut fields = vec![Field::new("dataset", DataType::Utf8, false)];
+        let mut fields: Vec<Field> = partitions
+            .iter()
+            .map(|p| Field::new(*p, DataType::Utf8, false))
+            .collect();
         fields.extend(empty);
         let schema = Arc::new(Schema::new(fields));
         ctx.register_table(table, Arc::new(MemTable::try_new(schema, vec![vec![]])?))?;
@@ -287,10 +308,15 @@ async fn register_table(
     }
     let (schema, w) = merge_schemas(&parts);
     warnings.extend(w);
-    let url = ListingTableUrl::parse(format!("{}{table}/", root.url()))?;
+    let url = ListingTableUrl::parse(format!("{}{folder}/", root.url()))?;
     let options = ListingOptions::new(Arc::new(ParquetFormat::default()))
         .with_file_extension(".parquet")
-        .with_table_partition_cols(vec![("dataset".to_string(), DataType::Utf8)]);
+        .with_table_partition_cols(
+            partitions
+                .iter()
+                .map(|p| (p.to_string(), DataType::Utf8))
+                .collect(),
+        );
     let config = ListingTableConfig::new(url)
         .with_listing_options(options)
         .with_schema(schema);
@@ -411,6 +437,28 @@ pub async fn session(
     warnings
         .extend(register_table(&ctx, root, layout::EPISODES, schema::episode_key_fields()).await?);
     warnings.extend(register_table(&ctx, root, layout::FLOWS, schema::flow_key_fields()).await?);
+    warnings.extend(
+        register_partitioned(
+            &ctx,
+            root,
+            layout::EMBEDDINGS,
+            layout::EMBEDDINGS,
+            &["model", "dataset"],
+            schema::embedding_key_fields(),
+        )
+        .await?,
+    );
+    warnings.extend(
+        register_partitioned(
+            &ctx,
+            root,
+            layout::VAE_LOSS,
+            layout::VAE_LOSS,
+            &["model"],
+            schema::vae_loss_fields(),
+        )
+        .await?,
+    );
     let LedgerTables { jobs, errors } = ledger;
     ctx.register_table(
         "jobs",

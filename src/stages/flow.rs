@@ -6,7 +6,6 @@
 //! stored with the field, so the last frame's zero-gap (zero) flow is recognisable.
 
 use std::collections::BTreeSet;
-use std::fs::File;
 use std::sync::Arc;
 
 use arrow::array::{
@@ -15,7 +14,6 @@ use arrow::array::{
 };
 use arrow::datatypes::{DataType, Schema, SchemaRef};
 use arrow::record_batch::RecordBatch;
-use bytes::Bytes;
 use parquet::arrow::arrow_reader::{ParquetRecordBatchReader, ParquetRecordBatchReaderBuilder};
 use parquet::arrow::ProjectionMask;
 use rayon::prelude::*;
@@ -28,7 +26,7 @@ use crate::job::{
     UnitOutcome, UnitSpec,
 };
 use crate::schema;
-use crate::store::parquet::{TableWriter, ROW_GROUP_TARGET_BYTES};
+use crate::store::parquet::{ParquetInput, TableWriter, ROW_GROUP_TARGET_BYTES};
 use crate::store::{layout, Root};
 
 /// Stage name, the ledger folder.
@@ -202,18 +200,8 @@ impl<E: FlowEstimator> FlowStage<E> {
         &self,
         p: &FramesPart,
         display: &str,
-    ) -> Result<ParquetRecordBatchReaderBuilder<FileOrBytes>, String> {
-        let input = match self.root.local_path() {
-            Some(dir) => FileOrBytes::File(
-                File::open(dir.join(&p.info.rel)).map_err(|e| format!("{display}: {e}"))?,
-            ),
-            None => FileOrBytes::Bytes(
-                self.root
-                    .read(&p.info.rel)
-                    .map_err(|e| e.to_string())?
-                    .ok_or_else(|| format!("{display}: disappeared while the job ran"))?,
-            ),
-        };
+    ) -> Result<ParquetRecordBatchReaderBuilder<ParquetInput>, String> {
+        let input = ParquetInput::open(&self.root, &p.info.rel, display)?;
         ParquetRecordBatchReaderBuilder::try_new(input)
             .map_err(|e| format!("{display}: not a readable Parquet file: {e}"))
     }
@@ -365,39 +353,6 @@ pub const META_FLOW: &str = "flowret.flow";
 fn decode_gray(bytes: &[u8], w: usize, h: usize) -> Result<Gray, String> {
     let img = image::load_from_memory(bytes).map_err(|e| e.to_string())?;
     Ok(Gray::from_image(&img, Some((w, h))))
-}
-
-/// A local file or an object's bytes, both readable by the Parquet reader.
-enum FileOrBytes {
-    File(File),
-    Bytes(Bytes),
-}
-
-impl parquet::file::reader::Length for FileOrBytes {
-    fn len(&self) -> u64 {
-        match self {
-            FileOrBytes::File(f) => f.len(),
-            FileOrBytes::Bytes(b) => b.len() as u64,
-        }
-    }
-}
-
-impl parquet::file::reader::ChunkReader for FileOrBytes {
-    type T = Box<dyn std::io::Read + Send>;
-
-    fn get_read(&self, start: u64) -> parquet::errors::Result<Self::T> {
-        Ok(match self {
-            FileOrBytes::File(f) => Box::new(f.get_read(start)?),
-            FileOrBytes::Bytes(b) => Box::new(b.get_read(start)?),
-        })
-    }
-
-    fn get_bytes(&self, start: u64, length: usize) -> parquet::errors::Result<Bytes> {
-        match self {
-            FileOrBytes::File(f) => f.get_bytes(start, length),
-            FileOrBytes::Bytes(b) => b.get_bytes(start, length),
-        }
-    }
 }
 
 /// One episode's rows of a frames file: key columns and the camera's encoded pictures.

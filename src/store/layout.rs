@@ -8,6 +8,10 @@ pub const FRAMES: &str = "frames";
 pub const EPISODES: &str = "episodes";
 /// Folder of the flows table.
 pub const FLOWS: &str = "flows";
+/// Folder of the embeddings table (`embeddings/model=<id>/dataset=<name>/part-<unit>.parquet`).
+pub const EMBEDDINGS: &str = "embeddings";
+/// Folder of the VAE loss logs (`vae_loss/model=<id>/loss.parquet`).
+pub const VAE_LOSS: &str = "vae_loss";
 /// Folder of the job ledgers.
 pub const JOBS: &str = "_jobs";
 /// Staged files start with this, so every Parquet reader skips them (hidden files).
@@ -35,6 +39,16 @@ pub fn valid_dataset_name(name: &str) -> bool {
 /// `<table>/dataset=<name>/part-<unit>.parquet`.
 pub fn table_part(table: &str, dataset: &str, unit: &str) -> String {
     format!("{table}/dataset={dataset}/part-{unit}.parquet")
+}
+
+/// `embeddings/model=<id>/dataset=<name>/part-<unit>.parquet`.
+pub fn embedding_part(model_id: &str, dataset: &str, unit: &str) -> String {
+    format!("{EMBEDDINGS}/model={model_id}/dataset={dataset}/part-{unit}.parquet")
+}
+
+/// `vae_loss/model=<id>/loss.parquet`.
+pub fn vae_loss_part(model_id: &str) -> String {
+    format!("{VAE_LOSS}/model={model_id}/loss.parquet")
 }
 
 /// The ledger record of one unit: `_jobs/<stage>/<unit>.json`.

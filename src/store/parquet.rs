@@ -7,6 +7,7 @@ use std::fs::File;
 
 use arrow::datatypes::{DataType, Schema};
 use arrow::record_batch::RecordBatch;
+use bytes::Bytes;
 use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, ZstdLevel};
 use parquet::errors::ParquetError;
@@ -26,6 +27,56 @@ pub const WIDE_LIST: usize = 256;
 /// zstd level for numeric and string columns: level 3 is zstd's own default, the usual
 /// speed/ratio balance.
 pub const ZSTD_LEVEL: i32 = 3;
+
+/// A Parquet file to read: a local file, or an object's bytes fetched whole from an object
+/// store root.
+pub enum ParquetInput {
+    File(File),
+    Bytes(Bytes),
+}
+
+impl parquet::file::reader::Length for ParquetInput {
+    fn len(&self) -> u64 {
+        match self {
+            ParquetInput::File(f) => f.len(),
+            ParquetInput::Bytes(b) => b.len() as u64,
+        }
+    }
+}
+
+impl parquet::file::reader::ChunkReader for ParquetInput {
+    type T = Box<dyn std::io::Read + Send>;
+
+    fn get_read(&self, start: u64) -> parquet::errors::Result<Self::T> {
+        Ok(match self {
+            ParquetInput::File(f) => Box::new(f.get_read(start)?),
+            ParquetInput::Bytes(b) => Box::new(b.get_read(start)?),
+        })
+    }
+
+    fn get_bytes(&self, start: u64, length: usize) -> parquet::errors::Result<Bytes> {
+        match self {
+            ParquetInput::File(f) => f.get_bytes(start, length),
+            ParquetInput::Bytes(b) => b.get_bytes(start, length),
+        }
+    }
+}
+
+impl ParquetInput {
+    /// Opens `rel` under `root`; errors name `display` (the path as the user sees it).
+    pub fn open(root: &Root, rel: &str, display: &str) -> Result<Self, String> {
+        Ok(match root.local_path() {
+            Some(dir) => ParquetInput::File(
+                File::open(dir.join(rel)).map_err(|e| format!("{display}: {e}"))?,
+            ),
+            None => ParquetInput::Bytes(
+                root.read(rel)
+                    .map_err(|e| e.to_string())?
+                    .ok_or_else(|| format!("{display}: disappeared while the job ran"))?,
+            ),
+        })
+    }
+}
 
 /// Errors writing a Parquet output. Each names the output path.
 #[derive(Debug, thiserror::Error)]

@@ -1,0 +1,413 @@
+//! The motion VAE: flow field -> `(mu, log_std)` -> reparameterised sample -> flow field.
+//!
+//! The `small` architecture is the one of `../shared/peers/jax_vae.py` (so the benchmark runs
+//! the same network in both frameworks): four stride-2 3x3 convolutions with ReLU, a dense
+//! layer to `2 x latent`; a dense layer back to the bottleneck grid, three (nearest 2x
+//! upsample, 3x3 conv, ReLU) blocks, and a last upsample + 3x3 conv to the two flow channels.
+//! Tensors are NHWC; every convolution is the fused [`Conv3x3`] op.
+//!
+//! Loss: `MSE(recon, x) + beta * KL(N(mu, std) || N(0, 1))` with the KL written in `log_std`
+//! (`0.5 (mu^2 + exp(2 log_std) - 1) - log_std` summed over the latent, averaged over the batch).
+//! The authors' code clips a quantity it names `log_std` to `[-4, 15]` but feeds it to a KL
+//! written for a log-variance; we keep one meaning, `log_std`, in both places, which is the
+//! KL of the distribution the reparameterisation actually samples (`z = mu + exp(log_std) e`).
+
+use std::collections::{BTreeMap, HashMap};
+
+use candle_core::{DType, Device, Tensor, Var, D};
+use serde::{Deserialize, Serialize};
+
+use super::conv::{forward_flops, Conv3x3};
+use super::rng;
+use super::ModelError;
+
+/// The authors' KL weight (method.md stage 1: beta = 1e-4).
+pub const DEFAULT_BETA: f64 = 1e-4;
+/// The authors' clip of `log_std` (method.md stage 1).
+pub const LOG_STD_RANGE: (f32, f32) = (-4.0, 15.0);
+/// Encoder widths of the `small` architecture (those of the JAX peer).
+pub const SMALL_CHANNELS: [usize; 4] = [32, 64, 128, 256];
+/// Stride-2 layers of the encoder: model inputs must be divisible by `2^4`.
+pub const DOWNSAMPLING: usize = 16;
+
+/// Network architecture.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Arch {
+    /// Four-level conv encoder / upsample+conv decoder, sized for CPUs (the JAX peer's).
+    Small,
+}
+
+/// Everything that defines the network and how it reads a flow field. Stored with the weights;
+/// part of the model id.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct VaeConfig {
+    pub arch: Arch,
+    /// Resolution of the stored flow fields the model reads (height, width).
+    pub flow_height: usize,
+    pub flow_width: usize,
+    /// Average-pooling factor from the stored field to the model input (1 = none): the model
+    /// sees `(flow_height / pool) x (flow_width / pool)` fields, each value the mean of a
+    /// `pool x pool` block, still in pixels of the stored resolution.
+    pub pool: usize,
+    /// Values are multiplied by this before the encoder (and the decoder's output divided by
+    /// it to give pixels): 1 / RMS of the training flows unless set.
+    pub input_scale: f32,
+    pub latent: usize,
+    /// Encoder widths; the decoder mirrors them.
+    pub channels: Vec<usize>,
+    pub log_std_min: f32,
+    pub log_std_max: f32,
+    pub beta: f64,
+}
+
+impl VaeConfig {
+    /// The model input's (height, width).
+    pub fn input_size(&self) -> (usize, usize) {
+        (self.flow_height / self.pool, self.flow_width / self.pool)
+    }
+
+    /// Values of one model input.
+    pub fn input_len(&self) -> usize {
+        let (h, w) = self.input_size();
+        h * w * 2
+    }
+
+    /// Checks the shape constraints, naming what is wrong.
+    pub fn validate(&self) -> Result<(), ModelError> {
+        let bad = |m: String| Err(ModelError::Config(m));
+        if self.pool == 0
+            || !self.flow_height.is_multiple_of(self.pool)
+            || !self.flow_width.is_multiple_of(self.pool)
+        {
+            return bad(format!(
+                "pool {} does not divide the {}x{} flow fields",
+                self.pool, self.flow_width, self.flow_height
+            ));
+        }
+        let (h, w) = self.input_size();
+        let levels = 1 << self.channels.len();
+        if self.channels.is_empty() || !h.is_multiple_of(levels) || !w.is_multiple_of(levels) {
+            return bad(format!(
+                "the model input {w}x{h} (flows {}x{} pooled by {}) must be divisible by {levels} for {} encoder levels",
+                self.flow_width, self.flow_height, self.pool, self.channels.len()
+            ));
+        }
+        if self.latent == 0 || !(self.input_scale.is_finite() && self.input_scale > 0.0) {
+            return bad(format!(
+                "latent {} and input scale {} must be positive",
+                self.latent, self.input_scale
+            ));
+        }
+        Ok(())
+    }
+
+    fn bottleneck(&self) -> (usize, usize, usize) {
+        let (h, w) = self.input_size();
+        let f = 1 << self.channels.len();
+        (h / f, w / f, *self.channels.last().unwrap_or(&1))
+    }
+
+    /// Forward FLOPs of one sample (multiply-adds count 2), counted from the layer shapes like
+    /// the JAX peer does.
+    pub fn forward_flops(&self) -> u64 {
+        self.flops().0 + self.flops().1
+    }
+
+    /// FLOPs of encoding one sample (to `mu` and `log_std`).
+    pub fn encode_flops(&self) -> u64 {
+        self.flops().0
+    }
+
+    /// (encoder, decoder) FLOPs of one sample.
+    fn flops(&self) -> (u64, u64) {
+        let (mut h, mut w) = self.input_size();
+        let mut f = 0u64;
+        let mut cin = 2;
+        let down = Conv3x3 {
+            stride: 2,
+            upsample: false,
+            relu: true,
+        };
+        for &c in &self.channels {
+            f += forward_flops(&down, h, w, cin, c);
+            (h, w, cin) = (down.out_side(h), down.out_side(w), c);
+        }
+        let cells = (h * w * cin) as u64;
+        f += 2 * cells * 2 * self.latent as u64;
+        let enc = f;
+        f = 2 * self.latent as u64 * cells;
+        let up = Conv3x3 {
+            stride: 1,
+            upsample: true,
+            relu: true,
+        };
+        for &c in self.channels.iter().rev().skip(1).chain([&2]) {
+            f += forward_flops(&up, h, w, cin, c);
+            (h, w, cin) = (up.out_side(h), up.out_side(w), c);
+        }
+        (enc, f)
+    }
+}
+
+/// One parameter's name, shape and initial standard deviation.
+struct ParamSpec {
+    name: String,
+    dims: Vec<usize>,
+    /// 0 for biases (zeros).
+    init_std: f32,
+}
+
+fn specs(cfg: &VaeConfig) -> Vec<ParamSpec> {
+    let mut out = Vec::new();
+    let mut layer = |name: String, dims: Vec<usize>, fan_in: usize, relu: bool| {
+        // He initialisation before a ReLU, LeCun otherwise (the variance-preserving choices).
+        let gain = if relu { 2.0 } else { 1.0 };
+        let bias = vec![*dims.last().unwrap_or(&1)];
+        out.push(ParamSpec {
+            name: format!("{name}.w"),
+            dims,
+            init_std: (gain / fan_in as f32).sqrt(),
+        });
+        out.push(ParamSpec {
+            name: format!("{name}.b"),
+            dims: bias,
+            init_std: 0.0,
+        });
+    };
+    let mut cin = 2;
+    for (i, &c) in cfg.channels.iter().enumerate() {
+        layer(format!("enc{i}"), vec![3, 3, cin, c], 9 * cin, true);
+        cin = c;
+    }
+    let (bh, bw, bc) = cfg.bottleneck();
+    let cells = bh * bw * bc;
+    layer("head".into(), vec![cells, 2 * cfg.latent], cells, false);
+    layer("fc".into(), vec![cfg.latent, cells], cfg.latent, false);
+    let dec: Vec<usize> = cfg.channels.iter().rev().skip(1).copied().collect();
+    for (i, &c) in dec.iter().enumerate() {
+        layer(format!("dec{i}"), vec![3, 3, cin, c], 9 * cin, true);
+        cin = c;
+    }
+    layer("out".into(), vec![3, 3, cin, 2], 9 * cin, false);
+    out
+}
+
+/// A VAE with its parameters (candle `Var`s, so gradients flow to them).
+pub struct Vae {
+    pub config: VaeConfig,
+    /// Parameters by name, in a fixed order.
+    pub params: BTreeMap<String, Var>,
+}
+
+/// What one training forward pass returns.
+pub struct LossParts {
+    /// `mse + beta * kl`, the scalar to differentiate.
+    pub loss: Tensor,
+    pub mse: Tensor,
+    pub kl: Tensor,
+}
+
+impl Vae {
+    /// A freshly initialised model; weights are a function of `seed` alone.
+    pub fn new(config: VaeConfig, seed: u64) -> Result<Self, ModelError> {
+        config.validate()?;
+        let mut params = BTreeMap::new();
+        for (stream, s) in specs(&config).into_iter().enumerate() {
+            let n: usize = s.dims.iter().product();
+            let values: Vec<f32> = (0..n)
+                .map(|i| s.init_std * rng::normal(seed, stream as u64, i as u64))
+                .collect();
+            let t = Tensor::from_vec(values, s.dims.as_slice(), &Device::Cpu)?;
+            params.insert(s.name, Var::from_tensor(&t)?);
+        }
+        Ok(Vae { config, params })
+    }
+
+    /// A model from saved tensors (every parameter present with its shape).
+    pub fn from_tensors(
+        config: VaeConfig,
+        tensors: &HashMap<String, Tensor>,
+    ) -> Result<Self, ModelError> {
+        config.validate()?;
+        let mut params = BTreeMap::new();
+        for s in specs(&config) {
+            let t = tensors
+                .get(&s.name)
+                .ok_or_else(|| ModelError::Config(format!("missing parameter {}", s.name)))?;
+            if t.dims() != s.dims.as_slice() {
+                return Err(ModelError::Config(format!(
+                    "parameter {} has shape {:?}, the config needs {:?}",
+                    s.name,
+                    t.dims(),
+                    s.dims
+                )));
+            }
+            params.insert(s.name, Var::from_tensor(&t.to_dtype(DType::F32)?)?);
+        }
+        Ok(Vae { config, params })
+    }
+
+    /// Number of scalar parameters.
+    pub fn parameter_count(&self) -> usize {
+        self.params.values().map(|v| v.elem_count()).sum()
+    }
+
+    fn p(&self, name: &str) -> Result<&Var, ModelError> {
+        self.params
+            .get(name)
+            .ok_or_else(|| ModelError::Config(format!("missing parameter {name}")))
+    }
+
+    fn dense(&self, x: &Tensor, name: &str) -> Result<Tensor, ModelError> {
+        let w = self.p(&format!("{name}.w"))?;
+        let b = self.p(&format!("{name}.b"))?;
+        Ok(x.matmul(w)?.broadcast_add(b)?)
+    }
+
+    fn conv(&self, x: &Tensor, name: &str, op: Conv3x3) -> Result<Tensor, ModelError> {
+        let w = self.p(&format!("{name}.w"))?;
+        let b = self.p(&format!("{name}.b"))?;
+        Ok(op.apply(x, w, b)?)
+    }
+
+    /// `(mu, log_std)` of inputs `[B, h, w, 2]` (already pooled and scaled).
+    pub fn encode(&self, x: &Tensor) -> Result<(Tensor, Tensor), ModelError> {
+        let mut h = x.clone();
+        let down = Conv3x3 {
+            stride: 2,
+            upsample: false,
+            relu: true,
+        };
+        for i in 0..self.config.channels.len() {
+            h = self.conv(&h, &format!("enc{i}"), down)?;
+        }
+        let b = h.dim(0)?;
+        let out = self.dense(&h.reshape((b, ()))?, "head")?;
+        let d = self.config.latent;
+        let mu = out.narrow(1, 0, d)?;
+        let log_std = out
+            .narrow(1, d, d)?
+            .clamp(self.config.log_std_min, self.config.log_std_max)?;
+        Ok((mu, log_std))
+    }
+
+    /// Reconstructions `[B, h, w, 2]` (scaled units) of latents `[B, latent]`.
+    pub fn decode(&self, z: &Tensor) -> Result<Tensor, ModelError> {
+        let (bh, bw, bc) = self.config.bottleneck();
+        let b = z.dim(0)?;
+        let mut h = self.dense(z, "fc")?.reshape((b, bh, bw, bc))?;
+        let up = Conv3x3 {
+            stride: 1,
+            upsample: true,
+            relu: true,
+        };
+        for i in 0..self.config.channels.len() - 1 {
+            h = self.conv(&h, &format!("dec{i}"), up)?;
+        }
+        self.conv(&h, "out", Conv3x3 { relu: false, ..up })
+    }
+
+    /// The training loss of a batch with reparameterisation noise `eps` (`[B, latent]`).
+    pub fn loss(&self, x: &Tensor, eps: &Tensor) -> Result<LossParts, ModelError> {
+        let (mu, log_std) = self.encode(x)?;
+        let z = (&mu + log_std.exp()?.mul(eps)?)?;
+        let recon = self.decode(&z)?;
+        let mse = (recon - x)?.sqr()?.mean_all()?;
+        let kl_terms = ((mu.sqr()? + (&log_std * 2.0)?.exp()?)? - 1.0)?;
+        let kl = ((kl_terms * 0.5)? - log_std)?.sum(D::Minus1)?.mean_all()?;
+        let loss = (&mse + (&kl * self.config.beta)?)?;
+        Ok(LossParts { loss, mse, kl })
+    }
+
+    /// Reconstruction from the posterior mean (no sampling), for validation.
+    pub fn reconstruct(&self, x: &Tensor) -> Result<Tensor, ModelError> {
+        let (mu, _) = self.encode(x)?;
+        self.decode(&mu)
+    }
+
+    /// The parameters as named tensors (for saving).
+    pub fn tensors(&self) -> Vec<(String, Tensor)> {
+        self.params
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    pub(crate) fn tiny() -> VaeConfig {
+        VaeConfig {
+            arch: Arch::Small,
+            flow_height: 32,
+            flow_width: 32,
+            pool: 2,
+            input_scale: 1.0,
+            latent: 8,
+            channels: vec![8, 16],
+            log_std_min: LOG_STD_RANGE.0,
+            log_std_max: LOG_STD_RANGE.1,
+            beta: DEFAULT_BETA,
+        }
+    }
+
+    #[test]
+    fn flops_match_the_peers_count_for_its_architecture() {
+        // jax_vae.py's flops(64, 64), computed by its formula.
+        let cfg = VaeConfig {
+            flow_height: 64,
+            flow_width: 64,
+            pool: 1,
+            latent: 64,
+            channels: SMALL_CHANNELS.to_vec(),
+            ..tiny()
+        };
+        let (mut f, mut s, mut cin) = (0u64, 64u64, 2u64);
+        for c in [32u64, 64, 128, 256] {
+            s /= 2;
+            f += 2 * s * s * 9 * cin * c;
+            cin = c;
+        }
+        f += 2 * s * s * 256 * 2 * 64 + 2 * 64 * s * s * 256;
+        for c in [128u64, 64, 32] {
+            s *= 2;
+            f += 2 * s * s * 9 * cin * c;
+            cin = c;
+        }
+        s *= 2;
+        f += 2 * s * s * 9 * cin * 2;
+        assert_eq!(cfg.forward_flops(), f);
+    }
+
+    #[test]
+    fn shapes_round_trip_and_bad_configs_are_named() {
+        let vae = Vae::new(tiny(), 0).expect("vae");
+        let x = Tensor::zeros((3, 16, 16, 2), DType::F32, &Device::Cpu).expect("x");
+        let (mu, ls) = vae.encode(&x).expect("encode");
+        assert_eq!(mu.dims(), &[3, 8]);
+        assert_eq!(ls.dims(), &[3, 8]);
+        assert_eq!(vae.decode(&mu).expect("decode").dims(), &[3, 16, 16, 2]);
+        let err = Vae::new(
+            VaeConfig {
+                flow_height: 36,
+                ..tiny()
+            },
+            0,
+        )
+        .err()
+        .expect("bad");
+        assert!(err.to_string().contains("divisible"), "{err}");
+        let a = Vae::new(tiny(), 5).expect("a").tensors();
+        let b = Vae::new(tiny(), 5).expect("b").tensors();
+        for ((na, ta), (_, tb)) in a.iter().zip(&b) {
+            let (va, vb) = (
+                ta.flatten_all().expect("f").to_vec1::<f32>().expect("v"),
+                tb.flatten_all().expect("f").to_vec1::<f32>().expect("v"),
+            );
+            assert_eq!(va, vb, "{na}");
+        }
+    }
+}

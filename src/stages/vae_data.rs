@@ -1,0 +1,638 @@
+//! Reading the `flows` table for the motion VAE: the fields of a row group as model inputs,
+//! the train/validation split by episode, and a bounded, seed-deterministic training stream.
+//!
+//! The stream never holds the dataset in memory. Row groups are visited in a seeded random
+//! order per epoch; consecutive row groups are loaded into a buffer of at most
+//! `buffer_rows` training rows (a *chunk*), and the chunk's rows are drawn in a seeded random
+//! order, one batch per step. Which chunk and which rows a step uses is computed from the
+//! footers alone, so a resumed run loads exactly the chunk an uninterrupted run would have.
+
+use arrow::array::{Array, FixedSizeListArray, Float16Array, Float32Array, StringArray};
+use arrow::datatypes::DataType;
+use arrow::record_batch::RecordBatch;
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::arrow::ProjectionMask;
+use sha2::{Digest, Sha256};
+
+use crate::model::rng;
+use crate::store::parquet::ParquetInput;
+use crate::store::{layout, ObjectInfo, Root};
+
+/// Rows decoded per Arrow batch while reading a row group.
+const READ_BATCH_ROWS: usize = 256;
+/// Random stream of the per-epoch row-group order.
+const STREAM_EPOCH: u64 = 1 << 32;
+/// Random stream of the row order inside a chunk.
+const STREAM_CHUNK: u64 = 2 << 32;
+/// Fixed seed of the validation row groups' order: the validation set does not move with the
+/// training seed, so runs with different seeds are compared on the same rows.
+const VALIDATION_ORDER_SEED: u64 = 0x7661_6c69_6461_7465;
+
+/// Errors reading flows for a model.
+#[derive(Debug, thiserror::Error)]
+pub enum FlowDataError {
+    #[error(transparent)]
+    Store(#[from] crate::store::StoreError),
+    /// A file that is not what the flows table promises; the message names it.
+    #[error("{0}")]
+    Bad(String),
+    #[error("{root}: no flows for dataset {dataset:?} (run `flowret flow` first); datasets with flows: {available:?}")]
+    NoFlows {
+        root: String,
+        dataset: String,
+        available: Vec<String>,
+    },
+    #[error("{root}: no flows table (run `flowret flow` first)")]
+    Empty { root: String },
+}
+
+/// One file of the flows table, with what its footer says.
+#[derive(Debug, Clone)]
+pub struct FlowFile {
+    pub dataset: String,
+    /// The flow unit: the name between `part-` and `.parquet`.
+    pub unit: String,
+    pub info: ObjectInfo,
+    /// The path as the user sees it, for messages.
+    pub display: String,
+    pub height: usize,
+    pub width: usize,
+    /// Rows of each row group.
+    pub row_groups: Vec<usize>,
+}
+
+fn parse_flow_path(rel: &str) -> Option<(&str, &str)> {
+    let rest = rel.strip_prefix(layout::FLOWS)?.strip_prefix("/dataset=")?;
+    let (dataset, file) = rest.split_once('/')?;
+    let unit = file.strip_prefix("part-")?.strip_suffix(".parquet")?;
+    (!unit.contains('/')).then_some((dataset, unit))
+}
+
+impl FlowFile {
+    /// Opens the file for reading.
+    pub fn reader(
+        &self,
+        root: &Root,
+    ) -> Result<ParquetRecordBatchReaderBuilder<ParquetInput>, FlowDataError> {
+        let input =
+            ParquetInput::open(root, &self.info.rel, &self.display).map_err(FlowDataError::Bad)?;
+        ParquetRecordBatchReaderBuilder::try_new(input).map_err(|e| {
+            FlowDataError::Bad(format!(
+                "{}: not a readable Parquet file: {e}",
+                self.display
+            ))
+        })
+    }
+
+    /// Reads `columns` of the given row groups (all when `None`), a batch at a time.
+    pub fn read(
+        &self,
+        root: &Root,
+        row_groups: Option<Vec<usize>>,
+        columns: &[&str],
+    ) -> Result<impl Iterator<Item = Result<RecordBatch, FlowDataError>>, FlowDataError> {
+        let builder = self.reader(root)?;
+        let schema = builder.schema().clone();
+        let mut roots = Vec::new();
+        for c in columns {
+            roots.push(
+                schema.index_of(c).map_err(|_| {
+                    FlowDataError::Bad(format!("{}: no column {c:?}", self.display))
+                })?,
+            );
+        }
+        let mask = ProjectionMask::roots(builder.parquet_schema(), roots);
+        let mut builder = builder
+            .with_projection(mask)
+            .with_batch_size(READ_BATCH_ROWS);
+        if let Some(g) = row_groups {
+            builder = builder.with_row_groups(g);
+        }
+        let reader = builder
+            .build()
+            .map_err(|e| FlowDataError::Bad(format!("{}: {e}", self.display)))?;
+        let display = self.display.clone();
+        Ok(reader.map(move |b| b.map_err(|e| FlowDataError::Bad(format!("{display}: {e}")))))
+    }
+}
+
+/// Every flows file of the chosen datasets (all when empty), sorted, with their footers read.
+pub fn flow_files(root: &Root, datasets: &[String]) -> Result<Vec<FlowFile>, FlowDataError> {
+    let mut files = Vec::new();
+    let mut available = std::collections::BTreeSet::new();
+    for info in root.list(layout::FLOWS)? {
+        let Some((d, u)) = parse_flow_path(&info.rel) else {
+            continue;
+        };
+        available.insert(d.to_string());
+        if !datasets.is_empty() && !datasets.iter().any(|x| x == d) {
+            continue;
+        }
+        let display = format!("{}/{}", root.display().trim_end_matches('/'), info.rel);
+        files.push(FlowFile {
+            dataset: d.to_string(),
+            unit: u.to_string(),
+            info: info.clone(),
+            display,
+            height: 0,
+            width: 0,
+            row_groups: vec![],
+        });
+    }
+    if available.is_empty() {
+        return Err(FlowDataError::Empty {
+            root: root.display().to_string(),
+        });
+    }
+    for d in datasets {
+        if !available.contains(d) {
+            return Err(FlowDataError::NoFlows {
+                root: root.display().to_string(),
+                dataset: d.clone(),
+                available: available.iter().cloned().collect(),
+            });
+        }
+    }
+    files.sort_by(|a, b| (&a.dataset, &a.unit).cmp(&(&b.dataset, &b.unit)));
+    for f in &mut files {
+        let builder = f.reader(root)?;
+        let meta = builder.metadata().clone();
+        f.row_groups = meta
+            .row_groups()
+            .iter()
+            .map(|g| g.num_rows() as usize)
+            .collect();
+        let size = builder
+            .schema()
+            .metadata()
+            .get(crate::stages::flow::META_FLOW)
+            .and_then(|m| {
+                let v: serde_json::Value = serde_json::from_str(m).ok()?;
+                Some((
+                    v["height"].as_u64()? as usize,
+                    v["width"].as_u64()? as usize,
+                ))
+            });
+        (f.height, f.width) = size.ok_or_else(|| {
+            FlowDataError::Bad(format!(
+                "{}: no flow configuration ({} metadata) in the footer",
+                f.display,
+                crate::stages::flow::META_FLOW
+            ))
+        })?;
+    }
+    Ok(files)
+}
+
+/// The `flow` column of a batch as f32 model inputs: each `pool x pool` block of the
+/// `height x width x 2` field averaged (values stay in pixels of the stored resolution).
+pub fn field_inputs(
+    batch: &RecordBatch,
+    display: &str,
+    height: usize,
+    width: usize,
+    pool: usize,
+) -> Result<Vec<f32>, FlowDataError> {
+    let bad = |m: String| FlowDataError::Bad(format!("{display}: {m}"));
+    let col = batch
+        .column_by_name("flow")
+        .ok_or_else(|| bad("no column \"flow\"".into()))?;
+    let list = col
+        .as_any()
+        .downcast_ref::<FixedSizeListArray>()
+        .ok_or_else(|| {
+            bad(format!(
+                "column \"flow\" is {}, not a fixed-size list",
+                col.data_type()
+            ))
+        })?;
+    let len = 2 * height * width;
+    if list.value_length() as usize != len {
+        return Err(bad(format!(
+            "flow fields hold {} values, the footer's {width}x{height} size needs {len}",
+            list.value_length()
+        )));
+    }
+    if list.null_count() > 0 {
+        return Err(bad("a flow field is NULL".into()));
+    }
+    let values = list.values();
+    let start = list.offset() * len;
+    let n = list.len();
+    let raw: Vec<f32> = match values.data_type() {
+        DataType::Float32 => values
+            .as_any()
+            .downcast_ref::<Float32Array>()
+            .ok_or_else(|| bad("flow values are not f32".into()))?
+            .values()[start..start + n * len]
+            .to_vec(),
+        DataType::Float16 => values
+            .as_any()
+            .downcast_ref::<Float16Array>()
+            .ok_or_else(|| bad("flow values are not f16".into()))?
+            .values()[start..start + n * len]
+            .iter()
+            .map(|v| v.to_f32())
+            .collect(),
+        other => return Err(bad(format!("flow values are {other}, not f16 or f32"))),
+    };
+    if let Some(i) = raw.iter().position(|v| !v.is_finite()) {
+        return Err(bad(format!(
+            "row {}: flow value {} is not finite",
+            i / len,
+            raw[i]
+        )));
+    }
+    Ok(pool_fields(&raw, n, height, width, pool))
+}
+
+/// Averages `pool x pool` blocks of `n` interleaved `(u, v)` fields.
+pub fn pool_fields(raw: &[f32], n: usize, height: usize, width: usize, pool: usize) -> Vec<f32> {
+    if pool == 1 {
+        return raw.to_vec();
+    }
+    let (ph, pw) = (height / pool, width / pool);
+    let norm = 1.0 / (pool * pool) as f32;
+    let mut out = vec![0.0f32; n * ph * pw * 2];
+    for (field, dst) in raw
+        .chunks_exact(2 * height * width)
+        .zip(out.chunks_exact_mut(2 * ph * pw))
+    {
+        for y in 0..ph * pool {
+            let row = &field[y * width * 2..][..pw * pool * 2];
+            let drow = &mut dst[(y / pool) * pw * 2..][..pw * 2];
+            for (x, uv) in row.chunks_exact(2).enumerate() {
+                drow[(x / pool) * 2] += uv[0];
+                drow[(x / pool) * 2 + 1] += uv[1];
+            }
+        }
+        for v in dst.iter_mut() {
+            *v *= norm;
+        }
+    }
+    out
+}
+
+/// True when the episode belongs to the validation split: a hash of its key, independent of
+/// the seed and of where the episode sits in the files.
+pub fn is_validation(dataset: &str, split: &str, episode_id: &str, fraction: f64) -> bool {
+    let h = Sha256::digest(format!("{dataset}\u{1f}{split}\u{1f}{episode_id}").as_bytes());
+    let mut b = [0u8; 8];
+    b.copy_from_slice(&h[..8]);
+    (u64::from_le_bytes(b) as f64) < fraction * u64::MAX as f64
+}
+
+/// A row group of the flows table and which of its rows train.
+#[derive(Debug, Clone)]
+struct Group {
+    file: usize,
+    index: usize,
+    /// Per row: true for training, false for validation.
+    train: Vec<bool>,
+    train_rows: usize,
+}
+
+/// A window of one epoch's row-group order, loaded together.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Chunk {
+    epoch: u64,
+    /// Positions `[start, end)` in the epoch's order.
+    start: usize,
+    end: usize,
+    /// First training step served by this chunk.
+    first_step: u64,
+    steps: u64,
+    train_rows: usize,
+}
+
+/// The loaded training rows of one chunk.
+struct Loaded {
+    chunk: usize,
+    rows: Vec<f32>,
+    order: Vec<usize>,
+}
+
+/// How the training stream is shaped.
+#[derive(Debug, Clone)]
+pub struct StreamConfig {
+    pub seed: u64,
+    pub batch: usize,
+    /// Most training rows held at once.
+    pub buffer_rows: usize,
+    pub pool: usize,
+    /// Share of episodes held out for validation.
+    pub val_fraction: f64,
+    /// Most validation rows kept.
+    pub val_rows: usize,
+}
+
+/// The train/validation data of a VAE run.
+pub struct TrainData {
+    root: Root,
+    pub files: Vec<FlowFile>,
+    groups: Vec<Group>,
+    cfg: StreamConfig,
+    chunks: Vec<Chunk>,
+    loaded: Option<Loaded>,
+    /// Values of one model input.
+    pub input_len: usize,
+    pub height: usize,
+    pub width: usize,
+}
+
+impl TrainData {
+    /// Reads the footers and key columns of `files` (all of one field size) and splits the
+    /// episodes.
+    pub fn new(
+        root: &Root,
+        files: Vec<FlowFile>,
+        cfg: StreamConfig,
+    ) -> Result<Self, FlowDataError> {
+        let (height, width) = match files.first() {
+            Some(f) => (f.height, f.width),
+            None => {
+                return Err(FlowDataError::Empty {
+                    root: root.display().to_string(),
+                })
+            }
+        };
+        if let Some(f) = files
+            .iter()
+            .find(|f| (f.height, f.width) != (height, width))
+        {
+            return Err(FlowDataError::Bad(format!(
+                "{}: flows are {}x{}, but {} has {width}x{height}; train on datasets of one flow size (--dataset)",
+                f.display, f.width, f.height, files[0].display
+            )));
+        }
+        let mut groups = Vec::new();
+        for (fi, f) in files.iter().enumerate() {
+            let mut rows = f.read(root, None, &["split", "episode_id"])?;
+            for (gi, &n) in f.row_groups.iter().enumerate() {
+                let mut train = Vec::with_capacity(n);
+                while train.len() < n {
+                    let b = rows.next().ok_or_else(|| {
+                        FlowDataError::Bad(format!("{}: row group {gi} ends early", f.display))
+                    })??;
+                    let split = string_column(&b, "split", &f.display)?;
+                    let ids = string_column(&b, "episode_id", &f.display)?;
+                    for i in 0..b.num_rows() {
+                        train.push(!is_validation(
+                            &f.dataset,
+                            split.value(i),
+                            ids.value(i),
+                            cfg.val_fraction,
+                        ));
+                    }
+                }
+                if train.len() != n {
+                    return Err(FlowDataError::Bad(format!(
+                        "{}: batches cross row group {gi}",
+                        f.display
+                    )));
+                }
+                let train_rows = train.iter().filter(|t| **t).count();
+                groups.push(Group {
+                    file: fi,
+                    index: gi,
+                    train,
+                    train_rows,
+                });
+            }
+        }
+        if groups.iter().all(|g| g.train_rows == 0) {
+            return Err(FlowDataError::Bad(format!(
+                "{}: no training rows (every episode fell in the validation split)",
+                root.display()
+            )));
+        }
+        Ok(TrainData {
+            root: root.clone(),
+            input_len: 2 * (height / cfg.pool) * (width / cfg.pool),
+            height,
+            width,
+            files,
+            groups,
+            cfg,
+            chunks: Vec::new(),
+            loaded: None,
+        })
+    }
+
+    /// Training rows in the whole table.
+    pub fn train_rows(&self) -> usize {
+        self.groups.iter().map(|g| g.train_rows).sum()
+    }
+
+    fn epoch_order(&self, epoch: u64) -> Vec<usize> {
+        rng::permutation(self.cfg.seed, STREAM_EPOCH + epoch, self.groups.len())
+    }
+
+    /// Plans chunks (from the footers alone) until one covers `step`; returns its index.
+    fn chunk_of(&mut self, step: u64) -> usize {
+        if let Some(i) = self
+            .chunks
+            .iter()
+            .position(|c| step < c.first_step + c.steps)
+        {
+            return i;
+        }
+        let mut order_epoch = u64::MAX;
+        let mut order = Vec::new();
+        loop {
+            let (epoch, start, first_step) = match self.chunks.last() {
+                None => (0, 0, 0),
+                Some(c) if c.end == self.groups.len() => (c.epoch + 1, 0, c.first_step + c.steps),
+                Some(c) => (c.epoch, c.end, c.first_step + c.steps),
+            };
+            if order_epoch != epoch {
+                order = self.epoch_order(epoch);
+                order_epoch = epoch;
+            }
+            let (mut end, mut rows) = (start, 0);
+            while end < order.len() {
+                let r = self.groups[order[end]].train_rows;
+                if rows > 0 && rows + r > self.cfg.buffer_rows {
+                    break;
+                }
+                rows += r;
+                end += 1;
+            }
+            let steps = if rows == 0 {
+                0
+            } else {
+                (rows / self.cfg.batch).max(1) as u64
+            };
+            self.chunks.push(Chunk {
+                epoch,
+                start,
+                end,
+                first_step,
+                steps,
+                train_rows: rows,
+            });
+            if step < first_step + steps {
+                return self.chunks.len() - 1;
+            }
+        }
+    }
+
+    fn load(&mut self, chunk: usize) -> Result<(), FlowDataError> {
+        if self.loaded.as_ref().is_some_and(|l| l.chunk == chunk) {
+            return Ok(());
+        }
+        self.loaded = None;
+        let c = self.chunks[chunk];
+        let order = self.epoch_order(c.epoch);
+        let mut rows = Vec::with_capacity(c.train_rows * self.input_len);
+        for &g in &order[c.start..c.end] {
+            let group = self.groups[g].clone();
+            let inputs = self.group_inputs(&group)?;
+            for (i, train) in group.train.iter().enumerate() {
+                if *train {
+                    rows.extend_from_slice(&inputs[i * self.input_len..][..self.input_len]);
+                }
+            }
+        }
+        let order = rng::permutation(self.cfg.seed, STREAM_CHUNK + chunk as u64, c.train_rows);
+        self.loaded = Some(Loaded { chunk, rows, order });
+        Ok(())
+    }
+
+    /// Every row of a row group as model inputs (pooled pixels).
+    fn group_inputs(&self, g: &Group) -> Result<Vec<f32>, FlowDataError> {
+        let f = &self.files[g.file];
+        let mut out = Vec::with_capacity(g.train.len() * self.input_len);
+        for b in f.read(&self.root, Some(vec![g.index]), &["flow"])? {
+            out.extend(field_inputs(
+                &b?,
+                &f.display,
+                f.height,
+                f.width,
+                self.cfg.pool,
+            )?);
+        }
+        if out.len() != g.train.len() * self.input_len {
+            return Err(FlowDataError::Bad(format!(
+                "{}: row group {} changed while training read it",
+                f.display, g.index
+            )));
+        }
+        Ok(out)
+    }
+
+    /// The training batch of `step` (`batch x input_len` pooled pixels, unscaled).
+    pub fn batch(&mut self, step: u64) -> Result<Vec<f32>, FlowDataError> {
+        let ci = self.chunk_of(step);
+        self.load(ci)?;
+        let c = self.chunks[ci];
+        let l = self
+            .loaded
+            .as_ref()
+            .ok_or_else(|| FlowDataError::Bad("internal: chunk not loaded".into()))?;
+        let j = (step - c.first_step) as usize;
+        let mut out = Vec::with_capacity(self.cfg.batch * self.input_len);
+        for i in 0..self.cfg.batch {
+            let r = l.order[(j * self.cfg.batch + i) % c.train_rows];
+            out.extend_from_slice(&l.rows[r * self.input_len..][..self.input_len]);
+        }
+        Ok(out)
+    }
+
+    /// The first chunk's training rows, for the input statistics (scale and mean field).
+    pub fn first_chunk_rows(&mut self) -> Result<(usize, &[f32]), FlowDataError> {
+        let ci = self.chunk_of(0);
+        self.load(ci)?;
+        let l = self
+            .loaded
+            .as_ref()
+            .ok_or_else(|| FlowDataError::Bad("internal: chunk not loaded".into()))?;
+        Ok((l.order.len(), &l.rows))
+    }
+
+    /// Up to `val_rows` validation rows, from row groups in a fixed (seed-independent) order.
+    pub fn validation(&self) -> Result<Vec<f32>, FlowDataError> {
+        let mut out = Vec::new();
+        let order = rng::permutation(VALIDATION_ORDER_SEED, 0, self.groups.len());
+        let mut n = 0;
+        for &gi in &order {
+            let g = &self.groups[gi];
+            if g.train_rows == g.train.len() {
+                continue;
+            }
+            let inputs = self.group_inputs(g)?;
+            for (i, train) in g.train.iter().enumerate() {
+                if !*train && n < self.cfg.val_rows {
+                    out.extend_from_slice(&inputs[i * self.input_len..][..self.input_len]);
+                    n += 1;
+                }
+            }
+            if n >= self.cfg.val_rows {
+                break;
+            }
+        }
+        Ok(out)
+    }
+}
+
+fn string_column<'a>(
+    b: &'a RecordBatch,
+    name: &str,
+    display: &str,
+) -> Result<&'a StringArray, FlowDataError> {
+    let c = b
+        .column_by_name(name)
+        .ok_or_else(|| FlowDataError::Bad(format!("{display}: no column {name:?}")))?;
+    let s = c
+        .as_any()
+        .downcast_ref::<StringArray>()
+        .ok_or_else(|| FlowDataError::Bad(format!("{display}: column {name:?} is not a string")))?;
+    if s.null_count() > 0 {
+        return Err(FlowDataError::Bad(format!(
+            "{display}: column {name:?} has NULLs"
+        )));
+    }
+    Ok(s)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pooling_averages_blocks_per_channel() {
+        // 4x2 field (w=4, h=2), u = x, v = 10 y.
+        let mut raw = vec![];
+        for y in 0..2 {
+            for x in 0..4 {
+                raw.extend([x as f32, 10.0 * y as f32]);
+            }
+        }
+        let p = pool_fields(&raw, 1, 2, 4, 2);
+        assert_eq!(p, vec![0.5, 5.0, 2.5, 5.0]);
+    }
+
+    #[test]
+    fn validation_split_is_stable_and_near_its_fraction() {
+        let n = (0..10_000)
+            .filter(|i| is_validation("d", "train", &format!("ep{i}"), 0.1))
+            .count();
+        assert!((900..1100).contains(&n), "{n}");
+        assert_eq!(
+            is_validation("d", "train", "ep1", 0.1),
+            is_validation("d", "train", "ep1", 0.1)
+        );
+    }
+
+    #[test]
+    fn flow_paths_parse() {
+        assert_eq!(
+            parse_flow_path("flows/dataset=a/part-x.parquet"),
+            Some(("a", "x"))
+        );
+        assert_eq!(
+            parse_flow_path("flows/dataset=a/.part-x.parquet.staging-1"),
+            None
+        );
+    }
+}

@@ -1,0 +1,268 @@
+//! `flowret train-vae` and `flowret embed` on real processes: a killed training resumes to the
+//! same model, a killed embedding resumes to the same files, a new dataset is embedded alone
+//! and equals a from-scratch run, `gc` removes old models' embeddings, SQL sees it all.
+
+mod common;
+
+use std::path::Path;
+use std::time::Duration;
+
+use common::*;
+
+/// A tiny network so tests train in seconds: 16x16 inputs (32x32 flows pooled by 2).
+const TINY: &[&str] = &[
+    "--batch",
+    "8",
+    "--channels",
+    "4,8",
+    "--latent",
+    "4",
+    "--pool",
+    "2",
+    "--eval-every",
+    "10",
+    "--val-fraction",
+    "0.3",
+];
+
+/// Writes a synthetic RLDS set, ingests it as `dataset` and computes 32x32 flows.
+fn add_dataset(root: &Path, work: &Path, dataset: &str, shards: usize, seed: u64) {
+    let src = work.join(format!("src-{dataset}"));
+    synth_rlds(&src, shards, 5, 12, seed);
+    ingest_json(root, dataset, &[], &[&src]);
+    run_ok(&[
+        "flow",
+        "--root",
+        root.to_str().unwrap(),
+        "--dataset",
+        dataset,
+        "--size",
+        "32",
+        "--k",
+        "2",
+    ]);
+}
+
+fn train(root: &Path, extra: &[&str]) -> serde_json::Value {
+    let mut args = vec!["train-vae", "--root", root.to_str().unwrap(), "--json"];
+    args.extend_from_slice(TINY);
+    args.extend_from_slice(extra);
+    serde_json::from_slice(&run_ok(&args).stdout).expect("train-vae --json prints JSON")
+}
+
+fn embed(root: &Path, extra: &[&str]) -> serde_json::Value {
+    let mut args = vec!["embed", "--root", root.to_str().unwrap(), "--json"];
+    args.extend_from_slice(extra);
+    serde_json::from_slice(&run_ok(&args).stdout).expect("embed --json prints JSON")
+}
+
+/// (relative path, sha256) of every Parquet file under `dir`.
+fn hashes(dir: &Path) -> Vec<(String, String)> {
+    parquet_files(dir)
+        .into_iter()
+        .map(|p| {
+            (
+                p.strip_prefix(dir).unwrap().display().to_string(),
+                sha256(&std::fs::read(&p).unwrap()),
+            )
+        })
+        .collect()
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let dst = to.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            std::fs::create_dir_all(&dst).unwrap();
+            copy_dir(&e.path(), &dst);
+        } else {
+            std::fs::copy(e.path(), dst).unwrap();
+        }
+    }
+}
+
+fn checkpoint_exists(root: &Path) -> bool {
+    let runs = root.join("models/_runs");
+    std::fs::read_dir(runs)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .any(|d| d.path().join("checkpoint.safetensors").exists())
+}
+
+#[test]
+fn killed_training_resumes_to_the_same_model_and_a_rerun_is_a_no_op() {
+    let tmp = tempfile::tempdir().unwrap();
+    let a = tmp.path().join("a");
+    add_dataset(&a, tmp.path(), "synth", 2, 1);
+    let b = tmp.path().join("b");
+    std::fs::create_dir_all(&b).unwrap();
+    copy_dir(&a, &b);
+    let opts = ["--steps", "400", "--checkpoint-every", "20"];
+    let whole = train(&a, &opts);
+    let model = whole["model"]["model_id"].as_str().unwrap().to_string();
+    assert_eq!(whole["run"]["units_run"], 1);
+
+    let mut args: Vec<String> = ["train-vae", "--root", b.to_str().unwrap()]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    args.extend(TINY.iter().chain(&opts).map(|s| s.to_string()));
+    kill_once(&args, Duration::from_secs(120), || checkpoint_exists(&b));
+    assert!(
+        !b.join(format!("models/{model}")).exists(),
+        "killed before it finished"
+    );
+    let resumed = train(&b, &opts);
+    assert_eq!(
+        resumed["model"]["model_id"],
+        model.as_str(),
+        "same weights after resuming"
+    );
+    let log =
+        |r: &Path| std::fs::read(r.join(format!("vae_loss/model={model}/loss.parquet"))).unwrap();
+    assert_eq!(sha256(&log(&a)), sha256(&log(&b)), "same loss log");
+    assert!(
+        !checkpoint_exists(&b),
+        "the finished run's checkpoint is removed"
+    );
+
+    let again = train(&b, &opts);
+    assert_eq!(again["run"]["units_skipped"], 1);
+    assert_eq!(again["model"]["model_id"], model.as_str());
+
+    // The loss log is a SQL table with train and validation rows for every step logged.
+    let csv = sql_csv(
+        &b,
+        "SELECT split, count(*) AS n, max(step) AS last FROM vae_loss GROUP BY split ORDER BY split",
+    );
+    assert_eq!(csv, "split,n,last\ntrain,400,399\nvalidation,40,399\n");
+    let png = image::open(b.join(format!("models/{model}/loss.png"))).unwrap();
+    assert_eq!((png.width(), png.height()), (800, 450));
+}
+
+#[test]
+fn killed_embedding_resumes_to_identical_files() {
+    let tmp = tempfile::tempdir().unwrap();
+    let a = tmp.path().join("a");
+    add_dataset(&a, tmp.path(), "synth", 6, 2);
+    train(&a, &["--steps", "20"]);
+    let b = tmp.path().join("b");
+    std::fs::create_dir_all(&b).unwrap();
+    copy_dir(&a, &b);
+    let whole = embed(&a, &["--threads", "1"]);
+    assert_eq!(whole["units_run"], 6);
+    let rows = sql_csv(
+        &a,
+        "SELECT (SELECT count(*) FROM flows) AS flows, (SELECT count(*) FROM embeddings) AS z",
+    );
+    assert_eq!(rows, "flows,z\n360,360\n", "one embedding per flow row");
+
+    let args: Vec<String> = ["embed", "--root", b.to_str().unwrap(), "--threads", "1"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    kill_once(&args, Duration::from_secs(120), || {
+        !parquet_files(&b.join("embeddings")).is_empty()
+    });
+    let resumed = embed(&b, &["--threads", "2"]);
+    assert!(resumed["units_skipped"].as_u64().unwrap() >= 1, "{resumed}");
+    assert_eq!(hashes(&a.join("embeddings")), hashes(&b.join("embeddings")));
+
+    // z is the encoder's mean: a fixed-size list of the latent width, finite.
+    let z = sql_csv(
+        &a,
+        "SELECT min(array_length(z)) AS d, max(array_length(z)) AS dd FROM embeddings",
+    );
+    assert_eq!(z, "d,dd\n4,4\n");
+}
+
+#[test]
+fn a_new_dataset_is_embedded_alone_and_equals_a_from_scratch_run_then_gc_drops_old_models() {
+    let tmp = tempfile::tempdir().unwrap();
+    let inc = tmp.path().join("inc");
+    add_dataset(&inc, tmp.path(), "first", 2, 3);
+    let model = train(&inc, &["--steps", "20"])["model"]["model_id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    assert_eq!(embed(&inc, &[])["units_run"], 2);
+    add_dataset(&inc, tmp.path(), "second", 3, 4);
+    let second = embed(&inc, &[]);
+    assert_eq!(second["units_run"], 3, "{second}");
+    assert_eq!(second["units_skipped"], 2);
+    assert!(second["ran"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .all(|u| u.as_str().unwrap().contains("/second/")));
+
+    let scratch = tmp.path().join("scratch");
+    add_dataset(&scratch, &tmp.path().join("s"), "first", 2, 3);
+    add_dataset(&scratch, &tmp.path().join("s"), "second", 3, 4);
+    std::fs::create_dir_all(scratch.join("models")).unwrap();
+    copy_dir(&inc.join("models"), &scratch.join("models"));
+    assert_eq!(embed(&scratch, &["--model", &model])["units_run"], 5);
+    assert_eq!(
+        hashes(&inc.join("embeddings")),
+        hashes(&scratch.join("embeddings"))
+    );
+
+    // Another model embeds everything for itself; the old embeddings stay until gc.
+    let other = train(&inc, &["--steps", "20", "--seed", "1"])["model"]["model_id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    assert_ne!(other, model);
+    assert_eq!(embed(&inc, &[])["units_run"], 5);
+    let per_model = sql_csv(
+        &inc,
+        "SELECT model, count(*) AS n FROM embeddings GROUP BY model ORDER BY n, model",
+    );
+    assert_eq!(per_model.lines().count(), 3, "{per_model}");
+    let gc: serde_json::Value =
+        serde_json::from_slice(&run_ok(&["gc", "--root", inc.to_str().unwrap(), "--json"]).stdout)
+            .unwrap();
+    assert_eq!(gc["kept_models"][0], other.as_str());
+    assert_eq!(gc["removed_files"].as_array().unwrap().len(), 5);
+    let left = sql_csv(&inc, "SELECT DISTINCT model FROM embeddings");
+    assert_eq!(left, format!("model\n{other}\n"));
+    assert_eq!(
+        embed(&inc, &[])["units_skipped"],
+        5,
+        "gc left the kept model's records"
+    );
+}
+
+#[test]
+fn bad_requests_name_what_is_wrong() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("r");
+    let out = run(&["train-vae", "--root", root.to_str().unwrap()]);
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("no flows table"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    add_dataset(&root, tmp.path(), "synth", 1, 5);
+    let out = run(&["train-vae", "--root", root.to_str().unwrap(), "--pool", "3"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("pool 3"), "{err}");
+    let out = run(&["embed", "--root", root.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("no trained model"),
+        "{err}"
+    );
+    let out = run(&[
+        "embed",
+        "--root",
+        root.to_str().unwrap(),
+        "--model",
+        "feedbeef",
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("feedbeef"), "{err}");
+}
