@@ -502,6 +502,8 @@ pub fn demo(root: &str) -> Result<String, AppError> {
         "SELECT \"steps/label_role\" AS role, \"steps/label_phase\" AS phase, count(*) AS frames FROM frames GROUP BY 1, 2 ORDER BY 1, 2",
         "SELECT episode_id, step, state, action, image.format AS img, image.height AS h FROM frames WHERE dataset = 'peg_target' ORDER BY episode_id, step LIMIT 3",
         "SELECT f.\"steps/label_role\" AS role, f.\"steps/label_phase\" AS phase, count(*) AS flows, round(avg(fl.mean_magnitude), 3) AS mean_px, round(avg(fl.max_magnitude), 2) AS max_px FROM frames f JOIN flows fl ON f.dataset = fl.dataset AND f.episode_id = fl.episode_id AND f.step = fl.step GROUP BY 1, 2 ORDER BY 1, 2",
+        "SELECT model, split, count(*) AS rows, max(step) AS last_step, round(min(mse_px2), 4) AS best_mse_px2, round(avg(CASE WHEN step >= (SELECT max(step) FROM vae_loss) - 20 THEN mse_px2 END), 4) AS final_mse_px2 FROM vae_loss GROUP BY 1, 2 ORDER BY 1, 2",
+        "SELECT model, dataset, count(*) AS embeddings, min(array_length(z)) AS dim FROM embeddings GROUP BY 1, 2 ORDER BY 1, 2",
     ] {
         out.push_str(&format!("\n> {q}\n"));
         out.push_str(&sql(root, q, OutputFormat::Table)?.0);

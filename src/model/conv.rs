@@ -17,9 +17,15 @@
 use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
-/// Output pixels per im2col tile: bounds the per-thread buffer (tile x 9C floats, ≤ 1.2 MB for
-/// C = 32) while keeping each GEMM large enough to run at full speed.
-const TILE_PIXELS: usize = 1024;
+/// Rows (output pixels) per im2col block: bounds the per-thread buffer (512 x 9C floats) while
+/// keeping each GEMM large enough to run at full speed (measured against 256 and 1024).
+const TILE_PIXELS: usize = 512;
+/// Output channels up to which the op runs as direct loops instead of GEMM: a GEMM two
+/// columns wide runs far below peak, and its im2col buffer (9C values per pixel) costs more
+/// traffic than the arithmetic (the decoder's last layer: 2 channels at full resolution).
+const DIRECT_MAX_COUT: usize = 4;
+/// Lanes of the direct loops' dot products: one AVX2 register of f32.
+const LANES: usize = 8;
 /// Samples whose weight gradients one task accumulates before the ordered reduction; fixed so
 /// the sum's order, hence its rounding, is the same for any thread count.
 const GRAD_CHUNK: usize = 8;
@@ -197,16 +203,19 @@ fn source(g: &Geometry, oy: usize, ox: usize, ky: usize, kx: usize) -> Option<(u
     (iy < g.hi && ix < g.wi).then_some((iy >> g.up_shift, ix >> g.up_shift))
 }
 
-/// im2col of output pixels `[p0, p0 + n)` of one sample into `cols` (`n x 9C`).
-fn im2col(g: &Geometry, x: &[f32], p0: usize, n: usize, cols: &mut [f32]) {
-    let c = g.c;
-    for (r, row) in cols.chunks_exact_mut(g.k()).take(n).enumerate() {
-        let (oy, ox) = ((p0 + r) / g.wo, (p0 + r) % g.wo);
+/// im2col of `n` output rows starting at row `r0` of a run of samples (row `r` is pixel
+/// `r % P` of sample `r / P`, `x` holding those samples' inputs) into `cols` (`n x 9C`).
+fn im2col(g: &Geometry, x: &[f32], r0: usize, n: usize, cols: &mut [f32]) {
+    let (c, pixels) = (g.c, g.out_pixels());
+    for (i, row) in cols.chunks_exact_mut(g.k()).take(n).enumerate() {
+        let (s, p) = ((r0 + i) / pixels, (r0 + i) % pixels);
+        let xs = &x[s * g.in_len()..][..g.in_len()];
+        let (oy, ox) = (p / g.wo, p % g.wo);
         for ky in 0..3 {
             for kx in 0..3 {
                 let dst = &mut row[(ky * 3 + kx) * c..][..c];
                 match source(g, oy, ox, ky, kx) {
-                    Some((y, xx)) => dst.copy_from_slice(&x[(y * g.w + xx) * c..][..c]),
+                    Some((y, xx)) => dst.copy_from_slice(&xs[(y * g.w + xx) * c..][..c]),
                     None => dst.fill(0.0),
                 }
             }
@@ -214,17 +223,20 @@ fn im2col(g: &Geometry, x: &[f32], p0: usize, n: usize, cols: &mut [f32]) {
     }
 }
 
-/// Adds `cols` (`n x 9C`, pixels `[p0, p0 + n)`) back into the input gradient of one sample.
-fn col2im(g: &Geometry, cols: &[f32], p0: usize, n: usize, dx: &mut [f32]) {
-    let c = g.c;
-    for (r, row) in cols.chunks_exact(g.k()).take(n).enumerate() {
-        let (oy, ox) = ((p0 + r) / g.wo, (p0 + r) % g.wo);
+/// Adds `cols` (`n x 9C`, rows from `r0` as in [`im2col`]) back into the input gradient `dx`
+/// of the same run of samples.
+fn col2im(g: &Geometry, cols: &[f32], r0: usize, n: usize, dx: &mut [f32]) {
+    let (c, pixels, in_len) = (g.c, g.out_pixels(), g.in_len());
+    for (i, row) in cols.chunks_exact(g.k()).take(n).enumerate() {
+        let (s, p) = ((r0 + i) / pixels, (r0 + i) % pixels);
+        let (oy, ox) = (p / g.wo, p % g.wo);
         for ky in 0..3 {
             for kx in 0..3 {
                 if let Some((y, xx)) = source(g, oy, ox, ky, kx) {
                     let src = &row[(ky * 3 + kx) * c..][..c];
-                    for (d, s) in dx[(y * g.w + xx) * c..][..c].iter_mut().zip(src) {
-                        *d += s;
+                    let at = s * in_len + (y * g.w + xx) * c;
+                    for (d, v) in dx[at..at + c].iter_mut().zip(src) {
+                        *d += v;
                     }
                 }
             }
@@ -232,17 +244,68 @@ fn col2im(g: &Geometry, cols: &[f32], p0: usize, n: usize, dx: &mut [f32]) {
     }
 }
 
+/// How the batch is cut for the GEMMs: `chunk` samples per parallel task, and within a task
+/// GEMM blocks of about [`TILE_PIXELS`] rows: several whole samples when a sample has fewer
+/// output pixels (the encoder's last layers have 16 to 64), a tile of one sample otherwise.
+/// A function of the geometry alone, so the gradient's summation order is too.
+struct Blocking {
+    chunk: usize,
+    samples_per_block: usize,
+}
+
+impl Blocking {
+    fn of(g: &Geometry) -> Self {
+        let samples_per_block = (TILE_PIXELS / g.out_pixels()).max(1);
+        Blocking {
+            chunk: GRAD_CHUNK.div_ceil(samples_per_block) * samples_per_block,
+            samples_per_block,
+        }
+    }
+
+    /// `(first row, rows)` of the GEMM blocks of a run of `samples` samples.
+    fn blocks(&self, g: &Geometry, samples: usize) -> Vec<(usize, usize)> {
+        let pixels = g.out_pixels();
+        if self.samples_per_block > 1 {
+            (0..samples)
+                .step_by(self.samples_per_block)
+                .map(|s| (s * pixels, self.samples_per_block.min(samples - s) * pixels))
+                .collect()
+        } else {
+            (0..samples)
+                .flat_map(|s| {
+                    (0..pixels)
+                        .step_by(TILE_PIXELS)
+                        .map(move |p| (s * pixels + p, TILE_PIXELS.min(pixels - p)))
+                })
+                .collect()
+        }
+    }
+
+    /// Rows of the largest block.
+    fn max_rows(&self, g: &Geometry) -> usize {
+        (self.samples_per_block * g.out_pixels()).min(TILE_PIXELS.max(g.out_pixels()))
+    }
+}
+
 fn forward(g: &Geometry, x: &[f32], w: &[f32], b: &[f32], relu: bool) -> Vec<f32> {
     let out_len = g.out_pixels() * g.cout;
     let mut out = vec![0.0f32; g.batch * out_len];
-    out.par_chunks_mut(out_len)
-        .zip(x.par_chunks(g.in_len()))
+    if g.cout <= DIRECT_MAX_COUT {
+        let wt = per_output_channel(g, w);
+        out.par_chunks_mut(out_len)
+            .zip(x.par_chunks(g.in_len()))
+            .for_each(|(out, x)| direct::forward(g, x, &wt, b, relu, out));
+        return out;
+    }
+    let blocking = Blocking::of(g);
+    out.par_chunks_mut(blocking.chunk * out_len)
+        .zip(x.par_chunks(blocking.chunk * g.in_len()))
         .for_each(|(out, x)| {
-            let mut cols = vec![0.0f32; TILE_PIXELS.min(g.out_pixels()) * g.k()];
-            for p0 in (0..g.out_pixels()).step_by(TILE_PIXELS) {
-                let n = TILE_PIXELS.min(g.out_pixels() - p0);
-                im2col(g, x, p0, n, &mut cols);
-                let dst = &mut out[p0 * g.cout..(p0 + n) * g.cout];
+            let samples = x.len() / g.in_len();
+            let mut cols = vec![0.0f32; blocking.max_rows(g) * g.k()];
+            for (r0, n) in blocking.blocks(g, samples) {
+                im2col(g, x, r0, n, &mut cols);
+                let dst = &mut out[r0 * g.cout..(r0 + n) * g.cout];
                 for row in dst.chunks_exact_mut(g.cout) {
                     row.copy_from_slice(b);
                 }
@@ -267,52 +330,69 @@ fn backward(
 ) -> (Option<Vec<f32>>, Vec<f32>, Vec<f32>) {
     let out_len = g.out_pixels() * g.cout;
     let k = g.k();
-    let chunks = g.batch.div_ceil(GRAD_CHUNK);
+    let direct = g.cout <= DIRECT_MAX_COUT;
+    let blocking = Blocking::of(g);
+    let chunk = if direct { GRAD_CHUNK } else { blocking.chunk };
+    let chunks = g.batch.div_ceil(chunk);
     let mut dx = if input_grad {
         vec![0.0f32; g.batch * g.in_len()]
     } else {
         Vec::new()
     };
-    let dx_chunk = if input_grad {
-        GRAD_CHUNK * g.in_len()
-    } else {
-        0
-    };
     let mut dx_parts: Vec<&mut [f32]> = if input_grad {
-        dx.chunks_mut(dx_chunk).collect()
+        dx.chunks_mut(chunk * g.in_len()).collect()
     } else {
         (0..chunks).map(|_| <&mut [f32]>::default()).collect()
     };
+    let wt = direct.then(|| per_output_channel(g, w));
     let partial: Vec<(Vec<f32>, Vec<f32>)> = dx_parts
         .par_iter_mut()
         .enumerate()
         .map(|(ci, dx)| {
             let mut dw = vec![0.0f32; k * g.cout];
             let mut db = vec![0.0f32; g.cout];
-            let tile = TILE_PIXELS.min(g.out_pixels());
-            let mut cols = vec![0.0f32; tile * k];
-            let mut dcols = vec![0.0f32; if input_grad { tile * k } else { 0 }];
-            let first = ci * GRAD_CHUNK;
-            for s in first..(first + GRAD_CHUNK).min(g.batch) {
-                let xs = &x[s * g.in_len()..][..g.in_len()];
-                let gs = &grad[s * out_len..][..out_len];
-                for row in gs.chunks_exact(g.cout) {
-                    for (d, v) in db.iter_mut().zip(row) {
-                        *d += v;
+            let first = ci * chunk;
+            let samples = chunk.min(g.batch - first);
+            let xs = &x[first * g.in_len()..(first + samples) * g.in_len()];
+            let gs = &grad[first * out_len..(first + samples) * out_len];
+            for row in gs.chunks_exact(g.cout) {
+                for (d, v) in db.iter_mut().zip(row) {
+                    *d += v;
+                }
+            }
+            if let Some(wt) = &wt {
+                // dW accumulates per output channel ([co][tap][c]), transposed back below.
+                let mut dwt = vec![0.0f32; k * g.cout];
+                for s in 0..samples {
+                    let dxs = input_grad.then(|| &mut dx[s * g.in_len()..(s + 1) * g.in_len()]);
+                    direct::backward(
+                        g,
+                        &xs[s * g.in_len()..][..g.in_len()],
+                        wt,
+                        &gs[s * out_len..][..out_len],
+                        &mut dwt,
+                        dxs,
+                    );
+                }
+                for co in 0..g.cout {
+                    for kk in 0..k {
+                        dw[kk * g.cout + co] = dwt[co * k + kk];
                     }
                 }
-                for p0 in (0..g.out_pixels()).step_by(TILE_PIXELS) {
-                    let n = TILE_PIXELS.min(g.out_pixels() - p0);
-                    let gt = &gs[p0 * g.cout..(p0 + n) * g.cout];
-                    im2col(g, xs, p0, n, &mut cols);
-                    // dW (9C x Cout) += colsᵀ (9C x n) · g (n x Cout)
-                    matmul(k, g.cout, n, &mut dw, true, &cols, true, gt, false);
-                    if input_grad {
-                        // dcols (n x 9C) = g (n x Cout) · Wᵀ (Cout x 9C)
-                        matmul(n, k, g.cout, &mut dcols, false, gt, false, w, true);
-                        let local = (s - first) * g.in_len();
-                        col2im(g, &dcols, p0, n, &mut dx[local..local + g.in_len()]);
-                    }
+                return (dw, db);
+            }
+            let rows = blocking.max_rows(g);
+            let mut cols = vec![0.0f32; rows * k];
+            let mut dcols = vec![0.0f32; if input_grad { rows * k } else { 0 }];
+            for (r0, n) in blocking.blocks(g, samples) {
+                let gt = &gs[r0 * g.cout..(r0 + n) * g.cout];
+                im2col(g, xs, r0, n, &mut cols);
+                // dW (9C x Cout) += colsᵀ (9C x n) · g (n x Cout)
+                matmul(k, g.cout, n, &mut dw, true, &cols, true, gt, false);
+                if input_grad {
+                    // dcols (n x 9C) = g (n x Cout) · Wᵀ (Cout x 9C)
+                    matmul(n, k, g.cout, &mut dcols, false, gt, false, w, true);
+                    col2im(g, &dcols, r0, n, dx);
                 }
             }
             (dw, db)
@@ -329,6 +409,171 @@ fn backward(
         }
     }
     (input_grad.then_some(dx), dw, db)
+}
+
+/// The weights regrouped per output channel, `[co][tap][c]`, so the direct loops read each
+/// tap's input channels contiguously.
+fn per_output_channel(g: &Geometry, w: &[f32]) -> Vec<f32> {
+    let k = g.k();
+    let mut wt = vec![0.0f32; k * g.cout];
+    for kk in 0..k {
+        for co in 0..g.cout {
+            wt[co * k + kk] = w[kk * g.cout + co];
+        }
+    }
+    wt
+}
+
+/// The convolution as direct loops over pixels and taps, for few output channels. Each loop
+/// is compiled twice (baseline x86-64 and AVX2 + FMA, picked at run time).
+mod direct {
+    use super::{source, Geometry, LANES};
+
+    #[inline(always)]
+    fn dot(a: &[f32], b: &[f32]) -> f32 {
+        // LANES independent sums, so the compiler vectorises without reassociating.
+        let mut acc = [0.0f32; LANES];
+        let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+        let (ra, rb) = (ca.remainder(), cb.remainder());
+        for (x, y) in ca.zip(cb) {
+            for l in 0..LANES {
+                acc[l] = x[l].mul_add(y[l], acc[l]);
+            }
+        }
+        let mut s: f32 = acc.iter().sum();
+        for (x, y) in ra.iter().zip(rb) {
+            s = x.mul_add(*y, s);
+        }
+        s
+    }
+
+    #[inline(always)]
+    fn axpy(dst: &mut [f32], a: f32, x: &[f32]) {
+        for (d, v) in dst.iter_mut().zip(x) {
+            *d = a.mul_add(*v, *d);
+        }
+    }
+
+    #[inline(always)]
+    fn forward_portable(
+        g: &Geometry,
+        x: &[f32],
+        wt: &[f32],
+        b: &[f32],
+        relu: bool,
+        out: &mut [f32],
+    ) {
+        let (c, k) = (g.c, g.k());
+        for p in 0..g.out_pixels() {
+            let (oy, ox) = (p / g.wo, p % g.wo);
+            for co in 0..g.cout {
+                let mut acc = b[co];
+                for tap in 0..9 {
+                    if let Some((y, xx)) = source(g, oy, ox, tap / 3, tap % 3) {
+                        acc += dot(&x[(y * g.w + xx) * c..][..c], &wt[co * k + tap * c..][..c]);
+                    }
+                }
+                out[p * g.cout + co] = if relu { acc.max(0.0) } else { acc };
+            }
+        }
+    }
+
+    #[inline(always)]
+    fn backward_portable(
+        g: &Geometry,
+        x: &[f32],
+        wt: &[f32],
+        grad: &[f32],
+        dwt: &mut [f32],
+        mut dx: Option<&mut [f32]>,
+    ) {
+        let (c, k) = (g.c, g.k());
+        for p in 0..g.out_pixels() {
+            let (oy, ox) = (p / g.wo, p % g.wo);
+            for tap in 0..9 {
+                let Some((y, xx)) = source(g, oy, ox, tap / 3, tap % 3) else {
+                    continue;
+                };
+                let src = (y * g.w + xx) * c;
+                for co in 0..g.cout {
+                    let gv = grad[p * g.cout + co];
+                    if gv == 0.0 {
+                        continue;
+                    }
+                    axpy(&mut dwt[co * k + tap * c..][..c], gv, &x[src..src + c]);
+                    if let Some(dx) = dx.as_deref_mut() {
+                        axpy(&mut dx[src..src + c], gv, &wt[co * k + tap * c..][..c]);
+                    }
+                }
+            }
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn forward_avx2(g: &Geometry, x: &[f32], wt: &[f32], b: &[f32], relu: bool, out: &mut [f32]) {
+        forward_portable(g, x, wt, b, relu, out)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn backward_avx2(
+        g: &Geometry,
+        x: &[f32],
+        wt: &[f32],
+        grad: &[f32],
+        dwt: &mut [f32],
+        dx: Option<&mut [f32]>,
+    ) {
+        backward_portable(g, x, wt, grad, dwt, dx)
+    }
+
+    fn has_avx2() -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            false
+        }
+    }
+
+    /// One sample's output (`out`: pixels x cout) from its input and `[co][tap][c]` weights.
+    pub(super) fn forward(
+        g: &Geometry,
+        x: &[f32],
+        wt: &[f32],
+        b: &[f32],
+        relu: bool,
+        out: &mut [f32],
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if has_avx2() {
+            // SAFETY: the CPU supports the features the function was compiled for.
+            return unsafe { forward_avx2(g, x, wt, b, relu, out) };
+        }
+        forward_portable(g, x, wt, b, relu, out)
+    }
+
+    /// Adds one sample's weight gradient (`[co][tap][c]`) and, when asked, adds its input
+    /// gradient into `dx` (zeroed by the caller).
+    pub(super) fn backward(
+        g: &Geometry,
+        x: &[f32],
+        wt: &[f32],
+        grad: &[f32],
+        dwt: &mut [f32],
+        dx: Option<&mut [f32]>,
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if has_avx2() {
+            // SAFETY: the CPU supports the features the function was compiled for.
+            return unsafe { backward_avx2(g, x, wt, grad, dwt, dx) };
+        }
+        backward_portable(g, x, wt, grad, dwt, dx)
+    }
 }
 
 impl CustomOp3 for Conv3x3 {
@@ -473,15 +718,22 @@ mod tests {
                 relu: false,
             },
         ];
-        for (i, op) in ops.iter().enumerate() {
+        // Output widths 5 (GEMM path) and 2 (direct path), input widths 3 and 11 (a partial
+        // lane block in the direct loops).
+        for (i, (op, (cin, cout))) in ops
+            .iter()
+            .flat_map(|op| [(op, (3usize, 5usize)), (op, (11, 2))])
+            .enumerate()
+        {
             // 11 samples: more than one gradient chunk, the last one partial; an odd side.
             // (Odd sides at stride 2 break candle's own conv2d backward, the reference.)
             let (h, w) = if op.stride == 2 { (10, 6) } else { (5, 6) };
-            let x = Var::from_tensor(&tensor(1 + i as u64, &[11, h, w, 3])).expect("x");
-            let wt = Var::from_tensor(&(tensor(50 + i as u64, &[3, 3, 3, 5]) * 0.3).expect("w"))
-                .expect("w");
-            let b = Var::from_tensor(&tensor(90 + i as u64, &[5])).expect("b");
-            let probe = tensor(7, &[11, op.out_side(h), op.out_side(w), 5]);
+            let x = Var::from_tensor(&tensor(1 + i as u64, &[11, h, w, cin])).expect("x");
+            let wt =
+                Var::from_tensor(&(tensor(50 + i as u64, &[3, 3, cin, cout]) * 0.3).expect("w"))
+                    .expect("w");
+            let b = Var::from_tensor(&tensor(90 + i as u64, &[cout])).expect("b");
+            let probe = tensor(7, &[11, op.out_side(h), op.out_side(w), cout]);
             let ours = op.apply(&x, &wt, &b).expect("ours");
             let theirs = reference(op, &x, &wt, &b);
             assert_eq!(ours.dims(), theirs.dims(), "{op:?}");
