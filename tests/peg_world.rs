@@ -104,6 +104,26 @@ fn demo_runs_and_a_second_run_does_no_work() {
     let first =
         String::from_utf8(run_ok(&["demo", "--root", root.to_str().unwrap()]).stdout).unwrap();
     assert!(first.contains("| peg_prior  | adversarial | 40"), "{first}");
+    // The motion VAE reconstructs held-out episodes' flows well below the mean-field baseline.
+    let latest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(root.join("models/latest.json")).unwrap()).unwrap();
+    let id = latest["model_id"].as_str().unwrap();
+    let info: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(root.join(format!("models/{id}/model.json"))).unwrap(),
+    )
+    .unwrap();
+    let (val, base) = (
+        info["val_mse_px2"].as_f64().unwrap(),
+        info["baseline_mse_px2"].as_f64().unwrap(),
+    );
+    assert!(
+        val < 0.7 * base,
+        "validation MSE {val} against the baseline's {base}"
+    );
+    assert!(
+        first.contains(&format!("embed {id}/peg_prior,peg_target: 5 units")),
+        "{first}"
+    );
     let second =
         String::from_utf8(run_ok(&["demo", "--root", root.to_str().unwrap()]).stdout).unwrap();
     assert!(

@@ -16,6 +16,7 @@ use serde::Serialize;
 use super::BenchError;
 use crate::model::adam::{Adam, AdamConfig};
 use crate::model::rng;
+use crate::model::trainer::Trainer;
 use crate::model::vae::{Arch, Vae, VaeConfig, DEFAULT_BETA, LOG_STD_RANGE, SMALL_CHANNELS};
 
 /// Standard deviation of the peer's random input fields (`jax.random.normal(...) * 3.0`).
@@ -83,7 +84,7 @@ fn measure(size: usize, o: &VaeBenchOptions) -> Result<(f64, f64), BenchError> {
         .collect();
     let x = Tensor::from_vec(x, (b, size, size, 2), &Device::Cpu).map_err(|e| fail(&e))?;
     let sizes: Vec<usize> = vae.params.values().map(|v| v.elem_count()).collect();
-    let mut adam = Adam::new(
+    let adam = Adam::new(
         AdamConfig {
             warmup_steps: 1,
             total_steps: 1 << 40,
@@ -91,33 +92,13 @@ fn measure(size: usize, o: &VaeBenchOptions) -> Result<(f64, f64), BenchError> {
         },
         &sizes,
     );
-    let mut master: Vec<Vec<f32>> = vae
-        .params
-        .values()
-        .map(|v| v.flatten_all().and_then(|t| t.to_vec1::<f32>()))
-        .collect::<Result<_, _>>()
-        .map_err(|e| fail(&e))?;
+    let mut trainer = Trainer::new(vae, adam).map_err(|e| fail(&e))?;
     let mut step = |i: u64| -> Result<(), BenchError> {
         let eps: Vec<f32> = (0..(b * o.latent) as u64)
             .map(|j| rng::normal(2, i, j))
             .collect();
         let eps = Tensor::from_vec(eps, (b, o.latent), &Device::Cpu).map_err(|e| fail(&e))?;
-        let parts = vae.loss(&x, &eps).map_err(|e| fail(&e))?;
-        let grads = parts.loss.backward().map_err(|e| fail(&e))?;
-        let g: Vec<Vec<f32>> = vae
-            .params
-            .values()
-            .map(|v| match grads.get(v) {
-                Some(g) => g.flatten_all().and_then(|t| t.to_vec1::<f32>()),
-                None => Ok(vec![0.0; v.elem_count()]),
-            })
-            .collect::<Result<_, _>>()
-            .map_err(|e| fail(&e))?;
-        adam.update(&mut master, &g);
-        for (v, p) in vae.params.values().zip(&master) {
-            v.set(&Tensor::from_slice(p, v.dims(), &Device::Cpu).map_err(|e| fail(&e))?)
-                .map_err(|e| fail(&e))?;
-        }
+        trainer.step(&x, &eps).map_err(|e| fail(&e))?;
         Ok(())
     };
     step(0)?;
@@ -126,6 +107,7 @@ fn measure(size: usize, o: &VaeBenchOptions) -> Result<(f64, f64), BenchError> {
         step(1 + i as u64)?;
     }
     let train = (o.steps * b) as f64 / t.elapsed().as_secs_f64();
+    let vae = &trainer.vae;
     let encode = || {
         vae.encode(&x)
             .and_then(|(mu, _)| Ok(mu.sum_all()?.to_scalar::<f32>()?))

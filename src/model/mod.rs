@@ -6,6 +6,7 @@ pub mod adam;
 pub mod conv;
 pub mod rng;
 pub mod store;
+pub mod trainer;
 pub mod vae;
 
 /// Errors of the model layer.

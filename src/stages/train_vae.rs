@@ -25,6 +25,7 @@ use crate::job::{
 };
 use crate::model::adam::{Adam, AdamConfig, Moments};
 use crate::model::store::{self as models, MODELS};
+use crate::model::trainer::Trainer;
 use crate::model::vae::{Arch, Vae, VaeConfig, DEFAULT_BETA, LOG_STD_RANGE, SMALL_CHANNELS};
 use crate::model::{rng, ModelError};
 use crate::store::parquet::TableWriter;
@@ -288,7 +289,7 @@ impl TrainVaeStage {
         });
 
         let adam_cfg = self.adam_config();
-        let (vae, mut adam, mut log, start) = match self.load_checkpoint().map_err(|e| err(&e))? {
+        let (vae, adam, mut log, start) = match self.load_checkpoint().map_err(|e| err(&e))? {
             Some(c) => c,
             None => {
                 let cfg = self.model_config(height, width, scale);
@@ -299,12 +300,7 @@ impl TrainVaeStage {
         };
         let cfg = vae.config.clone();
         let (ih, iw) = cfg.input_size();
-        let mut master: Vec<Vec<f32>> = vae
-            .params
-            .values()
-            .map(|v| v.flatten_all().and_then(|t| t.to_vec1::<f32>()))
-            .collect::<Result<_, _>>()
-            .map_err(|e| err(&e))?;
+        let mut trainer = Trainer::new(vae, adam).map_err(|e| err(&e))?;
         let bar = progress_bar(self.opts.steps, start, self.progress);
         let started = Instant::now();
         let b = self.opts.batch;
@@ -321,22 +317,7 @@ impl TrainVaeStage {
                 .map(|i| rng::normal(self.opts.seed, STREAM_NOISE, base + i))
                 .collect();
             let eps = Tensor::from_vec(eps, (b, d), &Device::Cpu).map_err(|e| err(&e))?;
-            let parts = vae.loss(&xt, &eps).map_err(|e| err(&e))?;
-            let grads = parts.loss.backward().map_err(|e| err(&e))?;
-            let g: Vec<Vec<f32>> = vae
-                .params
-                .values()
-                .map(|v| match grads.get(v) {
-                    Some(g) => g.flatten_all().and_then(|t| t.to_vec1::<f32>()),
-                    None => Ok(vec![0.0; v.elem_count()]),
-                })
-                .collect::<Result<_, _>>()
-                .map_err(|e| err(&e))?;
-            let lr = adam.update(&mut master, &g);
-            for (v, p) in vae.params.values().zip(&master) {
-                let t = Tensor::from_slice(p, v.dims(), &Device::Cpu).map_err(|e| err(&e))?;
-                v.set(&t).map_err(|e| err(&e))?;
-            }
+            let (parts, lr) = trainer.step(&xt, &eps).map_err(|e| err(&e))?;
             let scalar = |t: &Tensor| t.to_scalar::<f32>().map_err(|e| err(&e));
             let row = LogRow {
                 step,
@@ -355,10 +336,10 @@ impl TrainVaeStage {
             log.push(row);
             let done = step + 1;
             if (done % self.opts.eval_every == 0 || done == self.opts.steps) && n_val > 0 {
-                log.push(validate(&vae, &val, n_val, b, done - 1).map_err(|e| err(&e))?);
+                log.push(validate(&trainer.vae, &val, n_val, b, done - 1).map_err(|e| err(&e))?);
             }
             if done % self.opts.checkpoint_every == 0 && done < self.opts.steps {
-                self.save_checkpoint(&vae, &adam, &log)
+                self.save_checkpoint(&trainer.vae, &trainer.adam, &log)
                     .map_err(|e| err(&e))?;
             }
             let trained = (done - start) as f64 * b as f64;
@@ -373,6 +354,7 @@ impl TrainVaeStage {
             ));
         }
         bar.finish_and_clear();
+        let Trainer { vae, adam, .. } = trainer;
 
         let model_id = models::write_weights(&self.root, &vae).map_err(|e| err(&e))?;
         let mut outputs = Vec::new();

@@ -367,30 +367,33 @@ impl TrainData {
         }
         let mut groups = Vec::new();
         for (fi, f) in files.iter().enumerate() {
-            let mut rows = f.read(root, None, &["split", "episode_id"])?;
+            // Batches may span row groups: read the file's flags, then cut them by group.
+            let mut flags = Vec::new();
+            for batch in f.read(root, None, &["split", "episode_id"])? {
+                let b = batch?;
+                let split = string_column(&b, "split", &f.display)?;
+                let ids = string_column(&b, "episode_id", &f.display)?;
+                for i in 0..b.num_rows() {
+                    flags.push(!is_validation(
+                        &f.dataset,
+                        split.value(i),
+                        ids.value(i),
+                        cfg.val_fraction,
+                    ));
+                }
+            }
+            let total: usize = f.row_groups.iter().sum();
+            if flags.len() != total {
+                return Err(FlowDataError::Bad(format!(
+                    "{}: {} rows read, the footer lists {total}",
+                    f.display,
+                    flags.len()
+                )));
+            }
+            let mut start = 0;
             for (gi, &n) in f.row_groups.iter().enumerate() {
-                let mut train = Vec::with_capacity(n);
-                while train.len() < n {
-                    let b = rows.next().ok_or_else(|| {
-                        FlowDataError::Bad(format!("{}: row group {gi} ends early", f.display))
-                    })??;
-                    let split = string_column(&b, "split", &f.display)?;
-                    let ids = string_column(&b, "episode_id", &f.display)?;
-                    for i in 0..b.num_rows() {
-                        train.push(!is_validation(
-                            &f.dataset,
-                            split.value(i),
-                            ids.value(i),
-                            cfg.val_fraction,
-                        ));
-                    }
-                }
-                if train.len() != n {
-                    return Err(FlowDataError::Bad(format!(
-                        "{}: batches cross row group {gi}",
-                        f.display
-                    )));
-                }
+                let train = flags[start..start + n].to_vec();
+                start += n;
                 let train_rows = train.iter().filter(|t| **t).count();
                 groups.push(Group {
                     file: fi,
