@@ -150,6 +150,39 @@ fn s3_root_ingests_queries_and_resumes() {
     assert_eq!(csv, "n,w\n18,32\n");
     assert_eq!(flow()["units_skipped"], 2);
 
+    // The motion VAE trains from the bucket's flows and writes its model there; embeddings
+    // land beside them, one per flow row.
+    let train: serde_json::Value = serde_json::from_str(&ok(flowret_s3(
+        port,
+        &[
+            "train-vae",
+            "--root",
+            root,
+            "--steps",
+            "6",
+            "--batch",
+            "4",
+            "--channels",
+            "4,8",
+            "--latent",
+            "4",
+            "--pool",
+            "2",
+            "--checkpoint-every",
+            "2",
+            "--val-fraction",
+            "0.5",
+            "--json",
+        ],
+    )))
+    .unwrap();
+    assert_eq!(train["run"]["units_run"], 1, "{train}");
+    let embed: serde_json::Value =
+        serde_json::from_str(&ok(flowret_s3(port, &["embed", "--root", root, "--json"]))).unwrap();
+    assert_eq!(embed["rows_written"], 18, "{embed}");
+    let csv = ok(flowret_s3(port, &["sql", "--root", root, "--format", "csv", "SELECT count(*) AS n FROM embeddings e JOIN flows f USING (dataset, split, episode_id, step)"]));
+    assert_eq!(csv, "n\n18\n");
+
     let status: serde_json::Value =
         serde_json::from_str(&ok(flowret_s3(port, &["status", "--root", root, "--json"]))).unwrap();
     let ingest = status["stages"]

@@ -24,6 +24,10 @@ const TILE_PIXELS: usize = 512;
 /// columns wide runs far below peak, and its im2col buffer (9C values per pixel) costs more
 /// traffic than the arithmetic (the decoder's last layer: 2 channels at full resolution).
 const DIRECT_MAX_COUT: usize = 4;
+/// Input channels up to which the op runs as direct loops vectorised over the output
+/// channels: with 9C = 18 the GEMM's inner dimension is too short to amortise its packing
+/// (the encoder's first layer, reading the two flow channels, ran at 9 GFLOP/s as a GEMM).
+const DIRECT_MAX_CIN: usize = 4;
 /// Lanes of the direct loops' dot products: one AVX2 register of f32.
 const LANES: usize = 8;
 /// Samples whose weight gradients one task accumulates before the ordered reduction; fixed so
@@ -297,6 +301,12 @@ fn forward(g: &Geometry, x: &[f32], w: &[f32], b: &[f32], relu: bool) -> Vec<f32
             .for_each(|(out, x)| direct::forward(g, x, &wt, b, relu, out));
         return out;
     }
+    if g.c <= DIRECT_MAX_CIN {
+        out.par_chunks_mut(out_len)
+            .zip(x.par_chunks(g.in_len()))
+            .for_each(|(out, x)| direct::forward_narrow(g, x, w, b, relu, out));
+        return out;
+    }
     let blocking = Blocking::of(g);
     out.par_chunks_mut(blocking.chunk * out_len)
         .zip(x.par_chunks(blocking.chunk * g.in_len()))
@@ -331,8 +341,13 @@ fn backward(
     let out_len = g.out_pixels() * g.cout;
     let k = g.k();
     let direct = g.cout <= DIRECT_MAX_COUT;
+    let narrow = !direct && g.c <= DIRECT_MAX_CIN;
     let blocking = Blocking::of(g);
-    let chunk = if direct { GRAD_CHUNK } else { blocking.chunk };
+    let chunk = if direct || narrow {
+        GRAD_CHUNK
+    } else {
+        blocking.chunk
+    };
     let chunks = g.batch.div_ceil(chunk);
     let mut dx = if input_grad {
         vec![0.0f32; g.batch * g.in_len()]
@@ -378,6 +393,20 @@ fn backward(
                     for kk in 0..k {
                         dw[kk * g.cout + co] = dwt[co * k + kk];
                     }
+                }
+                return (dw, db);
+            }
+            if narrow {
+                for s in 0..samples {
+                    let dxs = input_grad.then(|| &mut dx[s * g.in_len()..(s + 1) * g.in_len()]);
+                    direct::backward_narrow(
+                        g,
+                        &xs[s * g.in_len()..][..g.in_len()],
+                        w,
+                        &gs[s * out_len..][..out_len],
+                        &mut dw,
+                        dxs,
+                    );
                 }
                 return (dw, db);
             }
@@ -507,6 +536,127 @@ mod direct {
                 }
             }
         }
+    }
+
+    /// Few input channels: per pixel and tap, one axpy over the output channels per input
+    /// channel, with the HWIO weights as they are.
+    #[inline(always)]
+    fn forward_narrow_portable(
+        g: &Geometry,
+        x: &[f32],
+        w: &[f32],
+        b: &[f32],
+        relu: bool,
+        out: &mut [f32],
+    ) {
+        let (c, cout) = (g.c, g.cout);
+        for p in 0..g.out_pixels() {
+            let (oy, ox) = (p / g.wo, p % g.wo);
+            let dst = &mut out[p * cout..][..cout];
+            dst.copy_from_slice(b);
+            for tap in 0..9 {
+                if let Some((y, xx)) = source(g, oy, ox, tap / 3, tap % 3) {
+                    let src = (y * g.w + xx) * c;
+                    for ci in 0..c {
+                        axpy(dst, x[src + ci], &w[(tap * c + ci) * cout..][..cout]);
+                    }
+                }
+            }
+            if relu {
+                for v in dst.iter_mut() {
+                    *v = v.max(0.0);
+                }
+            }
+        }
+    }
+
+    #[inline(always)]
+    fn backward_narrow_portable(
+        g: &Geometry,
+        x: &[f32],
+        w: &[f32],
+        grad: &[f32],
+        dw: &mut [f32],
+        mut dx: Option<&mut [f32]>,
+    ) {
+        let (c, cout) = (g.c, g.cout);
+        for p in 0..g.out_pixels() {
+            let (oy, ox) = (p / g.wo, p % g.wo);
+            let gp = &grad[p * cout..][..cout];
+            for tap in 0..9 {
+                let Some((y, xx)) = source(g, oy, ox, tap / 3, tap % 3) else {
+                    continue;
+                };
+                let src = (y * g.w + xx) * c;
+                for ci in 0..c {
+                    let row = (tap * c + ci) * cout;
+                    axpy(&mut dw[row..row + cout], x[src + ci], gp);
+                    if let Some(dx) = dx.as_deref_mut() {
+                        dx[src + ci] += dot(&w[row..row + cout], gp);
+                    }
+                }
+            }
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn forward_narrow_avx2(
+        g: &Geometry,
+        x: &[f32],
+        w: &[f32],
+        b: &[f32],
+        relu: bool,
+        out: &mut [f32],
+    ) {
+        forward_narrow_portable(g, x, w, b, relu, out)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn backward_narrow_avx2(
+        g: &Geometry,
+        x: &[f32],
+        w: &[f32],
+        grad: &[f32],
+        dw: &mut [f32],
+        dx: Option<&mut [f32]>,
+    ) {
+        backward_narrow_portable(g, x, w, grad, dw, dx)
+    }
+
+    /// One sample's output for few input channels (HWIO weights).
+    pub(super) fn forward_narrow(
+        g: &Geometry,
+        x: &[f32],
+        w: &[f32],
+        b: &[f32],
+        relu: bool,
+        out: &mut [f32],
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if has_avx2() {
+            // SAFETY: the CPU supports the features the function was compiled for.
+            return unsafe { forward_narrow_avx2(g, x, w, b, relu, out) };
+        }
+        forward_narrow_portable(g, x, w, b, relu, out)
+    }
+
+    /// Adds one sample's weight gradient (HWIO layout) and, when asked, its input gradient.
+    pub(super) fn backward_narrow(
+        g: &Geometry,
+        x: &[f32],
+        w: &[f32],
+        grad: &[f32],
+        dw: &mut [f32],
+        dx: Option<&mut [f32]>,
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if has_avx2() {
+            // SAFETY: the CPU supports the features the function was compiled for.
+            return unsafe { backward_narrow_avx2(g, x, w, grad, dw, dx) };
+        }
+        backward_narrow_portable(g, x, w, grad, dw, dx)
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -718,11 +868,11 @@ mod tests {
                 relu: false,
             },
         ];
-        // Output widths 5 (GEMM path) and 2 (direct path), input widths 3 and 11 (a partial
-        // lane block in the direct loops).
+        // The GEMM path (6 -> 5 channels), the direct path for few outputs (11 -> 2: a partial
+        // lane block) and for few inputs (2 -> 9).
         for (i, (op, (cin, cout))) in ops
             .iter()
-            .flat_map(|op| [(op, (3usize, 5usize)), (op, (11, 2))])
+            .flat_map(|op| [(op, (6usize, 5usize)), (op, (11, 2)), (op, (2, 9))])
             .enumerate()
         {
             // 11 samples: more than one gradient chunk, the last one partial; an odd side.
