@@ -599,85 +599,6 @@ mod direct {
         }
     }
 
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    fn forward_narrow_avx2(
-        g: &Geometry,
-        x: &[f32],
-        w: &[f32],
-        b: &[f32],
-        relu: bool,
-        out: &mut [f32],
-    ) {
-        forward_narrow_portable(g, x, w, b, relu, out)
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    fn backward_narrow_avx2(
-        g: &Geometry,
-        x: &[f32],
-        w: &[f32],
-        grad: &[f32],
-        dw: &mut [f32],
-        dx: Option<&mut [f32]>,
-    ) {
-        backward_narrow_portable(g, x, w, grad, dw, dx)
-    }
-
-    /// One sample's output for few input channels (HWIO weights).
-    pub(super) fn forward_narrow(
-        g: &Geometry,
-        x: &[f32],
-        w: &[f32],
-        b: &[f32],
-        relu: bool,
-        out: &mut [f32],
-    ) {
-        #[cfg(target_arch = "x86_64")]
-        if has_avx2() {
-            // SAFETY: the CPU supports the features the function was compiled for.
-            return unsafe { forward_narrow_avx2(g, x, w, b, relu, out) };
-        }
-        forward_narrow_portable(g, x, w, b, relu, out)
-    }
-
-    /// Adds one sample's weight gradient (HWIO layout) and, when asked, its input gradient.
-    pub(super) fn backward_narrow(
-        g: &Geometry,
-        x: &[f32],
-        w: &[f32],
-        grad: &[f32],
-        dw: &mut [f32],
-        dx: Option<&mut [f32]>,
-    ) {
-        #[cfg(target_arch = "x86_64")]
-        if has_avx2() {
-            // SAFETY: the CPU supports the features the function was compiled for.
-            return unsafe { backward_narrow_avx2(g, x, w, grad, dw, dx) };
-        }
-        backward_narrow_portable(g, x, w, grad, dw, dx)
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    fn forward_avx2(g: &Geometry, x: &[f32], wt: &[f32], b: &[f32], relu: bool, out: &mut [f32]) {
-        forward_portable(g, x, wt, b, relu, out)
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    fn backward_avx2(
-        g: &Geometry,
-        x: &[f32],
-        wt: &[f32],
-        grad: &[f32],
-        dwt: &mut [f32],
-        dx: Option<&mut [f32]>,
-    ) {
-        backward_portable(g, x, wt, grad, dwt, dx)
-    }
-
     fn has_avx2() -> bool {
         #[cfg(target_arch = "x86_64")]
         {
@@ -690,40 +611,55 @@ mod direct {
         }
     }
 
-    /// One sample's output (`out`: pixels x cout) from its input and `[co][tap][c]` weights.
-    pub(super) fn forward(
-        g: &Geometry,
-        x: &[f32],
-        wt: &[f32],
-        b: &[f32],
-        relu: bool,
-        out: &mut [f32],
-    ) {
-        #[cfg(target_arch = "x86_64")]
-        if has_avx2() {
-            // SAFETY: the CPU supports the features the function was compiled for.
-            return unsafe { forward_avx2(g, x, wt, b, relu, out) };
-        }
-        forward_portable(g, x, wt, b, relu, out)
+    /// Defines `$name`, which runs `$portable` compiled for AVX2 + FMA (as `$avx`) when the
+    /// CPU has them; the shipped build targets baseline x86-64, where loops get only SSE2.
+    macro_rules! dispatch {
+        ($(#[$doc:meta])* $name:ident, $avx:ident => $portable:ident ($($arg:ident: $ty:ty),*)) => {
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx2,fma")]
+            fn $avx($($arg: $ty),*) {
+                $portable($($arg),*)
+            }
+
+            $(#[$doc])*
+            pub(super) fn $name($($arg: $ty),*) {
+                #[cfg(target_arch = "x86_64")]
+                if has_avx2() {
+                    // SAFETY: the CPU supports the features the function was compiled for.
+                    return unsafe { $avx($($arg),*) };
+                }
+                $portable($($arg),*)
+            }
+        };
     }
 
-    /// Adds one sample's weight gradient (`[co][tap][c]`) and, when asked, adds its input
-    /// gradient into `dx` (zeroed by the caller).
-    pub(super) fn backward(
-        g: &Geometry,
-        x: &[f32],
-        wt: &[f32],
-        grad: &[f32],
-        dwt: &mut [f32],
-        dx: Option<&mut [f32]>,
-    ) {
-        #[cfg(target_arch = "x86_64")]
-        if has_avx2() {
-            // SAFETY: the CPU supports the features the function was compiled for.
-            return unsafe { backward_avx2(g, x, wt, grad, dwt, dx) };
-        }
-        backward_portable(g, x, wt, grad, dwt, dx)
-    }
+    dispatch!(
+        /// One sample's output (`out`: pixels x cout) from its input and `[co][tap][c]` weights.
+        forward, forward_avx2 => forward_portable(
+            g: &Geometry, x: &[f32], wt: &[f32], b: &[f32], relu: bool, out: &mut [f32]
+        )
+    );
+    dispatch!(
+        /// Adds one sample's weight gradient (`[co][tap][c]`) and, when asked, adds its input
+        /// gradient into `dx` (zeroed by the caller).
+        backward, backward_avx2 => backward_portable(
+            g: &Geometry, x: &[f32], wt: &[f32], grad: &[f32], dwt: &mut [f32],
+            dx: Option<&mut [f32]>
+        )
+    );
+    dispatch!(
+        /// One sample's output for few input channels (HWIO weights).
+        forward_narrow, forward_narrow_avx2 => forward_narrow_portable(
+            g: &Geometry, x: &[f32], w: &[f32], b: &[f32], relu: bool, out: &mut [f32]
+        )
+    );
+    dispatch!(
+        /// Adds one sample's weight gradient (HWIO layout) and, when asked, its input gradient.
+        backward_narrow, backward_narrow_avx2 => backward_narrow_portable(
+            g: &Geometry, x: &[f32], w: &[f32], grad: &[f32], dw: &mut [f32],
+            dx: Option<&mut [f32]>
+        )
+    );
 }
 
 impl CustomOp3 for Conv3x3 {

@@ -155,7 +155,7 @@ pub fn embedding_key_fields() -> Vec<Field> {
         .collect()
 }
 
-/// The columns of a VAE's loss log (`models/<id>/loss.parquet`): one row per training step
+/// The columns of a VAE's loss log (`vae_loss/model=<id>/loss.parquet`): one row per training step
 /// and one per validation pass.
 pub fn vae_loss_fields() -> Vec<Field> {
     vec![

@@ -429,7 +429,7 @@ fn decode_tensor_bytes(
     let width = dtype
         .byte_width()
         .ok_or_else(|| field_err(key, "string tensors cannot be byte-encoded"))?;
-    if raw.len() % width != 0 {
+    if !raw.len().is_multiple_of(width) {
         return Err(field_err(
             key,
             format!(
