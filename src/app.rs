@@ -121,13 +121,12 @@ pub struct IngestReport {
 /// Runs an ingest job.
 pub fn ingest(args: &IngestArgs) -> Result<IngestReport, AppError> {
     let root = Root::open(&args.root)?.with_fsync(args.fsync);
-    let shard = ShardSpec::resolve(args.shard.as_deref(), |k| std::env::var(k).ok())?;
-    let opts = RunOptions {
-        shard,
-        on_error: args.on_error,
-        threads: args.threads,
-        progress: args.progress,
-    };
+    let opts = run_options(
+        args.shard.as_deref(),
+        args.on_error,
+        args.threads,
+        args.progress,
+    )?;
     let (run, missing) = match args.format {
         SourceFormat::Rlds => {
             let stage =
@@ -174,13 +173,12 @@ pub struct FlowArgs {
 /// Runs the flow stage.
 pub fn flow(args: &FlowArgs) -> Result<RunSummary, AppError> {
     let root = Root::open(&args.root)?.with_fsync(args.fsync);
-    let shard = ShardSpec::resolve(args.shard.as_deref(), |k| std::env::var(k).ok())?;
-    let opts = RunOptions {
-        shard,
-        on_error: args.on_error,
-        threads: args.threads,
-        progress: args.progress,
-    };
+    let opts = run_options(
+        args.shard.as_deref(),
+        args.on_error,
+        args.threads,
+        args.progress,
+    )?;
     let dis = args.dis.build()?;
     let stage = crate::stages::flow::FlowStage::new(&root, dis, args.options.clone())?;
     Ok(job::run(&root, &stage, &opts)?)
@@ -198,13 +196,28 @@ pub struct JobSettings {
 
 impl JobSettings {
     fn run_options(&self) -> Result<RunOptions, AppError> {
-        Ok(RunOptions {
-            shard: ShardSpec::resolve(self.shard.as_deref(), |k| std::env::var(k).ok())?,
-            on_error: self.on_error,
-            threads: self.threads,
-            progress: self.progress,
-        })
+        run_options(
+            self.shard.as_deref(),
+            self.on_error,
+            self.threads,
+            self.progress,
+        )
     }
+}
+
+/// The engine's options; the shard from `--shard` or the Kubernetes / Slurm environment.
+fn run_options(
+    shard: Option<&str>,
+    on_error: OnError,
+    threads: Option<usize>,
+    progress: bool,
+) -> Result<RunOptions, AppError> {
+    Ok(RunOptions {
+        shard: ShardSpec::resolve(shard, |k| std::env::var(k).ok())?,
+        on_error,
+        threads,
+        progress,
+    })
 }
 
 /// What `flowret train-vae` did: the engine's summary and the model it trained (read back
