@@ -61,6 +61,13 @@ pub enum UnitFailure {
     Failed(String),
 }
 
+/// A unit's error message: the unit failed (lets units use `?` on `String` errors).
+impl From<String> for UnitFailure {
+    fn from(message: String) -> Self {
+        UnitFailure::Failed(message)
+    }
+}
+
 /// Passed to a running unit: the error policy and the abort flag it must poll.
 pub struct UnitContext<'a> {
     pub on_error: OnError,

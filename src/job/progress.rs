@@ -6,6 +6,15 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
+/// Where a bar draws: stderr when `enabled` and stderr is a terminal, nowhere otherwise.
+pub fn draw_target(enabled: bool) -> ProgressDrawTarget {
+    if enabled && std::io::stderr().is_terminal() {
+        ProgressDrawTarget::stderr()
+    } else {
+        ProgressDrawTarget::hidden()
+    }
+}
+
 /// Units done and rows written for one stage.
 pub struct Progress {
     bar: ProgressBar,
@@ -15,12 +24,7 @@ pub struct Progress {
 impl Progress {
     /// A bar over `units` units, hidden unless `enabled` and stderr is a terminal.
     pub fn new(stage: &str, units: u64, enabled: bool) -> Self {
-        let target = if enabled && std::io::stderr().is_terminal() {
-            ProgressDrawTarget::stderr()
-        } else {
-            ProgressDrawTarget::hidden()
-        };
-        let bar = ProgressBar::with_draw_target(Some(units), target);
+        let bar = ProgressBar::with_draw_target(Some(units), draw_target(enabled));
         bar.set_style(
             ProgressStyle::with_template(
                 "{prefix:>8} [{bar:30}] {pos}/{len} units  {msg}  {elapsed_precise} eta {eta}",

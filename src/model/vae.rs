@@ -314,10 +314,16 @@ impl Vae {
         let z = (&mu + log_std.exp()?.mul(eps)?)?;
         let recon = self.decode(&z)?;
         let mse = (recon - x)?.sqr()?.mean_all()?;
-        let kl_terms = ((mu.sqr()? + (&log_std * 2.0)?.exp()?)? - 1.0)?;
-        let kl = ((kl_terms * 0.5)? - log_std)?.sum(D::Minus1)?.mean_all()?;
+        let kl = Self::kl(&mu, &log_std)?.mean_all()?;
         let loss = (&mse + (&kl * self.config.beta)?)?;
         Ok(LossParts { loss, mse, kl })
+    }
+
+    /// Per sample `KL(N(mu, exp(log_std)) || N(0, I))`:
+    /// `0.5 (mu² + exp(2 log_std) − 1) − log_std` summed over the latent (`[B]`).
+    pub fn kl(mu: &Tensor, log_std: &Tensor) -> Result<Tensor, ModelError> {
+        let terms = ((mu.sqr()? + (log_std * 2.0)?.exp()?)? - 1.0)?;
+        Ok(((terms * 0.5)? - log_std)?.sum(D::Minus1)?)
     }
 
     /// Reconstruction from the posterior mean (no sampling), for validation.

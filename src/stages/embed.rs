@@ -100,13 +100,13 @@ impl EmbedStage {
         ))
     }
 
-    fn embed_file(&self, f: &FlowFile, ctx: &UnitContext) -> Result<UnitOutcome, String> {
+    fn embed_file(&self, f: &FlowFile, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
         let cfg = &self.vae.config;
         if (f.height, f.width) != (cfg.flow_height, cfg.flow_width) {
-            return Err(format!(
+            return Err(UnitFailure::Failed(format!(
                 "{}: flows are {}x{}, model {} reads {}x{} fields",
                 f.display, f.width, f.height, self.model_id, cfg.flow_width, cfg.flow_height
-            ));
+            )));
         }
         let out_schema = self.schema();
         let rel = layout::embedding_part(&self.model_id, &f.dataset, &f.unit);
@@ -132,7 +132,7 @@ impl EmbedStage {
         // Batches of the reader are READ_BATCH_ROWS long; encode them as they come.
         for batch in &mut reader {
             if ctx.aborted() {
-                return Err("aborted".into());
+                return Err(UnitFailure::Aborted);
             }
             let batch = batch.map_err(|e| e.to_string())?;
             let n = batch.num_rows();
@@ -227,13 +227,7 @@ impl Stage for EmbedStage {
             .ok_or_else(|| {
                 UnitFailure::Failed(format!("internal: unit {} not in plan", unit.id))
             })?;
-        self.embed_file(f, ctx).map_err(|m| {
-            if ctx.aborted() {
-                UnitFailure::Aborted
-            } else {
-                UnitFailure::Failed(m)
-            }
-        })
+        self.embed_file(f, ctx)
     }
 }
 

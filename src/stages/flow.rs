@@ -113,12 +113,7 @@ impl Precision {
 }
 
 fn dataset_of(rel: &str) -> Option<(&str, &str)> {
-    let rest = rel
-        .strip_prefix(layout::FRAMES)?
-        .strip_prefix("/dataset=")?;
-    let (dataset, file) = rest.split_once('/')?;
-    let unit = file.strip_prefix("part-")?.strip_suffix(".parquet")?;
-    (!unit.contains('/')).then_some((dataset, unit))
+    layout::parse_table_part(layout::FRAMES, rel)
 }
 
 impl<E: FlowEstimator> FlowStage<E> {
@@ -201,9 +196,7 @@ impl<E: FlowEstimator> FlowStage<E> {
         p: &FramesPart,
         display: &str,
     ) -> Result<ParquetRecordBatchReaderBuilder<ParquetInput>, String> {
-        let input = ParquetInput::open(&self.root, &p.info.rel, display)?;
-        ParquetRecordBatchReaderBuilder::try_new(input)
-            .map_err(|e| format!("{display}: not a readable Parquet file: {e}"))
+        ParquetInput::reader(&self.root, &p.info.rel, display)
     }
 
     fn run_part(&self, p: &FramesPart, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {

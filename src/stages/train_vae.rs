@@ -165,16 +165,8 @@ impl TrainVaeStage {
             ));
         }
         let files = flow_files(root, &opts.datasets)?;
-        let stage_probe = TrainVaeStage {
-            root: root.clone(),
-            opts: opts.clone(),
-            files: vec![],
-            run_id: String::new(),
-            progress,
-        };
         let (h, w) = files.first().map_or((0, 0), |f| (f.height, f.width));
-        stage_probe
-            .model_config(h, w, 1.0)
+        model_config(&opts, h, w, 1.0)
             .validate()
             .map_err(|e| TrainVaeError::Options(format!("{}: {e}", root.display())))?;
         let mut h = Sha256::new();
@@ -204,29 +196,6 @@ impl TrainVaeStage {
         format!("{MODELS}/_runs/{}/checkpoint.safetensors", self.run_id)
     }
 
-    fn model_config(&self, height: usize, width: usize, scale: f32) -> VaeConfig {
-        let pool = self
-            .opts
-            .pool
-            .unwrap_or_else(|| (height.max(width) / CPU_INPUT_SIDE).max(1));
-        VaeConfig {
-            arch: self.opts.arch,
-            flow_height: height,
-            flow_width: width,
-            pool,
-            input_scale: scale,
-            latent: self.opts.latent,
-            channels: self
-                .opts
-                .channels
-                .clone()
-                .unwrap_or_else(|| SMALL_CHANNELS.to_vec()),
-            log_std_min: LOG_STD_RANGE.0,
-            log_std_max: LOG_STD_RANGE.1,
-            beta: self.opts.beta,
-        }
-    }
-
     fn adam_config(&self) -> AdamConfig {
         let warmup = self
             .opts
@@ -241,11 +210,11 @@ impl TrainVaeStage {
         }
     }
 
-    fn train(&self, ctx: &UnitContext) -> Result<UnitOutcome, String> {
+    fn train(&self, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
         let err = |e: &dyn std::fmt::Display| e.to_string();
         let (height, width) = (self.files[0].height, self.files[0].width);
-        let probe = self.model_config(height, width, 1.0);
-        probe.validate().map_err(|e| err(&e))?;
+        // Checked by `new`; the scale does not change the shapes.
+        let probe = model_config(&self.opts, height, width, 1.0);
         let row_bytes = probe.input_len() * 4;
         let stream = StreamConfig {
             seed: self.opts.seed,
@@ -292,7 +261,7 @@ impl TrainVaeStage {
         let (vae, adam, mut log, start) = match self.load_checkpoint().map_err(|e| err(&e))? {
             Some(c) => c,
             None => {
-                let cfg = self.model_config(height, width, scale);
+                let cfg = model_config(&self.opts, height, width, scale);
                 let vae = Vae::new(cfg, self.opts.seed).map_err(|e| err(&e))?;
                 let sizes: Vec<usize> = vae.params.values().map(|v| v.elem_count()).collect();
                 (vae, Adam::new(adam_cfg.clone(), &sizes), Vec::new(), 0)
@@ -307,7 +276,7 @@ impl TrainVaeStage {
         let d = cfg.latent;
         for step in start..self.opts.steps {
             if ctx.aborted() {
-                return Err("aborted".into());
+                return Err(UnitFailure::Aborted);
             }
             let mut x = data.batch(step).map_err(|e| err(&e))?;
             x.iter_mut().for_each(|v| *v *= cfg.input_scale);
@@ -328,10 +297,10 @@ impl TrainVaeStage {
                 kl: scalar(&parts.kl)?,
             };
             if !row.loss.is_finite() {
-                return Err(format!(
+                return Err(UnitFailure::Failed(format!(
                     "training diverged at step {step}: loss {} (lower --lr or set --input-scale)",
                     row.loss
-                ));
+                )));
             }
             log.push(row);
             let done = step + 1;
@@ -556,6 +525,28 @@ impl TrainVaeStage {
     }
 }
 
+/// The network the options ask for, reading `height x width` flows scaled by `scale`.
+fn model_config(opts: &TrainVaeOptions, height: usize, width: usize, scale: f32) -> VaeConfig {
+    let pool = opts
+        .pool
+        .unwrap_or_else(|| (height.max(width) / CPU_INPUT_SIDE).max(1));
+    VaeConfig {
+        arch: opts.arch,
+        flow_height: height,
+        flow_width: width,
+        pool,
+        input_scale: scale,
+        latent: opts.latent,
+        channels: opts
+            .channels
+            .clone()
+            .unwrap_or_else(|| SMALL_CHANNELS.to_vec()),
+        log_std_min: LOG_STD_RANGE.0,
+        log_std_max: LOG_STD_RANGE.1,
+        beta: opts.beta,
+    }
+}
+
 /// Validation loss from `mu` (no sampling) over `n` rows, in batches of `b`.
 fn validate(vae: &Vae, val: &[f32], n: usize, b: usize, step: u64) -> Result<LogRow, ModelError> {
     let cfg = &vae.config;
@@ -572,8 +563,7 @@ fn validate(vae: &Vae, val: &[f32], n: usize, b: usize, step: u64) -> Result<Log
         let (mu, log_std) = vae.encode(&xt)?;
         let recon = vae.decode(&mu)?;
         se += (recon - &xt)?.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
-        let terms = ((mu.sqr()? + (&log_std * 2.0)?.exp()?)? - 1.0)?;
-        kl += ((terms * 0.5)? - log_std)?.sum_all()?.to_scalar::<f32>()? as f64;
+        kl += Vae::kl(&mu, &log_std)?.sum_all()?.to_scalar::<f32>()? as f64;
     }
     let mse = (se / (n * len) as f64) as f32;
     let kl = (kl / n as f64) as f32;
@@ -664,13 +654,10 @@ fn write_loss_log(
 }
 
 fn progress_bar(steps: u64, start: u64, enabled: bool) -> indicatif::ProgressBar {
-    use std::io::IsTerminal;
-    let target = if enabled && std::io::stderr().is_terminal() {
-        indicatif::ProgressDrawTarget::stderr()
-    } else {
-        indicatif::ProgressDrawTarget::hidden()
-    };
-    let bar = indicatif::ProgressBar::with_draw_target(Some(steps), target);
+    let bar = indicatif::ProgressBar::with_draw_target(
+        Some(steps),
+        crate::job::progress::draw_target(enabled),
+    );
     bar.set_style(
         indicatif::ProgressStyle::with_template(
             "train-vae [{bar:30}] step {pos}/{len}  {msg}  {elapsed_precise} eta {eta}",
@@ -708,13 +695,7 @@ impl Stage for TrainVaeStage {
     }
 
     fn run_unit(&self, _unit: &UnitSpec, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
-        self.train(ctx).map_err(|m| {
-            if ctx.aborted() {
-                UnitFailure::Aborted
-            } else {
-                UnitFailure::Failed(m)
-            }
-        })
+        self.train(ctx)
     }
 }
 

@@ -62,10 +62,7 @@ pub struct FlowFile {
 }
 
 fn parse_flow_path(rel: &str) -> Option<(&str, &str)> {
-    let rest = rel.strip_prefix(layout::FLOWS)?.strip_prefix("/dataset=")?;
-    let (dataset, file) = rest.split_once('/')?;
-    let unit = file.strip_prefix("part-")?.strip_suffix(".parquet")?;
-    (!unit.contains('/')).then_some((dataset, unit))
+    layout::parse_table_part(layout::FLOWS, rel)
 }
 
 impl FlowFile {
@@ -74,14 +71,7 @@ impl FlowFile {
         &self,
         root: &Root,
     ) -> Result<ParquetRecordBatchReaderBuilder<ParquetInput>, FlowDataError> {
-        let input =
-            ParquetInput::open(root, &self.info.rel, &self.display).map_err(FlowDataError::Bad)?;
-        ParquetRecordBatchReaderBuilder::try_new(input).map_err(|e| {
-            FlowDataError::Bad(format!(
-                "{}: not a readable Parquet file: {e}",
-                self.display
-            ))
-        })
+        ParquetInput::reader(root, &self.info.rel, &self.display).map_err(FlowDataError::Bad)
     }
 
     /// Reads `columns` of the given row groups (all when `None`), a batch at a time.

@@ -41,6 +41,15 @@ pub fn table_part(table: &str, dataset: &str, unit: &str) -> String {
     format!("{table}/dataset={dataset}/part-{unit}.parquet")
 }
 
+/// The `(dataset, unit)` of `<table>/dataset=<name>/part-<unit>.parquet`; `None` for any other
+/// path (staged files, other tables).
+pub fn parse_table_part<'a>(table: &str, rel: &'a str) -> Option<(&'a str, &'a str)> {
+    let rest = rel.strip_prefix(table)?.strip_prefix("/dataset=")?;
+    let (dataset, file) = rest.split_once('/')?;
+    let unit = file.strip_prefix("part-")?.strip_suffix(".parquet")?;
+    (!unit.contains('/')).then_some((dataset, unit))
+}
+
 /// `embeddings/model=<id>/dataset=<name>/part-<unit>.parquet`.
 pub fn embedding_part(model_id: &str, dataset: &str, unit: &str) -> String {
     format!("{EMBEDDINGS}/model={model_id}/dataset={dataset}/part-{unit}.parquet")

@@ -63,6 +63,18 @@ impl parquet::file::reader::ChunkReader for ParquetInput {
 }
 
 impl ParquetInput {
+    /// A Parquet reader over `rel` under `root` (footer read); errors name `display`.
+    pub fn reader(
+        root: &Root,
+        rel: &str,
+        display: &str,
+    ) -> Result<parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder<Self>, String> {
+        parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(Self::open(
+            root, rel, display,
+        )?)
+        .map_err(|e| format!("{display}: not a readable Parquet file: {e}"))
+    }
+
     /// Opens `rel` under `root`; errors name `display` (the path as the user sees it).
     pub fn open(root: &Root, rel: &str, display: &str) -> Result<Self, String> {
         Ok(match root.local_path() {
