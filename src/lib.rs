@@ -11,6 +11,7 @@
 //! - [`model`]: the motion VAE on candle, with its fused CPU convolution and optimiser.
 //! - [`stages`]: the pipeline stages (`ingest`, ...), each a [`job::Stage`].
 //! - [`sql`]: DataFusion over the root's tables.
+//! - [`retrieval`]: the nearest-neighbour kernel and its SQL functions.
 //! - [`sim`]: peg world, the simulator behind the embedded demo data.
 //! - [`pipeline`]: pipeline files (`pipelines/*.toml`) run by `flowret run`.
 //! - [`bench`]: benchmarks run beside a peer in the same run.
@@ -24,6 +25,7 @@ pub mod job;
 pub mod model;
 pub mod pipeline;
 pub mod report;
+pub mod retrieval;
 pub mod schema;
 pub mod sim;
 pub mod sources;

@@ -347,6 +347,55 @@ enum Bench {
         #[arg(long)]
         json: bool,
     },
+    /// The retrieval kernel (each prior vector's distance to its nearest target) beside FAISS's
+    /// exact search on the same Parquet files. Prints one JSON object per thread count with the
+    /// peer's fields (n, m, d, seconds, pairs_per_s, gflops, checksum) and the peer's figures.
+    Knn {
+        /// Prior vectors (a Parquet file or folder); default: random data drawn by the peer.
+        #[arg(long, requires = "target")]
+        prior: Option<PathBuf>,
+        /// Target vectors (a Parquet file or folder).
+        #[arg(long, requires = "prior")]
+        target: Option<PathBuf>,
+        /// The vector column (FixedSizeList<Float32, D>).
+        #[arg(long, default_value = "z")]
+        column: String,
+        /// Random data: prior rows.
+        #[arg(long, default_value_t = 1_000_000)]
+        n: usize,
+        /// Random data: target rows.
+        #[arg(long, default_value_t = 2_000)]
+        m: usize,
+        /// Random data: dimension.
+        #[arg(long, default_value_t = 64)]
+        d: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Where random data is written (reused across runs).
+        #[arg(long, default_value = "target/bench/knn")]
+        data: PathBuf,
+        /// Thread counts, comma-separated.
+        #[arg(long, default_value = "1", value_delimiter = ',')]
+        threads: Vec<usize>,
+        /// Timed runs per side (the best is kept).
+        #[arg(long, default_value_t = 3)]
+        repeat: usize,
+        /// Writes the distances (and nearest target index) in prior order as Parquet.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// The peer script (FAISS).
+        #[arg(long, default_value = "../shared/peers/faiss_min_l2.py")]
+        peer: PathBuf,
+        /// Python with faiss-cpu, numpy and pyarrow for the peer.
+        #[arg(long, env = "FLOWRET_PYTHON", default_value = "python3")]
+        python: String,
+        /// Run flowret alone (needs --prior and --target).
+        #[arg(long)]
+        no_peer: bool,
+        /// A table instead of JSON.
+        #[arg(long)]
+        table: bool,
+    },
     /// The motion VAE's training samples/s and encoding frames/s on 1 and 2 threads beside the
     /// JAX/Flax peer (the same network) at each flow size.
     Vae {
@@ -680,6 +729,42 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 println!("{}", serde_json::to_string_pretty(&report)?);
             } else {
                 print!("{}", flowret::bench::flow::format(&report));
+            }
+        }
+        Command::Bench(Bench::Knn {
+            prior,
+            target,
+            column,
+            n,
+            m,
+            d,
+            seed,
+            data,
+            threads,
+            repeat,
+            out,
+            peer,
+            python,
+            no_peer,
+            table,
+        }) => {
+            let o = flowret::bench::knn::KnnBenchOptions {
+                files: prior.zip(target),
+                random: (n, m, d, seed),
+                data_dir: data,
+                column,
+                threads,
+                repeat,
+                out,
+                peer: (!no_peer).then_some((python, peer)),
+            };
+            let rows = flowret::bench::knn::run(&o).map_err(app::AppError::from)?;
+            if table {
+                print!("{}", flowret::bench::knn::format(&rows));
+            } else {
+                for r in &rows {
+                    println!("{}", serde_json::to_string(r)?);
+                }
             }
         }
         Command::Bench(Bench::Vae {

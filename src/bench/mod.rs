@@ -2,6 +2,7 @@
 
 pub mod flow;
 pub mod ingest;
+pub mod knn;
 pub mod vae;
 
 /// Errors of a benchmark.
