@@ -1,1 +1,619 @@
+//! flowret's vector functions for DataFusion SQL, over the kernel of [`super::kernel`]:
+//!
+//! - `nearest_l2(z, targets)`: each row's Euclidean distance to its nearest vector of
+//!   `targets`, a list of vectors, in practice an uncorrelated scalar subquery such as
+//!   `(SELECT array_agg(z) FROM target_frames)`: DataFusion evaluates it once and passes it as
+//!   one value, which is packed once and cached across batches. The FlowRetrieval score is the
+//!   negative of this distance.
+//! - `nearest_l2_index(z, targets)`: the 0-based position in `targets` of that nearest vector
+//!   (aggregate with `array_agg(z ORDER BY ...)` to make positions meaningful).
+//! - `l2_distance(a, b)`: the plain distance of two vectors (either may be a constant).
+//! - `knn(prior, target, k [, column])`: a table function, for each row of the `target` query
+//!   its `k` nearest rows of the `prior` query by `column` (default `z`): the target's columns
+//!   prefixed `target_`, the prior's prefixed `prior_` (vector columns left out), `rank`
+//!   (1 = nearest) and `distance`. `prior` and `target` are SQL queries or table names.
+//!
+//! Vectors are `FixedSizeList<Float32, D>` read in place, or any list of floats (copied).
+//! NULL vectors and mismatched dimensions are errors naming the function and row.
 
+use std::hash::{Hash, Hasher};
+use std::sync::{Arc, Mutex};
+
+use arrow::array::{Array, ArrayRef, AsArray, Float32Array, RecordBatch, UInt32Array};
+use arrow::compute::take;
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use datafusion::catalog::{Session, TableFunctionArgs, TableFunctionImpl};
+use datafusion::common::{exec_err, plan_err, Result, ScalarValue};
+use datafusion::datasource::{MemTable, TableProvider};
+use datafusion::execution::SessionState;
+use datafusion::logical_expr::{
+    ColumnarValue, Expr, LogicalPlan, ScalarFunctionArgs, ScalarUDF, ScalarUDFImpl, Signature,
+    TableType, Volatility,
+};
+use datafusion::prelude::SessionContext;
+
+use super::kernel::{self, TargetSet};
+use super::vectors;
+
+/// Registers every function of this module in `ctx`.
+pub fn register(ctx: &SessionContext) {
+    ctx.register_udf(ScalarUDF::new_from_impl(NearestL2::new(
+        NearestOutput::Distance,
+    )));
+    ctx.register_udf(ScalarUDF::new_from_impl(NearestL2::new(
+        NearestOutput::Index,
+    )));
+    ctx.register_udf(ScalarUDF::new_from_impl(L2Distance::new()));
+    ctx.register_udtf("knn", Arc::new(KnnFunction));
+}
+
+fn is_vector_type(t: &DataType) -> bool {
+    match t {
+        DataType::FixedSizeList(f, _) | DataType::List(f) | DataType::LargeList(f) => {
+            matches!(f.data_type(), DataType::Float32 | DataType::Float64)
+        }
+        _ => false,
+    }
+}
+
+/// A vector set's type: a list whose items are vectors.
+fn is_vector_set_type(t: &DataType) -> bool {
+    match t {
+        DataType::FixedSizeList(f, _) | DataType::List(f) | DataType::LargeList(f) => {
+            is_vector_type(f.data_type())
+        }
+        _ => false,
+    }
+}
+
+fn df_err(function: &str, e: impl std::fmt::Display) -> datafusion::error::DataFusionError {
+    datafusion::error::DataFusionError::Execution(format!("{function}: {e}"))
+}
+
+/// What `nearest_l2*` returns.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+enum NearestOutput {
+    Distance,
+    Index,
+}
+
+/// `nearest_l2(z, targets)` / `nearest_l2_index(z, targets)`.
+#[derive(Debug)]
+struct NearestL2 {
+    output: NearestOutput,
+    signature: Signature,
+    /// The last target set packed, with the array it came from (kept alive so its address
+    /// identifies it): a scalar subquery's value is the same array for every batch.
+    cache: Mutex<Option<(ArrayRef, Arc<TargetSet>)>>,
+}
+
+impl NearestL2 {
+    fn new(output: NearestOutput) -> Self {
+        NearestL2 {
+            output,
+            signature: Signature::any(2, Volatility::Immutable),
+            cache: Mutex::new(None),
+        }
+    }
+
+    fn targets(&self, set: &ArrayRef) -> Result<Arc<TargetSet>> {
+        let name = self.name();
+        let mut cache = self
+            .cache
+            .lock()
+            .map_err(|_| df_err(name, "cache poisoned"))?;
+        if let Some((a, t)) = cache.as_ref() {
+            if Arc::ptr_eq(a, set) {
+                return Ok(t.clone());
+            }
+        }
+        // `set` is a one-row list array whose value is the vector set.
+        let inner: ArrayRef = match set.data_type() {
+            DataType::List(_) => set.as_list::<i32>().value(0),
+            DataType::LargeList(_) => set.as_list::<i64>().value(0),
+            DataType::FixedSizeList(..) => set.as_fixed_size_list().value(0),
+            t => return exec_err!("{name}: targets must be a list of vectors, got {t}"),
+        };
+        let v = vectors::vectors("targets", inner.as_ref()).map_err(|e| df_err(name, e))?;
+        let packed = Arc::new(TargetSet::new(&v.values, v.dim).map_err(|e| df_err(name, e))?);
+        *cache = Some((set.clone(), packed.clone()));
+        Ok(packed)
+    }
+}
+
+impl PartialEq for NearestL2 {
+    fn eq(&self, other: &Self) -> bool {
+        self.output == other.output
+    }
+}
+impl Eq for NearestL2 {}
+impl Hash for NearestL2 {
+    fn hash<H: Hasher>(&self, state: &mut H) {
+        self.output.hash(state)
+    }
+}
+
+impl ScalarUDFImpl for NearestL2 {
+    fn name(&self) -> &str {
+        match self.output {
+            NearestOutput::Distance => "nearest_l2",
+            NearestOutput::Index => "nearest_l2_index",
+        }
+    }
+
+    fn signature(&self) -> &Signature {
+        &self.signature
+    }
+
+    fn return_type(&self, arg_types: &[DataType]) -> Result<DataType> {
+        if !is_vector_type(&arg_types[0]) {
+            return plan_err!(
+                "{}: the first argument must be a vector column, got {}",
+                self.name(),
+                arg_types[0]
+            );
+        }
+        if !is_vector_set_type(&arg_types[1]) {
+            return plan_err!(
+                "{}: the second argument must be a list of vectors such as (SELECT array_agg(z) FROM targets), got {}",
+                self.name(),
+                arg_types[1]
+            );
+        }
+        Ok(match self.output {
+            NearestOutput::Distance => DataType::Float32,
+            NearestOutput::Index => DataType::UInt32,
+        })
+    }
+
+    fn invoke_with_args(&self, args: ScalarFunctionArgs) -> Result<ColumnarValue> {
+        let name = self.name();
+        let set = match &args.args[1] {
+            ColumnarValue::Scalar(s) if s.is_null() => {
+                return exec_err!("{name}: the target set is NULL (an empty target query?)")
+            }
+            ColumnarValue::Scalar(s) => s.to_array()?,
+            ColumnarValue::Array(a) => {
+                // One set repeated per row (e.g. a cross join): accept it when every row holds
+                // the same set, by taking the first; anything else is a correlated use.
+                if a.is_empty() {
+                    return Ok(ColumnarValue::Array(arrow::array::new_empty_array(
+                        args.return_type(),
+                    )));
+                }
+                let first = a.slice(0, 1);
+                if a.len() > 1 && a.slice(1, 1).as_ref() != first.as_ref() {
+                    return exec_err!(
+                        "{name}: the target set must be the same for every row (a scalar subquery)"
+                    );
+                }
+                first
+            }
+        };
+        let targets = self.targets(&set)?;
+        let z = args.args[0].to_array(args.number_rows)?;
+        let v = vectors::vectors("z", z.as_ref()).map_err(|e| df_err(name, e))?;
+        if v.rows > 0 && v.dim != targets.dim() {
+            return exec_err!(
+                "{name}: vectors have {} elements but the targets have {}",
+                v.dim,
+                targets.dim()
+            );
+        }
+        let nearest = if v.rows == 0 {
+            vec![]
+        } else {
+            kernel::nearest(&v.values, &targets).map_err(|e| df_err(name, e))?
+        };
+        let out: ArrayRef = match self.output {
+            NearestOutput::Distance => Arc::new(Float32Array::from_iter_values(
+                nearest.iter().map(|n| n.distance),
+            )),
+            NearestOutput::Index => Arc::new(UInt32Array::from_iter_values(
+                nearest.iter().map(|n| n.target),
+            )),
+        };
+        Ok(ColumnarValue::Array(out))
+    }
+}
+
+/// `l2_distance(a, b)`.
+#[derive(Debug, PartialEq, Eq, Hash)]
+struct L2Distance {
+    signature: Signature,
+}
+
+impl L2Distance {
+    fn new() -> Self {
+        L2Distance {
+            signature: Signature::any(2, Volatility::Immutable),
+        }
+    }
+}
+
+impl ScalarUDFImpl for L2Distance {
+    fn name(&self) -> &str {
+        "l2_distance"
+    }
+
+    fn signature(&self) -> &Signature {
+        &self.signature
+    }
+
+    fn return_type(&self, arg_types: &[DataType]) -> Result<DataType> {
+        for t in arg_types {
+            if !is_vector_type(t) {
+                return plan_err!("l2_distance: arguments must be vectors, got {t}");
+            }
+        }
+        Ok(DataType::Float32)
+    }
+
+    fn invoke_with_args(&self, args: ScalarFunctionArgs) -> Result<ColumnarValue> {
+        let n = args.number_rows;
+        let side = |c: &ColumnarValue| -> Result<(ArrayRef, bool)> {
+            Ok(match c {
+                ColumnarValue::Scalar(s) => (s.to_array()?, true),
+                ColumnarValue::Array(a) => (a.clone(), false),
+            })
+        };
+        let (a, a_const) = side(&args.args[0])?;
+        let (b, b_const) = side(&args.args[1])?;
+        let va = vectors::vectors("a", a.as_ref()).map_err(|e| df_err("l2_distance", e))?;
+        let vb = vectors::vectors("b", b.as_ref()).map_err(|e| df_err("l2_distance", e))?;
+        if va.dim != vb.dim {
+            return exec_err!("l2_distance: vectors of {} and {} elements", va.dim, vb.dim);
+        }
+        let d = va.dim;
+        fn row<'v>(v: &'v vectors::Vectors, constant: bool, i: usize, d: usize) -> &'v [f32] {
+            let i = if constant { 0 } else { i };
+            &v.values[i * d..(i + 1) * d]
+        }
+        let out = Float32Array::from_iter_values(
+            (0..n).map(|i| kernel::l2(row(&va, a_const, i, d), row(&vb, b_const, i, d))),
+        );
+        Ok(ColumnarValue::Array(Arc::new(out)))
+    }
+}
+
+/// The `knn(prior, target, k [, column])` table function.
+#[derive(Debug)]
+struct KnnFunction;
+
+/// Number of `knn` arguments without / with the optional column.
+const KNN_ARGS: std::ops::RangeInclusive<usize> = 3..=4;
+
+fn string_arg(e: &Expr, what: &str) -> Result<String> {
+    match e {
+        Expr::Literal(
+            ScalarValue::Utf8(Some(s))
+            | ScalarValue::LargeUtf8(Some(s))
+            | ScalarValue::Utf8View(Some(s)),
+            _,
+        ) => Ok(s.clone()),
+        other => plan_err!("knn: {what} must be a string (a query or a table name), got {other}"),
+    }
+}
+
+/// A query string, or a bare table name read whole.
+fn query_text(s: &str) -> String {
+    let t = s.trim();
+    if t.chars()
+        .all(|c| c.is_alphanumeric() || c == '_' || c == '.')
+    {
+        format!("SELECT * FROM {t}")
+    } else {
+        t.to_string()
+    }
+}
+
+impl TableFunctionImpl for KnnFunction {
+    fn call_with_args(&self, args: TableFunctionArgs) -> Result<Arc<dyn TableProvider>> {
+        let exprs = args.exprs();
+        if !KNN_ARGS.contains(&exprs.len()) {
+            return plan_err!(
+                "knn(prior, target, k [, column]) takes 3 or 4 arguments, got {}",
+                exprs.len()
+            );
+        }
+        let prior_sql = query_text(&string_arg(&exprs[0], "prior")?);
+        let target_sql = query_text(&string_arg(&exprs[1], "target")?);
+        let k = match &exprs[2] {
+            Expr::Literal(v, _) => match v.clone().cast_to(&DataType::UInt64) {
+                Ok(ScalarValue::UInt64(Some(k))) if k > 0 => k as usize,
+                _ => return plan_err!("knn: k must be a positive integer, got {v}"),
+            },
+            other => return plan_err!("knn: k must be a positive integer, got {other}"),
+        };
+        let column = match exprs.get(3) {
+            Some(e) => string_arg(e, "column")?,
+            None => "z".to_string(),
+        };
+        let Some(state) = args.session().as_any().downcast_ref::<SessionState>() else {
+            return plan_err!("knn: needs a DataFusion SessionState");
+        };
+        // Planning resolves tables through the catalog, which for flowret's tables answers
+        // without I/O; the future completes without a runtime of its own.
+        let plan = |sql: &str| futures::executor::block_on(state.create_logical_plan(sql));
+        let prior = plan(&prior_sql)?;
+        let target = plan(&target_sql)?;
+        let schema = knn_schema(&prior, &target, &column)?;
+        Ok(Arc::new(KnnTable {
+            prior,
+            target,
+            k,
+            column,
+            schema,
+        }))
+    }
+}
+
+fn side_fields(plan: &LogicalPlan, column: &str, prefix: &str) -> Result<Vec<Field>> {
+    let s = plan.schema();
+    let Some(f) = s.fields().iter().find(|f| f.name() == column) else {
+        return plan_err!("knn: the {prefix} query has no column {column:?}");
+    };
+    if !is_vector_type(f.data_type()) {
+        return plan_err!(
+            "knn: {prefix} column {column:?} is {}, not a vector",
+            f.data_type()
+        );
+    }
+    Ok(s.fields()
+        .iter()
+        .filter(|f| f.name() != column)
+        .map(|f| {
+            Field::new(
+                format!("{prefix}_{}", f.name()),
+                f.data_type().clone(),
+                f.is_nullable(),
+            )
+        })
+        .collect())
+}
+
+fn knn_schema(prior: &LogicalPlan, target: &LogicalPlan, column: &str) -> Result<SchemaRef> {
+    let mut fields = side_fields(target, column, "target")?;
+    fields.extend(side_fields(prior, column, "prior")?);
+    fields.push(Field::new("rank", DataType::UInt32, false));
+    fields.push(Field::new("distance", DataType::Float32, false));
+    Ok(Arc::new(Schema::new(fields)))
+}
+
+#[derive(Debug)]
+struct KnnTable {
+    prior: LogicalPlan,
+    target: LogicalPlan,
+    k: usize,
+    column: String,
+    schema: SchemaRef,
+}
+
+/// A query's rows as one batch.
+async fn collect_one(state: &dyn Session, plan: &LogicalPlan) -> Result<RecordBatch> {
+    let physical = state.create_physical_plan(plan).await?;
+    let schema = physical.schema();
+    let batches = datafusion::physical_plan::collect(physical, state.task_ctx()).await?;
+    Ok(arrow::compute::concat_batches(&schema, &batches)?)
+}
+
+impl KnnTable {
+    fn compute(&self, prior: &RecordBatch, target: &RecordBatch) -> Result<RecordBatch> {
+        let col = |b: &RecordBatch, side: &str| -> Result<ArrayRef> {
+            b.column_by_name(&self.column)
+                .cloned()
+                .ok_or_else(|| df_err("knn", format!("{side} has no column {:?}", self.column)))
+        };
+        let (pz, tz) = (col(prior, "prior")?, col(target, "target")?);
+        let pv = vectors::vectors("prior", pz.as_ref()).map_err(|e| df_err("knn", e))?;
+        let tv = vectors::vectors("target", tz.as_ref()).map_err(|e| df_err("knn", e))?;
+        let mut t_index = Vec::new();
+        let mut p_index = Vec::new();
+        let mut rank = Vec::new();
+        let mut dist = Vec::new();
+        if tv.rows > 0 && pv.rows > 0 {
+            if pv.dim != tv.dim {
+                return exec_err!(
+                    "knn: prior vectors have {} elements, targets {}",
+                    pv.dim,
+                    tv.dim
+                );
+            }
+            let set = TargetSet::new(&tv.values, tv.dim).map_err(|e| df_err("knn", e))?;
+            let lists = kernel::knn(&pv.values, &set, self.k).map_err(|e| df_err("knn", e))?;
+            for (j, list) in lists.iter().enumerate() {
+                for (r, n) in list.iter().enumerate() {
+                    t_index.push(j as u32);
+                    p_index.push(n.prior);
+                    rank.push(r as u32 + 1);
+                    dist.push(n.distance);
+                }
+            }
+        }
+        let (ti, pi) = (UInt32Array::from(t_index), UInt32Array::from(p_index));
+        let mut columns: Vec<ArrayRef> = Vec::new();
+        for (batch, idx) in [(target, &ti), (prior, &pi)] {
+            for (f, c) in batch.schema().fields().iter().zip(batch.columns()) {
+                if f.name() != &self.column {
+                    columns.push(take(c.as_ref(), idx, None)?);
+                }
+            }
+        }
+        columns.push(Arc::new(UInt32Array::from(rank)));
+        columns.push(Arc::new(Float32Array::from(dist)));
+        Ok(RecordBatch::try_new(self.schema.clone(), columns)?)
+    }
+}
+
+#[async_trait::async_trait]
+impl TableProvider for KnnTable {
+    fn schema(&self) -> SchemaRef {
+        self.schema.clone()
+    }
+
+    fn table_type(&self) -> TableType {
+        TableType::Temporary
+    }
+
+    async fn scan(
+        &self,
+        state: &dyn Session,
+        projection: Option<&Vec<usize>>,
+        filters: &[Expr],
+        limit: Option<usize>,
+    ) -> Result<Arc<dyn datafusion::physical_plan::ExecutionPlan>> {
+        let prior = collect_one(state, &self.prior).await?;
+        let target = collect_one(state, &self.target).await?;
+        let batch = self.compute(&prior, &target)?;
+        MemTable::try_new(self.schema.clone(), vec![vec![batch]])?
+            .scan(state, projection, filters, limit)
+            .await
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::rng;
+    use arrow::array::{FixedSizeListArray, Float32Array, UInt32Array};
+    use arrow::datatypes::Float32Type;
+
+    fn vectors_table(n: usize, d: usize, seed: u64) -> (RecordBatch, Vec<f32>) {
+        let values: Vec<f32> = (0..n * d).map(|i| rng::normal(seed, 1, i as u64)).collect();
+        let z = FixedSizeListArray::new(
+            Arc::new(Field::new_list_field(DataType::Float32, true)),
+            d as i32,
+            Arc::new(Float32Array::from(values.clone())),
+            None,
+        );
+        let id = UInt32Array::from_iter_values(0..n as u32);
+        let schema = Arc::new(Schema::new(vec![
+            Field::new("id", DataType::UInt32, false),
+            Field::new("z", z.data_type().clone(), false),
+        ]));
+        (
+            RecordBatch::try_new(schema, vec![Arc::new(id), Arc::new(z)]).unwrap(),
+            values,
+        )
+    }
+
+    async fn ctx_with(n: usize, m: usize, d: usize) -> (SessionContext, Vec<f32>, Vec<f32>) {
+        let ctx = SessionContext::new();
+        register(&ctx);
+        let (p, pv) = vectors_table(n, d, 1);
+        let (t, tv) = vectors_table(m, d, 2);
+        // Several batches, so the UDF runs more than once with the cached target set.
+        let parts: Vec<RecordBatch> = (0..n)
+            .step_by(700)
+            .map(|s| p.slice(s, 700.min(n - s)))
+            .collect();
+        ctx.register_table(
+            "prior",
+            Arc::new(MemTable::try_new(p.schema(), vec![parts]).unwrap()),
+        )
+        .unwrap();
+        ctx.register_table(
+            "target",
+            Arc::new(MemTable::try_new(t.schema(), vec![vec![t]]).unwrap()),
+        )
+        .unwrap();
+        (ctx, pv, tv)
+    }
+
+    #[tokio::test]
+    async fn nearest_l2_matches_a_direct_computation() {
+        let (n, m, d) = (3000, 150, 24);
+        let (ctx, pv, tv) = ctx_with(n, m, d).await;
+        let sql =
+            "SELECT id, nearest_l2(z, (SELECT array_agg(z ORDER BY id) FROM target)) AS dist, \
+                   nearest_l2_index(z, (SELECT array_agg(z ORDER BY id) FROM target)) AS j \
+                   FROM prior ORDER BY id";
+        let batches = ctx.sql(sql).await.unwrap().collect().await.unwrap();
+        let b = arrow::compute::concat_batches(&batches[0].schema(), &batches).unwrap();
+        assert_eq!(b.num_rows(), n);
+        let dist = b.column(1).as_primitive::<Float32Type>();
+        let idx = b.column(2).as_primitive::<arrow::datatypes::UInt32Type>();
+        for i in 0..n {
+            let x = &pv[i * d..(i + 1) * d];
+            let (best, j) = tv
+                .chunks_exact(d)
+                .enumerate()
+                .map(|(j, y)| (kernel::l2(x, y), j))
+                .fold((f32::INFINITY, 0), |a, b| if b.0 < a.0 { b } else { a });
+            assert!(
+                (dist.value(i) - best).abs() <= 1e-5 * best.max(1.0),
+                "row {i}"
+            );
+            assert_eq!(idx.value(i) as usize, j, "row {i}");
+        }
+        let plain = ctx
+            .sql("SELECT l2_distance(p.z, t.z) FROM prior p JOIN target t ON p.id = t.id ORDER BY p.id LIMIT 1")
+            .await
+            .unwrap()
+            .collect()
+            .await
+            .unwrap();
+        let got = plain[0].column(0).as_primitive::<Float32Type>().value(0);
+        assert!((got - kernel::l2(&pv[..d], &tv[..d])).abs() < 1e-5);
+    }
+
+    #[tokio::test]
+    async fn knn_table_function_matches_brute_force() {
+        let (n, m, d, k) = (900, 7, 8, 5);
+        let (ctx, pv, tv) = ctx_with(n, m, d).await;
+        let batches = ctx
+            .sql("SELECT target_id, prior_id, rank, distance FROM knn('prior', 'SELECT id, z FROM target WHERE id < 5', 5) ORDER BY target_id, rank")
+            .await
+            .unwrap()
+            .collect()
+            .await
+            .unwrap();
+        let b = arrow::compute::concat_batches(&batches[0].schema(), &batches).unwrap();
+        assert_eq!(b.num_rows(), 5 * k);
+        let u = |c: usize| {
+            b.column(c)
+                .as_primitive::<arrow::datatypes::UInt32Type>()
+                .clone()
+        };
+        let (tid, pid, rank) = (u(0), u(1), u(2));
+        for row in 0..b.num_rows() {
+            let j = tid.value(row) as usize;
+            let y = &tv[j * d..(j + 1) * d];
+            let mut all: Vec<(f32, usize)> = pv
+                .chunks_exact(d)
+                .enumerate()
+                .map(|(i, x)| (kernel::l2(x, y), i))
+                .collect();
+            all.sort_by(|a, b| a.0.total_cmp(&b.0));
+            assert_eq!(pid.value(row) as usize, all[rank.value(row) as usize - 1].1);
+        }
+        let _ = m;
+    }
+
+    #[tokio::test]
+    async fn misuse_is_reported_by_name() {
+        let (ctx, _, _) = ctx_with(10, 3, 4).await;
+        let err = ctx
+            .sql("SELECT nearest_l2(id, (SELECT array_agg(z) FROM target)) FROM prior")
+            .await
+            .unwrap_err();
+        assert!(
+            err.to_string()
+                .contains("nearest_l2: the first argument must be a vector"),
+            "{err}"
+        );
+        let err = ctx
+            .sql("SELECT * FROM knn('prior', 'target', 0)")
+            .await
+            .unwrap_err();
+        assert!(
+            err.to_string().contains("k must be a positive integer"),
+            "{err}"
+        );
+        let err = ctx
+            .sql("SELECT * FROM knn('prior', 'target', 2, 'nope')")
+            .await
+            .unwrap_err();
+        assert!(err.to_string().contains("no column \"nope\""), "{err}");
+    }
+}

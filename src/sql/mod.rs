@@ -427,6 +427,7 @@ pub async fn session(
 ) -> Result<(SessionContext, Vec<String>), SqlError> {
     let config = SessionConfig::new().with_information_schema(true);
     let ctx = SessionContext::new_with_config(config);
+    crate::retrieval::udf::register(&ctx);
     if root.local_path().is_none() {
         let mut base = root.url().clone();
         base.set_path("/");
