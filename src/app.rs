@@ -42,6 +42,8 @@ pub enum AppError {
     #[error(transparent)]
     Embed(#[from] crate::stages::embed::EmbedError),
     #[error(transparent)]
+    Retrieve(#[from] crate::stages::retrieve::RetrieveError),
+    #[error(transparent)]
     Models(#[from] crate::model::store::ModelStoreError),
     #[error("{0}")]
     Estimator(String),
@@ -287,6 +289,65 @@ pub fn embed(
     let root = Root::open(root)?.with_fsync(job.fsync);
     let stage = crate::stages::embed::EmbedStage::new(&root, model, datasets)?;
     Ok(job::run(&root, &stage, &job.run_options()?)?)
+}
+
+/// What `flowret retrieve` did: the job run and the run's summary.
+#[derive(Debug, Clone, Serialize)]
+pub struct RetrieveReport {
+    pub run: RunSummary,
+    pub summary: Option<crate::stages::retrieve::RetrievalSummary>,
+}
+
+/// Runs one retrieval (a no-op when the same run is done with the same inputs and SQL).
+pub fn retrieve(
+    root: &str,
+    options: &crate::stages::retrieve::RetrieveOptions,
+    job: &JobSettings,
+) -> Result<RetrieveReport, AppError> {
+    use crate::stages::retrieve::{summary_path, RetrieveStage};
+    let root = Root::open(root)?.with_fsync(job.fsync);
+    let stage = RetrieveStage::new(&root, options)?;
+    let run = job::run(&root, &stage, &job.run_options()?)?;
+    let summary = root
+        .read(&summary_path(stage.run_name()))?
+        .and_then(|b| serde_json::from_slice(&b).ok());
+    Ok(RetrieveReport { run, summary })
+}
+
+/// The SQL a retrieval would run, parameters bound.
+pub fn retrieve_sql(
+    root: &str,
+    options: &crate::stages::retrieve::RetrieveOptions,
+) -> Result<String, AppError> {
+    let root = Root::open(root)?;
+    Ok(crate::stages::retrieve::RetrieveStage::new(&root, options)?
+        .sql()
+        .to_string())
+}
+
+/// Human-readable lines for a retrieval.
+pub fn format_retrieve(r: &RetrieveReport) -> String {
+    let mut out = format_run(&r.run);
+    if let Some(s) = &r.summary {
+        out.push_str(&format!(
+            "run {}: {} of {} candidate prior frames retrieved (delta {}, eta {}), {} target frames; per dataset: {}\nmanifest: retrievals/{}/manifest.parquet (SQL table manifest), summary: retrievals/{}/summary.json; query {:.2}s\n",
+            s.run,
+            s.retrieved,
+            s.n_prior.map_or("?".into(), |n| n.to_string()),
+            s.delta,
+            s.eta.map_or("-".into(), |e| format!("{e:.4}")),
+            s.n_target,
+            s.retrieved_per_dataset
+                .iter()
+                .map(|(d, n)| format!("{d} {n}"))
+                .collect::<Vec<_>>()
+                .join(", "),
+            s.run,
+            s.run,
+            s.query_seconds,
+        ));
+    }
+    out
 }
 
 /// Removes embeddings of models other than `keep` (default: the latest trained).

@@ -146,6 +146,19 @@ enum Command {
         #[command(flatten)]
         job: JobArgs,
     },
+    /// Retrieve prior frames that move like the target demos (a readable SQL file from
+    /// pipelines/, parameters bound) into retrievals/<run>/manifest.parquet and summary.json.
+    Retrieve {
+        #[arg(long)]
+        root: String,
+        #[command(flatten)]
+        options: flowret::stages::retrieve::RetrieveOptions,
+        /// Print the bound SQL and exit.
+        #[arg(long)]
+        print_sql: bool,
+        #[command(flatten)]
+        job: JobArgs,
+    },
     /// Remove the embeddings of models other than the kept ones (default: the latest trained).
     Gc {
         #[arg(long)]
@@ -566,6 +579,24 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 println!("{}", serde_json::to_string_pretty(&run)?);
             } else {
                 print!("{}", app::format_run(&run));
+            }
+        }
+        Command::Retrieve {
+            root,
+            options,
+            print_sql,
+            job,
+        } => {
+            if print_sql {
+                print!("{}", app::retrieve_sql(&root, &options)?);
+                return Ok(());
+            }
+            let json = job.json;
+            let report = app::retrieve(&root, &options, &job.settings())?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                print!("{}", app::format_retrieve(&report));
             }
         }
         Command::Gc {

@@ -7,6 +7,11 @@
 //!   negative of this distance.
 //! - `nearest_l2_index(z, targets)`: the 0-based position in `targets` of that nearest vector
 //!   (aggregate with `array_agg(z ORDER BY ...)` to make positions meaningful).
+//! - `nearest_l2_match(z, targets)`: both at once, as a struct `{distance, target}`, from one
+//!   pass of the kernel (`m['distance']`, `m['target']`).
+//! - `vector_sub(a, b)`, `vector_concat(a, b)`: element-wise difference and concatenation of
+//!   vectors, as `FixedSizeList<Float32, D>` (for hand-built features such as
+//!   ProprioRetrieval's `(state_t, ee_pos_{t+k} - ee_pos_t)`).
 //! - `l2_distance(a, b)`: the plain distance of two vectors (either may be a constant).
 //! - `knn(prior, target, k [, column])`: a table function, for each row of the `target` query
 //!   its `k` nearest rows of the `prior` query by `column` (default `z`): the target's columns
@@ -37,12 +42,16 @@ use super::vectors;
 
 /// Registers every function of this module in `ctx`.
 pub fn register(ctx: &SessionContext) {
-    ctx.register_udf(ScalarUDF::new_from_impl(NearestL2::new(
+    for output in [
         NearestOutput::Distance,
-    )));
-    ctx.register_udf(ScalarUDF::new_from_impl(NearestL2::new(
         NearestOutput::Index,
-    )));
+        NearestOutput::Match,
+    ] {
+        ctx.register_udf(ScalarUDF::new_from_impl(NearestL2::new(output)));
+    }
+    for kind in [VectorOpKind::Sub, VectorOpKind::Concat] {
+        ctx.register_udf(ScalarUDF::new_from_impl(VectorOp::new(kind)));
+    }
     ctx.register_udf(ScalarUDF::new_from_impl(L2Distance::new()));
     ctx.register_udtf("knn", Arc::new(KnnFunction));
 }
@@ -75,6 +84,15 @@ fn df_err(function: &str, e: impl std::fmt::Display) -> datafusion::error::DataF
 enum NearestOutput {
     Distance,
     Index,
+    Match,
+}
+
+fn match_fields() -> arrow::datatypes::Fields {
+    vec![
+        Field::new("distance", DataType::Float32, true),
+        Field::new("target", DataType::UInt32, true),
+    ]
+    .into()
 }
 
 /// `nearest_l2(z, targets)` / `nearest_l2_index(z, targets)`.
@@ -138,6 +156,7 @@ impl ScalarUDFImpl for NearestL2 {
         match self.output {
             NearestOutput::Distance => "nearest_l2",
             NearestOutput::Index => "nearest_l2_index",
+            NearestOutput::Match => "nearest_l2_match",
         }
     }
 
@@ -163,6 +182,7 @@ impl ScalarUDFImpl for NearestL2 {
         Ok(match self.output {
             NearestOutput::Distance => DataType::Float32,
             NearestOutput::Index => DataType::UInt32,
+            NearestOutput::Match => DataType::Struct(match_fields()),
         })
     }
 
@@ -211,6 +231,18 @@ impl ScalarUDFImpl for NearestL2 {
             )),
             NearestOutput::Index => Arc::new(UInt32Array::from_iter_values(
                 nearest.iter().map(|n| n.target),
+            )),
+            NearestOutput::Match => Arc::new(arrow::array::StructArray::new(
+                match_fields(),
+                vec![
+                    Arc::new(Float32Array::from_iter_values(
+                        nearest.iter().map(|n| n.distance),
+                    )),
+                    Arc::new(UInt32Array::from_iter_values(
+                        nearest.iter().map(|n| n.target),
+                    )),
+                ],
+                None,
             )),
         };
         Ok(ColumnarValue::Array(out))
@@ -273,6 +305,118 @@ impl ScalarUDFImpl for L2Distance {
             (0..n).map(|i| kernel::l2(row(&va, a_const, i, d), row(&vb, b_const, i, d))),
         );
         Ok(ColumnarValue::Array(Arc::new(out)))
+    }
+}
+
+/// Which element-wise vector function.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+enum VectorOpKind {
+    Sub,
+    Concat,
+}
+
+/// `vector_sub(a, b)` / `vector_concat(a, b)`.
+#[derive(Debug, PartialEq, Eq, Hash)]
+struct VectorOp {
+    kind: VectorOpKind,
+    signature: Signature,
+}
+
+impl VectorOp {
+    fn new(kind: VectorOpKind) -> Self {
+        VectorOp {
+            kind,
+            signature: Signature::any(2, Volatility::Immutable),
+        }
+    }
+}
+
+fn list_width(t: &DataType) -> Option<usize> {
+    match t {
+        DataType::FixedSizeList(_, d) => Some(*d as usize),
+        _ => None,
+    }
+}
+
+impl ScalarUDFImpl for VectorOp {
+    fn name(&self) -> &str {
+        match self.kind {
+            VectorOpKind::Sub => "vector_sub",
+            VectorOpKind::Concat => "vector_concat",
+        }
+    }
+
+    fn signature(&self) -> &Signature {
+        &self.signature
+    }
+
+    fn return_type(&self, arg_types: &[DataType]) -> Result<DataType> {
+        let name = self.name();
+        let mut widths = Vec::new();
+        for t in arg_types {
+            if !is_vector_type(t) {
+                return plan_err!("{name}: arguments must be vectors, got {t}");
+            }
+            widths.push(list_width(t));
+        }
+        let item = Arc::new(Field::new_list_field(DataType::Float32, true));
+        Ok(match (self.kind, widths[0], widths[1]) {
+            (VectorOpKind::Sub, Some(a), Some(b)) if a != b => {
+                return plan_err!("{name}: vectors of {a} and {b} elements")
+            }
+            (VectorOpKind::Sub, Some(a), _) | (VectorOpKind::Sub, _, Some(a)) => {
+                DataType::FixedSizeList(item, a as i32)
+            }
+            (VectorOpKind::Concat, Some(a), Some(b)) => {
+                DataType::FixedSizeList(item, (a + b) as i32)
+            }
+            _ => DataType::List(item),
+        })
+    }
+
+    fn invoke_with_args(&self, args: ScalarFunctionArgs) -> Result<ColumnarValue> {
+        let name = self.name();
+        let n = args.number_rows;
+        let a = args.args[0].to_array(n)?;
+        let b = args.args[1].to_array(n)?;
+        let va = vectors::vectors("a", a.as_ref()).map_err(|e| df_err(name, e))?;
+        let vb = vectors::vectors("b", b.as_ref()).map_err(|e| df_err(name, e))?;
+        let (da, db) = (va.dim, vb.dim);
+        let mut out = Vec::with_capacity(n * (da + db));
+        for i in 0..n {
+            let (x, y) = (
+                &va.values[i * da..(i + 1) * da],
+                &vb.values[i * db..(i + 1) * db],
+            );
+            match self.kind {
+                VectorOpKind::Sub => {
+                    if da != db {
+                        return exec_err!("{name}: row {i}: vectors of {da} and {db} elements");
+                    }
+                    out.extend(x.iter().zip(y).map(|(p, q)| p - q));
+                }
+                VectorOpKind::Concat => {
+                    out.extend_from_slice(x);
+                    out.extend_from_slice(y);
+                }
+            }
+        }
+        let width = match self.kind {
+            VectorOpKind::Sub => da,
+            VectorOpKind::Concat => da + db,
+        };
+        let item = Arc::new(Field::new_list_field(DataType::Float32, true));
+        let fsl = arrow::array::FixedSizeListArray::try_new(
+            item,
+            width as i32,
+            Arc::new(Float32Array::from(out)),
+            None,
+        )?;
+        let result: ArrayRef = match args.return_type() {
+            DataType::FixedSizeList(..) => Arc::new(fsl),
+            t => arrow::compute::cast(&fsl, t)?,
+        };
+        Ok(ColumnarValue::Array(result))
     }
 }
 

@@ -1,8 +1,10 @@
 //! `flowret sql`: DataFusion over a dataset root, with every table of the root registered.
 //!
 //! Tables: `frames`, `episodes` and `flows` (Hive-partitioned by `dataset`), `embeddings`
-//! (by `model` and `dataset`), `vae_loss` (every model's loss log), `jobs` (one row per unit
-//! ledger record) and `job_errors` (every quarantined record). Datasets may differ in their
+//! (by `model` and `dataset`), `vae_loss` (every model's loss log), `manifest` (every retrieval
+//! run's manifest, with its `run` column), `retrievals` (one row per run's summary), `jobs` (one
+//! row per unit ledger record) and `job_errors` (every quarantined record). flowret's vector
+//! functions (`nearest_l2`, `knn`, ...) are registered ([`crate::retrieval::udf`]). Datasets may differ in their
 //! source columns and vector widths; the table schema is the union of the datasets' columns, a
 //! column missing from a dataset reads as NULL, and vector columns whose width differs between
 //! datasets are widened to `List<Float32>`.
@@ -410,13 +412,85 @@ pub fn ledger_tables(root: &Root) -> Result<LedgerTables, SqlError> {
         ],
     )
     .map_err(|e| SqlError::DataFusion(e.into()))?;
-    Ok(LedgerTables { jobs, errors })
+    let retrievals = retrieval_summaries(root)?;
+    Ok(LedgerTables {
+        jobs,
+        errors,
+        retrievals,
+    })
 }
 
-/// The ledger's tables, see [`ledger_tables`].
+/// One row per retrieval run, from its `summary.json`.
+fn retrieval_summaries(root: &Root) -> Result<RecordBatch, SqlError> {
+    use crate::stages::retrieve::summaries;
+    let runs = summaries(root)?;
+    let s = |f: &dyn Fn(&crate::stages::retrieve::RetrievalSummary) -> String| -> ArrayRef {
+        Arc::new(StringArray::from(runs.iter().map(f).collect::<Vec<_>>()))
+    };
+    let schema = Arc::new(Schema::new(vec![
+        Field::new("run", DataType::Utf8, false),
+        Field::new("method", DataType::Utf8, false),
+        Field::new("strategy", DataType::Utf8, false),
+        Field::new("target", DataType::Utf8, false),
+        Field::new("priors", DataType::Utf8, false),
+        Field::new("delta", DataType::Float64, false),
+        Field::new("k", DataType::UInt64, false),
+        Field::new("min_flow", DataType::Float32, false),
+        Field::new("model_id", DataType::Utf8, true),
+        Field::new("n_prior", DataType::UInt64, true),
+        Field::new("n_target", DataType::UInt64, false),
+        Field::new("retrieved", DataType::UInt64, false),
+        Field::new("eta", DataType::Float32, true),
+        Field::new("query_seconds", DataType::Float64, false),
+        Field::new("sql", DataType::Utf8, false),
+    ]));
+    RecordBatch::try_new(
+        schema,
+        vec![
+            s(&|r| r.run.clone()),
+            s(&|r| r.method.name().to_string()),
+            s(&|r| r.strategy.name().to_string()),
+            s(&|r| r.target.clone()),
+            s(&|r| r.priors.join(",")),
+            Arc::new(arrow::array::Float64Array::from_iter_values(
+                runs.iter().map(|r| r.delta),
+            )),
+            Arc::new(UInt64Array::from_iter_values(
+                runs.iter().map(|r| r.k as u64),
+            )),
+            Arc::new(arrow::array::Float32Array::from_iter_values(
+                runs.iter().map(|r| r.min_flow),
+            )),
+            Arc::new(StringArray::from(
+                runs.iter().map(|r| r.model_id.clone()).collect::<Vec<_>>(),
+            )),
+            Arc::new(UInt64Array::from(
+                runs.iter().map(|r| r.n_prior).collect::<Vec<_>>(),
+            )),
+            Arc::new(UInt64Array::from_iter_values(
+                runs.iter().map(|r| r.n_target),
+            )),
+            Arc::new(UInt64Array::from_iter_values(
+                runs.iter().map(|r| r.retrieved),
+            )),
+            Arc::new(arrow::array::Float32Array::from(
+                runs.iter().map(|r| r.eta).collect::<Vec<_>>(),
+            )),
+            Arc::new(arrow::array::Float64Array::from_iter_values(
+                runs.iter().map(|r| r.query_seconds),
+            )),
+            s(&|r| r.sql.clone()),
+        ],
+    )
+    .map_err(|e| SqlError::DataFusion(e.into()))
+}
+
+/// The tables read before a session is built (the ledger's and the retrieval summaries), see
+/// [`ledger_tables`].
 pub struct LedgerTables {
     pub jobs: RecordBatch,
     pub errors: RecordBatch,
+    pub retrievals: RecordBatch,
 }
 
 /// A DataFusion session over the root with every table registered (`ledger` from
@@ -425,7 +499,13 @@ pub async fn session(
     root: &Root,
     ledger: LedgerTables,
 ) -> Result<(SessionContext, Vec<String>), SqlError> {
-    let config = SessionConfig::new().with_information_schema(true);
+    let mut config = SessionConfig::new().with_information_schema(true);
+    // The manifest table reads `retrievals/<run>/manifest.parquet`: files one folder down
+    // that are not Hive partitions, which DataFusion skips by default.
+    config
+        .options_mut()
+        .execution
+        .listing_table_ignore_subdirectory = false;
     let ctx = SessionContext::new_with_config(config);
     crate::retrieval::udf::register(&ctx);
     if root.local_path().is_none() {
@@ -460,7 +540,29 @@ pub async fn session(
         )
         .await?,
     );
-    let LedgerTables { jobs, errors } = ledger;
+    warnings.extend(
+        register_partitioned(
+            &ctx,
+            root,
+            layout::MANIFEST,
+            layout::RETRIEVALS,
+            &[],
+            crate::stages::retrieve::manifest_fields(),
+        )
+        .await?,
+    );
+    let LedgerTables {
+        jobs,
+        errors,
+        retrievals,
+    } = ledger;
+    ctx.register_table(
+        "retrievals",
+        Arc::new(MemTable::try_new(
+            retrievals.schema(),
+            vec![vec![retrievals]],
+        )?),
+    )?;
     ctx.register_table(
         "jobs",
         Arc::new(MemTable::try_new(jobs.schema(), vec![vec![jobs]])?),

@@ -12,6 +12,10 @@ pub const FLOWS: &str = "flows";
 pub const EMBEDDINGS: &str = "embeddings";
 /// Folder of the VAE loss logs (`vae_loss/model=<id>/loss.parquet`).
 pub const VAE_LOSS: &str = "vae_loss";
+/// Folder of the retrieval runs (`retrievals/<run>/manifest.parquet` and `summary.json`).
+pub const RETRIEVALS: &str = "retrievals";
+/// Table name of the retrieval manifests (the files under [`RETRIEVALS`]).
+pub const MANIFEST: &str = "manifest";
 /// Folder of the job ledgers.
 pub const JOBS: &str = "_jobs";
 /// Staged files start with this, so every Parquet reader skips them (hidden files).

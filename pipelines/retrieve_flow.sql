@@ -1,0 +1,74 @@
+-- FlowRetrieval (Lin et al., CoRL 2024): retrieve the prior frames whose motion is closest to
+-- the target demos'. Run by `flowret retrieve --method flow` (the default); copy and edit it,
+-- then run yours with `--sql FILE`.
+--
+-- Parameters, bound by `flowret retrieve` as SQL literals before the text is parsed:
+--   {{run}} {{method}}          the run name and method label written into every row
+--   {{model}}                   the VAE whose embeddings are compared (default: the latest)
+--   {{target}} {{priors}}       the target dataset; the prior datasets, a comma-separated list
+--   {{delta_ppm}}               delta in parts per million (0.35 -> 350000): the top
+--                               ceil(delta * N) prior frames are kept, in exact integer arithmetic
+--   {{min_flow}}                small-motion filter: frames whose largest flow is under this many
+--                               px are neither targets nor candidates (0 turns it off)
+--   {{k}}                       neighbours per target frame (the knn strategy only)
+--
+-- The last statement's rows are the manifest; `flowret retrieve` checks them against
+-- `schemas/manifest.md` and writes `retrievals/<run>/manifest.parquet`.
+
+-- Target frames: the target dataset's embeddings, minus near-static frames.
+CREATE VIEW target_frames AS
+SELECT dataset, split, episode_id, step, k_effective, z
+FROM embeddings
+WHERE model = {{model}} AND dataset = {{target}} AND max_magnitude >= {{min_flow}};
+
+-- Candidates: every prior dataset's embeddings by the same model, minus near-static frames.
+CREATE VIEW prior_frames AS
+SELECT dataset, split, episode_id, step, k_effective, z
+FROM embeddings
+WHERE model = {{model}} AND dataset IN ({{priors}}) AND max_magnitude >= {{min_flow}};
+
+WITH
+-- Score S(i) = -min_j ||z_i - z_j||: one pass of the kernel, the target set packed once. The
+-- targets are aggregated in key order, so the match's index names a target frame.
+scored AS (
+  SELECT dataset, split, episode_id, step, k_effective,
+         nearest_l2_match(z, (SELECT array_agg(z ORDER BY dataset, split, episode_id, step)
+                              FROM target_frames)) AS m
+  FROM prior_frames
+),
+-- Rank by distance; ties broken by the frame key, so the cut is deterministic.
+ranked AS (
+  SELECT *,
+         row_number() OVER (ORDER BY m['distance'], dataset, split, episode_id, step) AS rank,
+         count(*) OVER () AS n
+  FROM scored
+),
+target_keys AS (
+  SELECT episode_id, step,
+         row_number() OVER (ORDER BY dataset, split, episode_id, step) - 1 AS target_index
+  FROM target_frames
+),
+retrieved AS (
+  SELECT r.*, t.episode_id AS target_episode_id, t.step AS target_step
+  FROM ranked r JOIN target_keys t ON r.m['target'] = t.target_index
+  -- rank <= ceil(delta * N), in integers
+  WHERE r.rank * 1000000 <= r.n * {{delta_ppm}} + 999999
+),
+rows AS (
+  SELECT 'retrieved' AS role, dataset, split, episode_id, step, k_effective,
+         m['distance'] AS distance, rank, target_episode_id, target_step
+  FROM retrieved
+  UNION ALL
+  SELECT 'target', dataset, split, episode_id, step, k_effective,
+         NULL, NULL, NULL, NULL
+  FROM target_frames
+)
+-- Join back to frames: the episode length (for padding action chunks) and proof the frame exists.
+SELECT {{run}} AS run, {{method}} AS method, x.role, x.dataset, x.split, x.episode_id, x.step,
+       x.step + x.k_effective AS window_end, f.episode_len, x.distance, x.rank,
+       x.target_episode_id, x.target_step
+FROM rows x
+JOIN frames f
+  ON f.dataset = x.dataset AND f.split = x.split AND f.episode_id = x.episode_id
+ AND f.step = x.step
+ORDER BY x.role DESC, x.rank, x.dataset, x.split, x.episode_id, x.step;

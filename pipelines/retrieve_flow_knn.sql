@@ -1,0 +1,48 @@
+-- FlowRetrieval, k-NN variant (the paper's appendix): each target frame retrieves its k nearest
+-- prior frames, so the retrieved set follows the target trajectory evenly (the paper found it
+-- 8 to 15 points worse than the global top delta). Run by `flowret retrieve --strategy knn`.
+-- Parameters as in retrieve_flow.sql; {{k}} is the neighbours per target frame, {{delta_ppm}}
+-- is not used.
+
+CREATE VIEW target_frames AS
+SELECT dataset, split, episode_id, step, k_effective, z
+FROM embeddings
+WHERE model = {{model}} AND dataset = {{target}} AND max_magnitude >= {{min_flow}};
+
+CREATE VIEW prior_frames AS
+SELECT dataset, split, episode_id, step, k_effective, z
+FROM embeddings
+WHERE model = {{model}} AND dataset IN ({{priors}}) AND max_magnitude >= {{min_flow}};
+
+WITH
+nn AS (
+  SELECT * FROM knn('SELECT dataset, split, episode_id, step, k_effective, z FROM prior_frames',
+                    'SELECT episode_id, step, z FROM target_frames', {{k}})
+),
+-- A prior frame near several target frames is retrieved once, at its smallest distance.
+best AS (
+  SELECT prior_dataset AS dataset, prior_split AS split, prior_episode_id AS episode_id,
+         prior_step AS step, prior_k_effective AS k_effective, min(distance) AS distance,
+         first_value(target_episode_id ORDER BY distance, target_episode_id, target_step)
+           AS target_episode_id,
+         first_value(target_step ORDER BY distance, target_episode_id, target_step) AS target_step
+  FROM nn
+  GROUP BY prior_dataset, prior_split, prior_episode_id, prior_step, prior_k_effective
+),
+rows AS (
+  SELECT 'retrieved' AS role, dataset, split, episode_id, step, k_effective, distance,
+         row_number() OVER (ORDER BY distance, dataset, split, episode_id, step) AS rank,
+         target_episode_id, target_step
+  FROM best
+  UNION ALL
+  SELECT 'target', dataset, split, episode_id, step, k_effective, NULL, NULL, NULL, NULL
+  FROM target_frames
+)
+SELECT {{run}} AS run, {{method}} AS method, x.role, x.dataset, x.split, x.episode_id, x.step,
+       x.step + x.k_effective AS window_end, f.episode_len, x.distance, x.rank,
+       x.target_episode_id, x.target_step
+FROM rows x
+JOIN frames f
+  ON f.dataset = x.dataset AND f.split = x.split AND f.episode_id = x.episode_id
+ AND f.step = x.step
+ORDER BY x.role DESC, x.rank, x.dataset, x.split, x.episode_id, x.step;

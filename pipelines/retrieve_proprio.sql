@@ -1,0 +1,61 @@
+-- ProprioRetrieval (the paper's baseline): the same top-delta rule as FlowRetrieval over the
+-- proprioceptive feature e_t = (state_t, ee_pos_{t+k} - ee_pos_t), the end effector's position
+-- change over the flow's window (k = the flows row's k_effective, so both methods retrieve the
+-- same windows). Run by `flowret retrieve --method proprio`. Parameters as in
+-- retrieve_flow.sql ({{model}} is not used; {{min_flow}} defaults to 0 for this method).
+
+-- One feature per frame that has a flow: state at t, end-effector motion from t to t + k.
+CREATE VIEW proprio AS
+SELECT f.dataset, f.split, f.episode_id, f.step, fl.k_effective,
+       vector_concat(f.state, vector_sub(g.ee_pos, f.ee_pos)) AS z
+FROM frames f
+JOIN flows fl
+  ON fl.dataset = f.dataset AND fl.split = f.split AND fl.episode_id = f.episode_id
+ AND fl.step = f.step
+JOIN frames g
+  ON g.dataset = f.dataset AND g.split = f.split AND g.episode_id = f.episode_id
+ AND g.step = f.step + fl.k_effective
+WHERE fl.max_magnitude >= {{min_flow}};
+
+CREATE VIEW target_frames AS SELECT * FROM proprio WHERE dataset = {{target}};
+CREATE VIEW prior_frames AS SELECT * FROM proprio WHERE dataset IN ({{priors}});
+
+WITH
+scored AS (
+  SELECT dataset, split, episode_id, step, k_effective,
+         nearest_l2_match(z, (SELECT array_agg(z ORDER BY dataset, split, episode_id, step)
+                              FROM target_frames)) AS m
+  FROM prior_frames
+),
+ranked AS (
+  SELECT *,
+         row_number() OVER (ORDER BY m['distance'], dataset, split, episode_id, step) AS rank,
+         count(*) OVER () AS n
+  FROM scored
+),
+target_keys AS (
+  SELECT episode_id, step,
+         row_number() OVER (ORDER BY dataset, split, episode_id, step) - 1 AS target_index
+  FROM target_frames
+),
+retrieved AS (
+  SELECT r.*, t.episode_id AS target_episode_id, t.step AS target_step
+  FROM ranked r JOIN target_keys t ON r.m['target'] = t.target_index
+  WHERE r.rank * 1000000 <= r.n * {{delta_ppm}} + 999999
+),
+rows AS (
+  SELECT 'retrieved' AS role, dataset, split, episode_id, step, k_effective,
+         m['distance'] AS distance, rank, target_episode_id, target_step
+  FROM retrieved
+  UNION ALL
+  SELECT 'target', dataset, split, episode_id, step, k_effective, NULL, NULL, NULL, NULL
+  FROM target_frames
+)
+SELECT {{run}} AS run, {{method}} AS method, x.role, x.dataset, x.split, x.episode_id, x.step,
+       x.step + x.k_effective AS window_end, f.episode_len, x.distance, x.rank,
+       x.target_episode_id, x.target_step
+FROM rows x
+JOIN frames f
+  ON f.dataset = x.dataset AND f.split = x.split AND f.episode_id = x.episode_id
+ AND f.step = x.step
+ORDER BY x.role DESC, x.rank, x.dataset, x.split, x.episode_id, x.step;

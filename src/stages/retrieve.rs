@@ -1,0 +1,674 @@
+//! `flowret retrieve`: one retrieval run, a readable SQL file run by DataFusion with flowret's
+//! vector functions, into `retrievals/<run>/manifest.parquet` and `summary.json`.
+//!
+//! The SQL is a template (`pipelines/retrieve_*.sql`, compiled in; `--sql FILE` runs a user's
+//! copy): `{{name}}` parameters are replaced by SQL literals, the statements run in order, and
+//! the last one's rows, checked against the manifest schema (`schemas/manifest.md`), are the
+//! manifest. A run is one job unit whose inputs are the files the SQL reads and whose config
+//! hash covers the bound SQL text, so re-running an unchanged run is a no-op and any change
+//! (new embeddings, another delta, an edited file) redoes it.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Instant;
+
+use arrow::array::{Array, ArrayRef, AsArray, RecordBatch, StringArray};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::job::{
+    InputFingerprint, JobError, OutputFile, Stage, UnitContext, UnitFailure, UnitOutcome, UnitSpec,
+};
+use crate::model::store as models;
+use crate::schema;
+use crate::sql;
+use crate::store::parquet::TableWriter;
+use crate::store::{layout, Root};
+
+/// Stage name, the ledger folder.
+pub const STAGE: &str = "retrieve";
+/// Bumped when the same SQL and inputs give a different manifest.
+pub const RETRIEVE_OUTPUT_VERSION: u32 = 1;
+/// Delta is bound in parts per million so `ceil(delta * N)` is exact integer arithmetic.
+pub const DELTA_SCALE: f64 = 1e6;
+/// The paper's small-motion threshold (the research code's 1 px on the largest flow).
+pub const DEFAULT_MIN_FLOW: f32 = 1.0;
+/// The FlowRetrieval SQL.
+pub const FLOW_SQL: &str = include_str!("../../pipelines/retrieve_flow.sql");
+/// FlowRetrieval's k-NN variant.
+pub const FLOW_KNN_SQL: &str = include_str!("../../pipelines/retrieve_flow_knn.sql");
+/// ProprioRetrieval.
+pub const PROPRIO_SQL: &str = include_str!("../../pipelines/retrieve_proprio.sql");
+
+/// Errors setting up a retrieval run.
+#[derive(Debug, thiserror::Error)]
+pub enum RetrieveError {
+    #[error("{0}")]
+    Options(String),
+    #[error("{path}: {source}")]
+    SqlFile {
+        path: String,
+        source: std::io::Error,
+    },
+    #[error("{file}: parameter {{{{{name}}}}} is not one flowret binds ({known})")]
+    UnknownParameter {
+        file: String,
+        name: String,
+        known: String,
+    },
+    #[error(transparent)]
+    Model(#[from] models::ModelStoreError),
+    #[error(transparent)]
+    Store(#[from] crate::store::StoreError),
+}
+
+/// The retrieval methods.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Method {
+    /// FlowRetrieval: motion VAE embeddings.
+    Flow,
+    /// ProprioRetrieval: `(state_t, ee_pos_{t+k} - ee_pos_t)`.
+    Proprio,
+}
+
+impl Method {
+    /// The label written into the manifest.
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Flow => "flow",
+            Method::Proprio => "proprio",
+        }
+    }
+}
+
+/// How prior frames are selected.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Strategy {
+    /// The top `delta` of the prior by distance to the nearest target frame.
+    TopDelta,
+    /// The `k` nearest prior frames of every target frame.
+    Knn,
+}
+
+impl Strategy {
+    /// The label used in run names and summaries.
+    pub fn name(self) -> &'static str {
+        match self {
+            Strategy::TopDelta => "top-delta",
+            Strategy::Knn => "knn",
+        }
+    }
+}
+
+/// A retrieval run's parameters: the `flowret retrieve` flags and the keys of `[[retrieve]]`
+/// in a pipeline file (one declaration for both).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, clap::Args)]
+#[serde(default, deny_unknown_fields)]
+pub struct RetrieveOptions {
+    /// The target dataset (the few demos of the new task).
+    #[arg(long)]
+    pub target: String,
+    /// Prior datasets to retrieve from (repeatable).
+    #[arg(long = "prior", required = true)]
+    pub priors: Vec<String>,
+    /// Share of the prior kept by top-delta: the ceil(delta * N) nearest frames.
+    #[arg(long, default_value_t = 0.35)]
+    pub delta: f64,
+    #[arg(long, value_enum, default_value_t = Method::Flow)]
+    pub method: Method,
+    #[arg(long, value_enum, default_value_t = Strategy::TopDelta)]
+    pub strategy: Strategy,
+    /// Neighbours per target frame (knn).
+    #[arg(long, default_value_t = 10)]
+    pub k: usize,
+    /// Small-motion filter in px of largest flow (default 1 for flow, 0 = off for proprio).
+    #[arg(long)]
+    pub min_flow: Option<f32>,
+    /// The VAE whose embeddings are compared (default: the latest trained).
+    #[arg(long)]
+    pub model: Option<String>,
+    /// Run name, the folder under retrievals/ (default: <method>-<strategy>-<target>).
+    #[arg(long)]
+    pub run: Option<String>,
+    /// Run this SQL file instead of the built-in one (copy pipelines/retrieve_*.sql to start).
+    #[arg(long)]
+    pub sql: Option<PathBuf>,
+}
+
+impl Default for RetrieveOptions {
+    fn default() -> Self {
+        RetrieveOptions {
+            target: String::new(),
+            priors: vec![],
+            delta: 0.35,
+            method: Method::Flow,
+            strategy: Strategy::TopDelta,
+            k: 10,
+            min_flow: None,
+            model: None,
+            run: None,
+            sql: None,
+        }
+    }
+}
+
+/// The columns of `retrievals/<run>/manifest.parquet`, in order.
+pub fn manifest_fields() -> Vec<Field> {
+    vec![
+        Field::new("run", DataType::Utf8, false),
+        Field::new("method", DataType::Utf8, false),
+        Field::new("role", DataType::Utf8, false),
+        Field::new("dataset", DataType::Utf8, false),
+        Field::new("split", DataType::Utf8, false),
+        Field::new("episode_id", DataType::Utf8, false),
+        Field::new("step", DataType::UInt32, false),
+        Field::new("window_end", DataType::UInt32, false),
+        Field::new("episode_len", DataType::UInt32, false),
+        Field::new("distance", DataType::Float32, true),
+        Field::new("rank", DataType::UInt64, true),
+        Field::new("target_episode_id", DataType::Utf8, true),
+        Field::new("target_step", DataType::UInt32, true),
+    ]
+}
+
+/// `retrievals/<run>/summary.json`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct RetrievalSummary {
+    pub run: String,
+    pub method: Method,
+    pub strategy: Strategy,
+    pub target: String,
+    pub priors: Vec<String>,
+    pub delta: f64,
+    pub k: usize,
+    pub min_flow: f32,
+    pub model_id: Option<String>,
+    /// Candidate prior frames (after the small-motion filter): the N of ceil(delta * N).
+    pub n_prior: Option<u64>,
+    /// Target frames used (after the filter).
+    pub n_target: u64,
+    pub retrieved: u64,
+    /// The threshold: the largest retrieved distance.
+    pub eta: Option<f32>,
+    /// Retrieved rows per prior dataset.
+    pub retrieved_per_dataset: BTreeMap<String, u64>,
+    /// The SQL as run, parameters bound.
+    pub sql: String,
+    pub sql_source: String,
+    pub query_seconds: f64,
+    pub write_seconds: f64,
+}
+
+/// Where a run's manifest lives.
+pub fn manifest_path(run: &str) -> String {
+    format!("{}/{run}/manifest.parquet", layout::RETRIEVALS)
+}
+
+/// Where a run's summary lives.
+pub fn summary_path(run: &str) -> String {
+    format!("{}/{run}/summary.json", layout::RETRIEVALS)
+}
+
+/// Every run's summary under the root, by run name.
+pub fn summaries(root: &Root) -> Result<Vec<RetrievalSummary>, crate::store::StoreError> {
+    let mut out = Vec::new();
+    for o in root.list(layout::RETRIEVALS)? {
+        if o.rel.ends_with("/summary.json") {
+            if let Some(bytes) = root.read(&o.rel)? {
+                match serde_json::from_slice::<RetrievalSummary>(&bytes) {
+                    Ok(s) => out.push(s),
+                    Err(e) => eprintln!(
+                        "warning: {}/{}: not a retrieval summary: {e}",
+                        root.display(),
+                        o.rel
+                    ),
+                }
+            }
+        }
+    }
+    out.sort_by(|a, b| a.run.cmp(&b.run));
+    Ok(out)
+}
+
+/// An SQL string literal.
+fn literal(s: &str) -> String {
+    format!("'{}'", s.replace('\'', "''"))
+}
+
+/// Replaces every `{{name}}` of `template` by its value; unknown names are errors.
+pub fn bind(
+    template: &str,
+    file: &str,
+    params: &BTreeMap<&str, String>,
+) -> Result<String, RetrieveError> {
+    let mut out = String::with_capacity(template.len());
+    let mut rest = template;
+    while let Some(i) = rest.find("{{") {
+        out.push_str(&rest[..i]);
+        let after = &rest[i + 2..];
+        let Some(j) = after.find("}}") else {
+            out.push_str(&rest[i..]);
+            rest = "";
+            break;
+        };
+        let name = after[..j].trim();
+        match params.get(name) {
+            Some(v) => out.push_str(v),
+            None => {
+                return Err(RetrieveError::UnknownParameter {
+                    file: file.to_string(),
+                    name: name.to_string(),
+                    known: params.keys().copied().collect::<Vec<_>>().join(", "),
+                })
+            }
+        }
+        rest = &after[j + 2..];
+    }
+    out.push_str(rest);
+    Ok(out)
+}
+
+/// A retrieval run as a one-unit job.
+pub struct RetrieveStage {
+    root: Root,
+    opts: RetrieveOptions,
+    run: String,
+    model_id: Option<String>,
+    min_flow: f32,
+    sql: String,
+    sql_source: String,
+    inputs: Vec<InputFingerprint>,
+}
+
+impl RetrieveStage {
+    /// Checks the options, resolves the model, binds the SQL and lists the inputs.
+    pub fn new(root: &Root, opts: &RetrieveOptions) -> Result<Self, RetrieveError> {
+        let bad = |m: String| Err(RetrieveError::Options(m));
+        if opts.target.is_empty() {
+            return bad("--target: a target dataset is required".into());
+        }
+        if opts.priors.is_empty() {
+            return bad("--prior: at least one prior dataset is required".into());
+        }
+        for d in std::iter::once(&opts.target).chain(&opts.priors) {
+            if !layout::valid_dataset_name(d) {
+                return bad(format!("{d:?} is not a dataset name"));
+            }
+        }
+        if opts.priors.contains(&opts.target) {
+            return bad(format!(
+                "{} is both the target and a prior dataset",
+                opts.target
+            ));
+        }
+        if !(opts.delta > 0.0 && opts.delta <= 1.0) {
+            return bad(format!("--delta {}: must be in (0, 1]", opts.delta));
+        }
+        if opts.k == 0 {
+            return bad("--k: must be at least 1".into());
+        }
+        let min_flow = opts.min_flow.unwrap_or(match opts.method {
+            Method::Flow => DEFAULT_MIN_FLOW,
+            Method::Proprio => 0.0,
+        });
+        if !(min_flow >= 0.0 && min_flow.is_finite()) {
+            return bad(format!(
+                "--min-flow {min_flow}: must be a finite number >= 0"
+            ));
+        }
+        let strategy_name = opts.strategy.name();
+        let run = opts
+            .run
+            .clone()
+            .unwrap_or_else(|| format!("{}-{strategy_name}-{}", opts.method.name(), opts.target));
+        if !layout::valid_dataset_name(&run) {
+            return bad(format!(
+                "--run {run:?}: letters, digits, '-', '_' and '.' only"
+            ));
+        }
+        let model_id = match opts.method {
+            Method::Flow => Some(models::resolve(root, opts.model.as_deref())?),
+            Method::Proprio => None,
+        };
+        let (template, source) = match (&opts.sql, opts.method, opts.strategy) {
+            (Some(p), _, _) => (
+                std::fs::read_to_string(p).map_err(|source| RetrieveError::SqlFile {
+                    path: p.display().to_string(),
+                    source,
+                })?,
+                p.display().to_string(),
+            ),
+            (None, Method::Flow, Strategy::TopDelta) => {
+                (FLOW_SQL.to_string(), "pipelines/retrieve_flow.sql".into())
+            }
+            (None, Method::Flow, Strategy::Knn) => (
+                FLOW_KNN_SQL.to_string(),
+                "pipelines/retrieve_flow_knn.sql".into(),
+            ),
+            (None, Method::Proprio, Strategy::TopDelta) => (
+                PROPRIO_SQL.to_string(),
+                "pipelines/retrieve_proprio.sql".into(),
+            ),
+            (None, Method::Proprio, Strategy::Knn) => {
+                return bad(
+                    "--method proprio --strategy knn has no built-in SQL; give --sql FILE".into(),
+                )
+            }
+        };
+        let params = BTreeMap::from([
+            ("run", literal(&run)),
+            ("method", literal(opts.method.name())),
+            ("model", literal(model_id.as_deref().unwrap_or(""))),
+            ("target", literal(&opts.target)),
+            (
+                "priors",
+                opts.priors
+                    .iter()
+                    .map(|p| literal(p))
+                    .collect::<Vec<_>>()
+                    .join(", "),
+            ),
+            (
+                "delta_ppm",
+                format!("{}", (opts.delta * DELTA_SCALE).round() as u64),
+            ),
+            ("min_flow", format!("{min_flow:?}")),
+            ("k", opts.k.to_string()),
+        ]);
+        let sql = bind(&template, &source, &params)?;
+        let mut inputs = Vec::new();
+        let mut folders = vec![];
+        for d in std::iter::once(&opts.target).chain(&opts.priors) {
+            folders.push(format!("{}/dataset={d}", layout::FRAMES));
+            folders.push(format!("{}/dataset={d}", layout::FLOWS));
+            if let Some(m) = &model_id {
+                folders.push(format!("{}/model={m}/dataset={d}", layout::EMBEDDINGS));
+            }
+        }
+        for f in folders {
+            for o in root.list(&f)? {
+                if o.rel.ends_with(".parquet")
+                    && !o
+                        .rel
+                        .rsplit('/')
+                        .next()
+                        .unwrap_or("")
+                        .starts_with(['.', '_'])
+                {
+                    inputs.push(InputFingerprint {
+                        path: o.rel,
+                        size: o.size,
+                        version: o.version,
+                    });
+                }
+            }
+        }
+        if !inputs
+            .iter()
+            .any(|i| i.path.contains(&format!("dataset={}/", opts.target)))
+        {
+            return bad(format!(
+                "{}: no data for target dataset {}",
+                root.display(),
+                opts.target
+            ));
+        }
+        Ok(RetrieveStage {
+            root: root.clone(),
+            opts: opts.clone(),
+            run,
+            model_id,
+            min_flow,
+            sql,
+            sql_source: source,
+            inputs,
+        })
+    }
+
+    /// The run's name (its folder under `retrievals/`).
+    pub fn run_name(&self) -> &str {
+        &self.run
+    }
+
+    /// The bound SQL text.
+    pub fn sql(&self) -> &str {
+        &self.sql
+    }
+
+    async fn query(
+        &self,
+        ledger: sql::LedgerTables,
+    ) -> Result<(Vec<RecordBatch>, Option<u64>, u64), String> {
+        let (ctx, _warnings) = sql::session(&self.root, ledger)
+            .await
+            .map_err(|e| e.to_string())?;
+        let statements = datafusion::sql::parser::DFParser::parse_sql(&self.sql)
+            .map_err(|e| format!("{}: {e}", self.sql_source))?;
+        let n = statements.len();
+        let mut result = Vec::new();
+        for (i, st) in statements.into_iter().enumerate() {
+            let at = |e: datafusion::error::DataFusionError| {
+                format!("{}: statement {} of {n}: {e}", self.sql_source, i + 1)
+            };
+            let plan = ctx.state().statement_to_plan(st).await.map_err(at)?;
+            let df = ctx.execute_logical_plan(plan).await.map_err(at)?;
+            let batches = df.collect().await.map_err(at)?;
+            if i + 1 == n {
+                result = batches;
+            }
+        }
+        let count = |view: &'static str| {
+            let ctx = ctx.clone();
+            async move {
+                if !ctx.table_exist(view).unwrap_or(false) {
+                    return Ok(None);
+                }
+                let b = sql::query(&ctx, &format!("SELECT count(*) FROM {view}"))
+                    .await
+                    .map_err(|e| e.to_string())?;
+                Ok::<_, String>(b.first().and_then(|b| {
+                    b.column(0)
+                        .as_primitive_opt::<arrow::datatypes::Int64Type>()
+                        .map(|c| c.value(0) as u64)
+                }))
+            }
+        };
+        let n_prior = count("prior_frames").await?;
+        let n_target = count("target_frames").await?.unwrap_or(0);
+        Ok((result, n_prior, n_target))
+    }
+
+    /// The last statement's rows as the manifest schema: columns by name, cast to their
+    /// canonical types; `run` and `method` are flowret's own.
+    fn conform(&self, batches: &[RecordBatch]) -> Result<RecordBatch, String> {
+        let schema = manifest_schema();
+        let Some(first) = batches.first() else {
+            return Ok(RecordBatch::new_empty(schema));
+        };
+        let all =
+            arrow::compute::concat_batches(&first.schema(), batches).map_err(|e| e.to_string())?;
+        let rows = all.num_rows();
+        let mut cols: Vec<ArrayRef> = Vec::new();
+        for f in schema.fields() {
+            let col: ArrayRef = match f.name().as_str() {
+                "run" => Arc::new(StringArray::from(vec![self.run.as_str(); rows])),
+                "method" => Arc::new(StringArray::from(vec![self.opts.method.name(); rows])),
+                name => {
+                    let c = all.column_by_name(name).ok_or_else(|| {
+                        format!(
+                            "{}: the last statement has no column {name:?} (schemas/manifest.md lists the manifest's columns)",
+                            self.sql_source
+                        )
+                    })?;
+                    let c = arrow::compute::cast(c, f.data_type())
+                        .map_err(|e| format!("{}: column {name:?}: {e}", self.sql_source))?;
+                    if !f.is_nullable() && c.null_count() > 0 {
+                        return Err(format!("{}: column {name:?} has NULLs", self.sql_source));
+                    }
+                    c
+                }
+            };
+            cols.push(col);
+        }
+        let role = cols[2].as_string::<i32>();
+        if let Some(i) = (0..rows).find(|&i| !matches!(role.value(i), "target" | "retrieved")) {
+            return Err(format!(
+                "{}: row {i} has role {:?}; roles are 'target' and 'retrieved'",
+                self.sql_source,
+                role.value(i)
+            ));
+        }
+        RecordBatch::try_new(schema, cols).map_err(|e| e.to_string())
+    }
+
+    fn summarize(&self, m: &RecordBatch, n_prior: Option<u64>, n_target: u64) -> RetrievalSummary {
+        let role = m.column(2).as_string::<i32>();
+        let dataset = m.column(3).as_string::<i32>();
+        let distance = m.column(9).as_primitive::<arrow::datatypes::Float32Type>();
+        let mut per = BTreeMap::new();
+        let mut eta: Option<f32> = None;
+        let mut retrieved = 0;
+        for i in 0..m.num_rows() {
+            if role.value(i) == "retrieved" {
+                retrieved += 1;
+                *per.entry(dataset.value(i).to_string()).or_insert(0) += 1;
+                if distance.is_valid(i) {
+                    eta = Some(eta.map_or(distance.value(i), |e| e.max(distance.value(i))));
+                }
+            }
+        }
+        RetrievalSummary {
+            run: self.run.clone(),
+            method: self.opts.method,
+            strategy: self.opts.strategy,
+            target: self.opts.target.clone(),
+            priors: self.opts.priors.clone(),
+            delta: self.opts.delta,
+            k: self.opts.k,
+            min_flow: self.min_flow,
+            model_id: self.model_id.clone(),
+            n_prior,
+            n_target,
+            retrieved,
+            eta,
+            retrieved_per_dataset: per,
+            sql: self.sql.clone(),
+            sql_source: self.sql_source.clone(),
+            query_seconds: 0.0,
+            write_seconds: 0.0,
+        }
+    }
+}
+
+/// The manifest's schema with flowret's table metadata.
+pub fn manifest_schema() -> SchemaRef {
+    Arc::new(Schema::new_with_metadata(
+        manifest_fields(),
+        schema::table_metadata(layout::MANIFEST),
+    ))
+}
+
+impl Stage for RetrieveStage {
+    fn name(&self) -> &str {
+        STAGE
+    }
+
+    fn scope(&self) -> String {
+        self.run.clone()
+    }
+
+    fn units(&self) -> Result<Vec<UnitSpec>, JobError> {
+        let config_hash = hex::encode(Sha256::digest(
+            format!("{RETRIEVE_OUTPUT_VERSION}\u{1f}{}", self.sql).as_bytes(),
+        ));
+        Ok(vec![UnitSpec {
+            id: self.run.clone(),
+            inputs: self.inputs.clone(),
+            config_hash,
+        }])
+    }
+
+    fn run_unit(&self, _unit: &UnitSpec, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
+        let t = Instant::now();
+        // Read before the session: the ledger and summaries use blocking store calls.
+        let ledger = sql::ledger_tables(&self.root).map_err(|e| e.to_string())?;
+        let (batches, n_prior, n_target) = crate::store::runtime().block_on(self.query(ledger))?;
+        let manifest = self.conform(&batches)?;
+        let query_seconds = t.elapsed().as_secs_f64();
+        if ctx.aborted() {
+            return Err(UnitFailure::Aborted);
+        }
+        let t = Instant::now();
+        let rel = manifest_path(&self.run);
+        let mut w =
+            TableWriter::create(&self.root, &rel, &manifest.schema()).map_err(|e| e.to_string())?;
+        w.write_row_group(&manifest).map_err(|e| e.to_string())?;
+        let (rows, bytes) = w.commit().map_err(|e| e.to_string())?;
+        let mut summary = self.summarize(&manifest, n_prior, n_target);
+        summary.query_seconds = query_seconds;
+        summary.write_seconds = t.elapsed().as_secs_f64();
+        let json = serde_json::to_vec_pretty(&summary).map_err(|e| e.to_string())?;
+        let summary_rel = summary_path(&self.run);
+        let summary_bytes = json.len() as u64;
+        self.root
+            .write(&summary_rel, json.into())
+            .map_err(|e| e.to_string())?;
+        ctx.add_rows(rows);
+        Ok(UnitOutcome {
+            outputs: vec![
+                OutputFile {
+                    path: rel,
+                    rows,
+                    bytes,
+                },
+                OutputFile {
+                    path: summary_rel,
+                    rows: 1,
+                    bytes: summary_bytes,
+                },
+            ],
+            rows,
+            quarantined: vec![],
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn binding_quotes_literals_and_refuses_unknown_names() {
+        let p = BTreeMap::from([("target", literal("o'brien")), ("k", "3".to_string())]);
+        assert_eq!(
+            bind("a {{target}} b {{ k }}", "f.sql", &p).unwrap(),
+            "a 'o''brien' b 3"
+        );
+        let e = bind("{{nope}}", "f.sql", &p).unwrap_err().to_string();
+        assert!(e.contains("f.sql: parameter {{nope}}"), "{e}");
+    }
+
+    #[test]
+    fn built_in_sql_uses_only_bound_parameters() {
+        let names = [
+            "run",
+            "method",
+            "model",
+            "target",
+            "priors",
+            "delta_ppm",
+            "min_flow",
+            "k",
+        ];
+        let p: BTreeMap<&str, String> = names.iter().map(|n| (*n, "1".to_string())).collect();
+        for sql in [FLOW_SQL, FLOW_KNN_SQL, PROPRIO_SQL] {
+            bind(sql, "built-in", &p).unwrap();
+            datafusion::sql::parser::DFParser::parse_sql(&bind(sql, "built-in", &p).unwrap())
+                .unwrap();
+        }
+    }
+}
