@@ -16,8 +16,12 @@ WHERE model = {{model}} AND dataset IN ({{priors}}) AND max_magnitude >= {{min_f
 
 WITH
 nn AS (
-  SELECT * FROM knn('SELECT dataset, split, episode_id, step, k_effective, z FROM prior_frames',
-                    'SELECT episode_id, step, z FROM target_frames', {{k}})
+  -- Both queries ordered by the frame key: among equally near frames the earlier row wins,
+  -- so the order makes the result deterministic.
+  SELECT * FROM knn('SELECT dataset, split, episode_id, step, k_effective, z FROM prior_frames
+                     ORDER BY dataset, split, episode_id, step',
+                    'SELECT episode_id, step, z FROM target_frames
+                     ORDER BY dataset, split, episode_id, step', {{k}})
 ),
 -- A prior frame near several target frames is retrieved once, at its smallest distance.
 best AS (

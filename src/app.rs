@@ -564,6 +564,17 @@ pub fn format_run(s: &RunSummary) -> String {
     out
 }
 
+/// The share of useful (vs adversarial) demos among each retrieval run's frames, per task
+/// phase: the README's recipe, printed by the demo.
+pub const DEMO_RETRIEVAL_SHARE_SQL: &str = "SELECT m.run, f.\"steps/label_phase\" AS phase, \
+count(*) FILTER (WHERE f.\"steps/label_role\" = 'useful') AS useful, \
+count(*) FILTER (WHERE f.\"steps/label_role\" = 'adversarial') AS adversarial, \
+round(avg(CASE WHEN f.\"steps/label_role\" = 'useful' THEN 1.0 ELSE 0.0 END), 3) AS useful_share \
+FROM manifest m JOIN frames f ON f.dataset = m.dataset AND f.split = m.split \
+AND f.episode_id = m.episode_id AND f.step = m.step \
+WHERE m.role = 'retrieved' GROUP BY ROLLUP (m.run, f.\"steps/label_phase\") HAVING m.run IS NOT NULL \
+ORDER BY m.run, phase NULLS LAST";
+
 /// `flowret demo`: runs the demo pipeline (`pipelines/demo.toml`, built in) against `root`,
 /// then shows through SQL what landed, by ground-truth role and task phase. Resumable like
 /// every job: a second run does no work.
@@ -578,6 +589,7 @@ pub fn demo(root: &str) -> Result<String, AppError> {
         "SELECT f.\"steps/label_role\" AS role, f.\"steps/label_phase\" AS phase, count(*) AS flows, round(avg(fl.mean_magnitude), 3) AS mean_px, round(avg(fl.max_magnitude), 2) AS max_px FROM frames f JOIN flows fl ON f.dataset = fl.dataset AND f.episode_id = fl.episode_id AND f.step = fl.step GROUP BY 1, 2 ORDER BY 1, 2",
         "SELECT model, split, count(*) AS rows, max(step) AS last_step, round(min(mse_px2), 4) AS best_mse_px2, round(avg(CASE WHEN step >= (SELECT max(step) FROM vae_loss) - 20 THEN mse_px2 END), 4) AS final_mse_px2 FROM vae_loss GROUP BY 1, 2 ORDER BY 1, 2",
         "SELECT model, dataset, count(*) AS embeddings, min(array_length(z)) AS dim FROM embeddings GROUP BY 1, 2 ORDER BY 1, 2",
+        DEMO_RETRIEVAL_SHARE_SQL,
     ] {
         out.push_str(&format!("\n> {q}\n"));
         out.push_str(&sql(root, q, OutputFormat::Table)?.0);

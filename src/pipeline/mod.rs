@@ -49,6 +49,10 @@ pub struct Pipeline {
     /// Embedding jobs, after every training.
     #[serde(default)]
     pub embed: Vec<Embed>,
+    /// Retrieval runs, after every embedding job (keys: the `retrieve` options; `sql` is
+    /// relative to this file, `model` defaults to the model this file trained).
+    #[serde(default)]
+    pub retrieve: Vec<crate::stages::retrieve::RetrieveOptions>,
 }
 
 /// An `[[embed]]` table: `flowret embed` with its options.
@@ -293,6 +297,18 @@ pub fn run(pipeline: &Pipeline, file: &Path, root: Option<&str>) -> Result<Strin
             &e.datasets,
             &job,
         )?));
+    }
+    for r in &pipeline.retrieve {
+        let mut r = r.clone();
+        if r.model.is_none() {
+            r.model = trained.clone();
+        }
+        if let Some(sql) = &r.sql {
+            if sql.is_relative() {
+                r.sql = Some(base.join(sql));
+            }
+        }
+        out.push_str(&app::format_retrieve(&app::retrieve(&root, &r, &job)?));
     }
     Ok(out)
 }

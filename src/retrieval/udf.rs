@@ -16,7 +16,9 @@
 //! - `knn(prior, target, k [, column])`: a table function, for each row of the `target` query
 //!   its `k` nearest rows of the `prior` query by `column` (default `z`): the target's columns
 //!   prefixed `target_`, the prior's prefixed `prior_` (vector columns left out), `rank`
-//!   (1 = nearest) and `distance`. `prior` and `target` are SQL queries or table names.
+//!   (1 = nearest) and `distance`. `prior` and `target` are SQL queries or table names. Among
+//!   equally near prior rows the earlier row of the `prior` query wins: give it an `ORDER BY`
+//!   for results that do not depend on scan order.
 //!
 //! Vectors are `FixedSizeList<Float32, D>` read in place, or any list of floats (copied).
 //! NULL vectors and mismatched dimensions are errors naming the function and row.

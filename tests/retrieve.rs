@@ -1,0 +1,363 @@
+//! `flowret retrieve` on real processes over a real root (synthetic RLDS ingested, flows, a tiny
+//! VAE trained, embeddings): the top-delta cut is exactly ceil(delta * N) and agrees with a
+//! brute-force SQL computation, k-NN agrees with brute force, re-runs are no-ops, DuckDB reads
+//! the manifest, bad requests name what is wrong and write nothing.
+
+mod common;
+
+use std::path::Path;
+
+use common::*;
+
+fn add_dataset(root: &Path, work: &Path, dataset: &str, shards: usize, seed: u64) {
+    let src = work.join(format!("src-{dataset}"));
+    synth_rlds(&src, shards, 4, 12, seed);
+    ingest_json(root, dataset, &[], &[&src]);
+    run_ok(&[
+        "flow",
+        "--root",
+        root.to_str().unwrap(),
+        "--dataset",
+        dataset,
+        "--size",
+        "32",
+        "--k",
+        "2",
+    ]);
+}
+
+/// A root with a target and a prior dataset, a tiny VAE and every embedding.
+fn root_with_embeddings(work: &Path) -> std::path::PathBuf {
+    let root = work.join("root");
+    add_dataset(&root, work, "tgt", 1, 11);
+    add_dataset(&root, work, "pri", 2, 12);
+    run_ok(&[
+        "train-vae",
+        "--root",
+        root.to_str().unwrap(),
+        "--steps",
+        "20",
+        "--batch",
+        "8",
+        "--channels",
+        "4,8",
+        "--latent",
+        "4",
+        "--pool",
+        "2",
+        "--eval-every",
+        "10",
+        "--val-fraction",
+        "0.3",
+    ]);
+    run_ok(&["embed", "--root", root.to_str().unwrap()]);
+    root
+}
+
+fn retrieve(root: &Path, extra: &[&str]) -> serde_json::Value {
+    let mut args = vec![
+        "retrieve",
+        "--root",
+        root.to_str().unwrap(),
+        "--target",
+        "tgt",
+        "--prior",
+        "pri",
+        "--json",
+    ];
+    args.extend_from_slice(extra);
+    serde_json::from_slice(&run_ok(&args).stdout).expect("retrieve --json prints JSON")
+}
+
+fn scalar(root: &Path, sql: &str) -> String {
+    let csv = sql_csv(root, sql);
+    csv.lines().nth(1).unwrap_or("").to_string()
+}
+
+#[test]
+fn top_delta_keeps_exactly_ceil_delta_n_nearest_frames_and_reruns_are_no_ops() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = root_with_embeddings(tmp.path());
+    let r = retrieve(
+        &root,
+        &["--delta", "0.3", "--min-flow", "0.5", "--run", "t"],
+    );
+    assert_eq!(r["run"]["units_run"], 1);
+    let s = &r["summary"];
+    let n: u64 = scalar(
+        &root,
+        "SELECT count(*) FROM embeddings WHERE dataset = 'pri' AND max_magnitude >= 0.5",
+    )
+    .parse()
+    .unwrap();
+    let n_target: u64 = scalar(
+        &root,
+        "SELECT count(*) FROM embeddings WHERE dataset = 'tgt' AND max_magnitude >= 0.5",
+    )
+    .parse()
+    .unwrap();
+    assert!(n > 20 && n_target > 5, "{n} {n_target}");
+    let want = (3 * n).div_ceil(10);
+    assert_eq!(s["n_prior"], n);
+    assert_eq!(s["retrieved"], want, "ceil(0.3 * {n})");
+    assert_eq!(s["n_target"], n_target);
+    assert_eq!(
+        scalar(
+            &root,
+            "SELECT count(*) FROM manifest WHERE run = 't' AND role = 'retrieved'"
+        ),
+        want.to_string()
+    );
+    assert_eq!(
+        scalar(
+            &root,
+            "SELECT count(*) FROM manifest WHERE run = 't' AND role = 'target'"
+        ),
+        n_target.to_string()
+    );
+    // Brute force in plain SQL (l2_distance over every pair): the manifest's distances are the
+    // true nearest-target distances, and no frame left out is nearer than the last one kept.
+    let brute = "WITH d AS (SELECT p.episode_id, p.step, min(l2_distance(p.z, t.z)) AS dmin \
+        FROM embeddings p CROSS JOIN embeddings t \
+        WHERE p.dataset = 'pri' AND p.max_magnitude >= 0.5 AND t.dataset = 'tgt' AND t.max_magnitude >= 0.5 \
+        GROUP BY 1, 2) ";
+    let err: f64 = scalar(
+        &root,
+        &format!(
+            "{brute} SELECT max(abs(m.distance - d.dmin) / greatest(d.dmin, 1e-6)) FROM manifest m \
+             JOIN d ON m.episode_id = d.episode_id AND m.step = d.step WHERE m.role = 'retrieved'"
+        ),
+    )
+    .parse()
+    .unwrap();
+    assert!(err < 1e-5, "relative distance error {err}");
+    let nearer_left_out = scalar(
+        &root,
+        &format!(
+            "{brute} SELECT count(*) FROM d LEFT JOIN (SELECT * FROM manifest WHERE role = 'retrieved') m \
+             ON m.episode_id = d.episode_id AND m.step = d.step \
+             WHERE m.step IS NULL AND d.dmin < (SELECT eta FROM retrievals WHERE run = 't')"
+        ),
+    );
+    assert_eq!(nearer_left_out, "0");
+    // Ranks are 1..K in distance order; windows stay inside their episodes.
+    assert_eq!(
+        scalar(
+            &root,
+            "SELECT count(*) FROM manifest WHERE role = 'retrieved' AND (window_end >= episode_len OR window_end < step)"
+        ),
+        "0"
+    );
+    assert_eq!(
+        scalar(
+            &root,
+            "SELECT min(rank) || '-' || max(rank) FROM manifest WHERE role = 'retrieved'"
+        ),
+        format!("1-{want}")
+    );
+    let again = retrieve(
+        &root,
+        &["--delta", "0.3", "--min-flow", "0.5", "--run", "t"],
+    );
+    assert_eq!(again["run"]["units_run"], 0);
+    assert_eq!(again["run"]["units_skipped"], 1);
+    // Another delta under the same run name redoes the run.
+    let other = retrieve(
+        &root,
+        &["--delta", "0.5", "--min-flow", "0.5", "--run", "t"],
+    );
+    assert_eq!(other["run"]["units_run"], 1);
+    assert_eq!(other["summary"]["retrieved"], n.div_ceil(2));
+
+    if let Some(py) = python_with_readers() {
+        let path = root.join("retrievals/t/manifest.parquet");
+        let out = std::process::Command::new(py)
+            .args([
+                "-c",
+                "import duckdb, sys; print(duckdb.sql(f\"SELECT count(*) FILTER (WHERE role = 'retrieved'), min(rank), max(distance) IS NOT NULL FROM read_parquet('{sys.argv[1]}')\").fetchall()[0])",
+                path.to_str().unwrap(),
+            ])
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert_eq!(
+            String::from_utf8_lossy(&out.stdout).trim(),
+            format!("({}, 1, True)", n.div_ceil(2))
+        );
+    }
+}
+
+#[test]
+fn knn_retrieves_every_target_frames_nearest_prior_frames() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = root_with_embeddings(tmp.path());
+    let r = retrieve(
+        &root,
+        &[
+            "--strategy",
+            "knn",
+            "--k",
+            "3",
+            "--min-flow",
+            "0",
+            "--run",
+            "nn",
+        ],
+    );
+    let n_target: u64 = scalar(
+        &root,
+        "SELECT count(*) FROM embeddings WHERE dataset = 'tgt'",
+    )
+    .parse()
+    .unwrap();
+    let retrieved = r["summary"]["retrieved"].as_u64().unwrap();
+    assert!(retrieved >= 3 && retrieved <= 3 * n_target, "{retrieved}");
+    // Brute force over every pair: a prior frame strictly nearer a target frame than that
+    // target's 3rd nearest is in the manifest (a tiny VAE maps many frames to equal vectors, so
+    // which of equally near frames fills the last places is a tie-break).
+    let pairs = "WITH pairs AS (SELECT t.episode_id AS te, t.step AS ts, p.episode_id AS pe, p.step AS ps, \
+           l2_distance(p.z, t.z) AS d, \
+           row_number() OVER (PARTITION BY t.episode_id, t.step ORDER BY l2_distance(p.z, t.z), p.episode_id, p.step) AS r \
+           FROM embeddings t CROSS JOIN embeddings p WHERE t.dataset = 'tgt' AND p.dataset = 'pri'), \
+         kth AS (SELECT te, ts, d AS dk FROM pairs WHERE r = 3) ";
+    let missing = scalar(
+        &root,
+        &format!(
+            "{pairs} SELECT count(*) FROM pairs JOIN kth USING (te, ts) \
+             LEFT JOIN (SELECT * FROM manifest WHERE run = 'nn' AND role = 'retrieved') m \
+             ON m.episode_id = pairs.pe AND m.step = pairs.ps \
+             WHERE pairs.d < kth.dk - 1e-5 AND m.step IS NULL"
+        ),
+    );
+    assert_eq!(missing, "0");
+    // The knn table function's distances per (target, rank) are the brute-force ones.
+    let err: f64 = scalar(
+        &root,
+        &format!(
+            "{pairs}, k AS (SELECT target_episode_id AS te, target_step AS ts, rank AS r, distance FROM \
+             knn('SELECT episode_id, step, z FROM embeddings WHERE dataset = ''pri''', \
+                 'SELECT episode_id, step, z FROM embeddings WHERE dataset = ''tgt''', 3)) \
+             SELECT max(abs(k.distance - pairs.d)) FROM k JOIN pairs USING (te, ts, r)"
+        ),
+    )
+    .parse()
+    .unwrap();
+    assert!(err < 1e-4, "{err}");
+    // Run twice, the manifest is byte-identical (ties broken by the frame key, not scan order).
+    let first = std::fs::read(root.join("retrievals/nn/manifest.parquet")).unwrap();
+    std::fs::remove_dir_all(root.join("retrievals/nn")).unwrap();
+    std::fs::remove_dir_all(root.join("_jobs/retrieve")).unwrap();
+    retrieve(
+        &root,
+        &[
+            "--strategy",
+            "knn",
+            "--k",
+            "3",
+            "--min-flow",
+            "0",
+            "--run",
+            "nn",
+            "--threads",
+            "1",
+        ],
+    );
+    assert_eq!(
+        first,
+        std::fs::read(root.join("retrievals/nn/manifest.parquet")).unwrap()
+    );
+    // And the knn table function on its own, as a user would call it.
+    let rows = scalar(
+        &root,
+        "SELECT count(*) FROM knn('SELECT episode_id, step, z FROM embeddings WHERE dataset = ''pri''', \
+         'SELECT episode_id, step, z FROM embeddings WHERE dataset = ''tgt''', 3)",
+    );
+    assert_eq!(rows, (3 * n_target).to_string());
+}
+
+#[test]
+fn bad_requests_name_what_is_wrong_and_write_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = root_with_embeddings(tmp.path());
+    let r = root.to_str().unwrap();
+    let fails = |args: &[&str], want: &str| {
+        let out = run(args);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && err.contains(want),
+            "{args:?}: {err}"
+        );
+    };
+    fails(
+        &[
+            "retrieve", "--root", r, "--target", "tgt", "--prior", "pri", "--delta", "0",
+        ],
+        "--delta 0",
+    );
+    fails(
+        &[
+            "retrieve", "--root", r, "--target", "nope", "--prior", "pri",
+        ],
+        "no data for target dataset nope",
+    );
+    fails(
+        &["retrieve", "--root", r, "--target", "tgt", "--prior", "tgt"],
+        "both the target and a prior",
+    );
+    fails(
+        &[
+            "retrieve", "--root", r, "--target", "tgt", "--prior", "pri", "--model", "feedbeef",
+        ],
+        "feedbeef",
+    );
+    let sql = tmp.path().join("mine.sql");
+    std::fs::write(&sql, "SELECT {{nope}}").unwrap();
+    fails(
+        &[
+            "retrieve",
+            "--root",
+            r,
+            "--target",
+            "tgt",
+            "--prior",
+            "pri",
+            "--sql",
+            sql.to_str().unwrap(),
+        ],
+        "mine.sql: parameter {{nope}}",
+    );
+    std::fs::write(
+        &sql,
+        "SELECT 'target' AS role, dataset, split, episode_id FROM frames",
+    )
+    .unwrap();
+    fails(
+        &[
+            "retrieve",
+            "--root",
+            r,
+            "--target",
+            "tgt",
+            "--prior",
+            "pri",
+            "--sql",
+            sql.to_str().unwrap(),
+            "--on-error",
+            "fail",
+            "--run",
+            "bad",
+        ],
+        "no column \"step\"",
+    );
+    assert!(
+        !root.join("retrievals/bad").exists()
+            || std::fs::read_dir(root.join("retrievals/bad"))
+                .unwrap()
+                .next()
+                .is_none()
+    );
+}
