@@ -2,6 +2,7 @@
 //! print, so every command is usable (and tested) as a library call too.
 
 use std::path::PathBuf;
+use std::sync::Arc;
 
 use serde::Serialize;
 
@@ -15,6 +16,13 @@ use crate::store::Root;
 /// Errors of a command, with the context the user needs.
 #[derive(Debug, thiserror::Error)]
 pub enum AppError {
+    #[error("{path}: {source}")]
+    Output {
+        path: String,
+        source: std::io::Error,
+    },
+    #[error("sql prompt: {0}")]
+    Prompt(String),
     #[error(transparent)]
     Store(#[from] crate::store::StoreError),
     #[error(transparent)]
@@ -509,6 +517,100 @@ pub fn sql(
         Ok::<_, sql::SqlError>((sql::format(&batches, format)?, warnings))
     })?;
     Ok(out)
+}
+
+/// Runs one SQL query and writes its result to `out` (Parquet, or the text of `format`);
+/// returns the rows written and the schema warnings.
+pub fn sql_to_file(
+    root: &str,
+    query: &str,
+    format: OutputFormat,
+    out: &std::path::Path,
+) -> Result<(u64, Vec<String>), AppError> {
+    let root = Root::open(root)?;
+    let ledger = sql::ledger_tables(&root)?;
+    let (batches, schema, warnings) = crate::store::runtime().block_on(async {
+        let (ctx, warnings) = sql::session(&root, ledger).await?;
+        let df = ctx.sql(query).await.map_err(sql::SqlError::from)?;
+        let schema: arrow::datatypes::SchemaRef = Arc::new(df.schema().as_arrow().clone());
+        let batches = df.collect().await.map_err(sql::SqlError::from)?;
+        Ok::<_, sql::SqlError>((batches, schema, warnings))
+    })?;
+    let rows = batches.iter().map(|b| b.num_rows() as u64).sum();
+    if format == OutputFormat::Parquet {
+        sql::write_parquet(&batches, schema, out)?;
+    } else {
+        let text = sql::format(&batches, format)?;
+        std::fs::write(out, text).map_err(|source| AppError::Output {
+            path: out.display().to_string(),
+            source,
+        })?;
+    }
+    Ok((rows, warnings))
+}
+
+/// `flowret sql` without a query: a prompt over one session (line editing and history on a
+/// terminal, `~/.flowret_history`; SQL read line by line from a pipe otherwise). A statement
+/// runs once a line ends with `;`; `\q` (or end of input) quits, `\d` lists the tables.
+pub fn sql_prompt(root: &str, format: OutputFormat) -> Result<(), AppError> {
+    use rustyline::error::ReadlineError;
+    let root = Root::open(root)?;
+    let ledger = sql::ledger_tables(&root)?;
+    let rt = crate::store::runtime();
+    let (ctx, warnings) = rt.block_on(sql::session(&root, ledger))?;
+    for w in warnings {
+        eprintln!("warning: {w}");
+    }
+    let mut rl = rustyline::DefaultEditor::new().map_err(|e| AppError::Prompt(e.to_string()))?;
+    let history =
+        std::env::var_os("HOME").map(|h| std::path::PathBuf::from(h).join(".flowret_history"));
+    if let Some(h) = &history {
+        let _ = rl.load_history(h);
+    }
+    let mut buffer = String::new();
+    loop {
+        let prompt = if buffer.is_empty() {
+            "flowret> "
+        } else {
+            "     ..> "
+        };
+        match rl.readline(prompt) {
+            Ok(line) => {
+                let trimmed = line.trim();
+                if buffer.is_empty() && (trimmed == "\\q" || trimmed == "quit" || trimmed == "exit")
+                {
+                    break;
+                }
+                if buffer.is_empty() && trimmed == "\\d" {
+                    buffer.push_str("SHOW TABLES;");
+                } else {
+                    if trimmed.is_empty() && buffer.is_empty() {
+                        continue;
+                    }
+                    buffer.push_str(&line);
+                    buffer.push('\n');
+                }
+                if !buffer.trim_end().ends_with(';') {
+                    continue;
+                }
+                let statement = std::mem::take(&mut buffer);
+                let _ = rl.add_history_entry(statement.trim_end());
+                let result =
+                    rt.block_on(sql::query(&ctx, statement.trim_end().trim_end_matches(';')));
+                match result.and_then(|b| sql::format(&b, format)) {
+                    Ok(text) => print!("{text}"),
+                    Err(e) => eprintln!("error: {e}"),
+                }
+            }
+            Err(ReadlineError::Interrupted) => buffer.clear(),
+            Err(ReadlineError::Eof) => break,
+            Err(e) => return Err(AppError::Prompt(e.to_string())),
+        }
+    }
+    if let Some(h) = &history {
+        let _ = rl.save_history(h);
+    }
+    Ok(())
 }
 
 /// Per-stage unit and row counts of the root.

@@ -178,8 +178,11 @@ enum Command {
         root: String,
         #[arg(long, value_enum, default_value_t = OutputFormat::Table)]
         format: OutputFormat,
-        /// The query.
-        query: String,
+        /// Write the result to this file (required for --format parquet).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// The query; without one, an interactive prompt (statements end with `;`).
+        query: Option<String>,
     },
     /// Show per stage units done / pending / failed and rows.
     Status {
@@ -409,6 +412,35 @@ enum Bench {
         #[arg(long)]
         table: bool,
     },
+    /// A whole `flowret retrieve` run (SQL, kernel, ranking, join to frames, manifest) beside the
+    /// bare kernel on the same vectors (the knn benchmark's random data, in a synthetic root).
+    Retrieve {
+        #[arg(long, default_value_t = 1_000_000)]
+        n: usize,
+        #[arg(long, default_value_t = 2_000)]
+        m: usize,
+        #[arg(long, default_value_t = 64)]
+        d: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Where the random vectors are written (shared with `bench knn`).
+        #[arg(long, default_value = "target/bench/knn")]
+        data: PathBuf,
+        /// Folder for the synthetic root.
+        #[arg(long, default_value = "target/bench/retrieve")]
+        root: PathBuf,
+        #[arg(long, default_value_t = 0.35)]
+        delta: f64,
+        #[arg(long, default_value_t = 2)]
+        repeat: usize,
+        /// The script that draws the random vectors (the FAISS peer).
+        #[arg(long, default_value = "../shared/peers/faiss_min_l2.py")]
+        peer: PathBuf,
+        #[arg(long, env = "FLOWRET_PYTHON", default_value = "python3")]
+        python: String,
+        #[arg(long)]
+        json: bool,
+    },
     /// The motion VAE's training samples/s and encoding frames/s on 1 and 2 threads beside the
     /// JAX/Flax peer (the same network) at each flow size.
     Vae {
@@ -622,14 +654,26 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Sql {
             root,
             format,
+            out,
             query,
-        } => {
-            let (out, warnings) = app::sql(&root, &query, format)?;
-            for w in warnings {
-                eprintln!("warning: {w}");
+        } => match (query, out) {
+            (None, Some(_)) => anyhow::bail!("--out needs a query"),
+            (None, None) => app::sql_prompt(&root, format)?,
+            (Some(query), Some(out)) => {
+                let (rows, warnings) = app::sql_to_file(&root, &query, format, &out)?;
+                for w in warnings {
+                    eprintln!("warning: {w}");
+                }
+                eprintln!("wrote {rows} rows to {}", out.display());
             }
-            print!("{out}");
-        }
+            (Some(query), None) => {
+                let (out, warnings) = app::sql(&root, &query, format)?;
+                for w in warnings {
+                    eprintln!("warning: {w}");
+                }
+                print!("{out}");
+            }
+        },
         Command::Status { root, json } => {
             let stages = app::status(&root)?;
             if json {
@@ -796,6 +840,44 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 for r in &rows {
                     println!("{}", serde_json::to_string(r)?);
                 }
+            }
+        }
+        Command::Bench(Bench::Retrieve {
+            n,
+            m,
+            d,
+            seed,
+            data,
+            root,
+            delta,
+            repeat,
+            peer,
+            python,
+            json,
+        }) => {
+            let o = flowret::bench::retrieve::RetrieveBenchOptions {
+                data: flowret::bench::knn::KnnBenchOptions {
+                    files: None,
+                    random: (n, m, d, seed),
+                    data_dir: data,
+                    column: "z".into(),
+                    threads: vec![],
+                    repeat,
+                    out: None,
+                    peer: Some((python, peer)),
+                },
+                root_dir: root,
+                delta,
+                repeat,
+            };
+            let r = flowret::bench::retrieve::run(&o).map_err(app::AppError::from)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
+                    "retrieve n = {} x m = {}, d = {}, delta {}: {} retrieved; bare kernel {:.2}s, whole run {:.2}s (query {:.2}s): {:.2}x the kernel",
+                    r.n, r.m, r.d, r.delta, r.retrieved, r.kernel_seconds, r.retrieve_seconds, r.query_seconds, r.overhead
+                );
             }
         }
         Command::Bench(Bench::Vae {

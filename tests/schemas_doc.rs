@@ -26,7 +26,14 @@ fn doc_table(table: &str) -> Vec<DocumentedColumn> {
 
 #[test]
 fn documented_columns_match_the_code() {
-    for table in ["frames", "episodes", "flows", "embeddings", "vae_loss"] {
+    for table in [
+        "frames",
+        "episodes",
+        "flows",
+        "embeddings",
+        "vae_loss",
+        "manifest",
+    ] {
         assert_eq!(
             doc_table(table),
             documented_columns(table),

@@ -130,3 +130,52 @@ fn a_file_url_root_works_like_a_path() {
     ]);
     assert_eq!(String::from_utf8(q.stdout).unwrap(), "n\n9\n");
 }
+
+#[test]
+fn sql_reads_statements_from_a_pipe_and_writes_parquet() {
+    use std::io::Write;
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("root");
+    ingest_json(&root, "droid", &[], &[&data_fixture("droid/1.0.1")]);
+    let r = root.to_str().unwrap();
+    // No query: the prompt; fed by a pipe it reads line by line, a statement ends with `;`
+    // and may span lines; an error does not end the session.
+    let mut child = flowret()
+        .args(["sql", "--root", r, "--format", "csv"])
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    child
+        .stdin
+        .take()
+        .unwrap()
+        .write_all(b"SELECT count(*) AS n\n  FROM frames;\nSELECT nope FROM frames;\nSELECT 40 + 2 AS answer;\n\\q\nSELECT 'not run';\n")
+        .unwrap();
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success());
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("n\n9\n"), "{stdout}");
+    assert!(stdout.contains("answer\n42\n"), "{stdout}");
+    assert!(!stdout.contains("not run"), "{stdout}");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("nope"));
+
+    let file = tmp.path().join("steps.parquet");
+    run_ok(&[
+        "sql",
+        "--root",
+        r,
+        "--format",
+        "parquet",
+        "--out",
+        file.to_str().unwrap(),
+        "SELECT episode_id, step, action FROM frames ORDER BY step",
+    ]);
+    let b = read_parquet(&file);
+    assert_eq!(b.num_rows(), 9);
+    assert_eq!(b.schema().field(2).name(), "action");
+    let out = run(&["sql", "--root", r, "--format", "parquet", "SELECT 1"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--out"));
+}

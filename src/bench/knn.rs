@@ -161,9 +161,10 @@ fn write_distances(path: &Path, result: &[kernel::Nearest]) -> Result<(), BenchE
     Ok(())
 }
 
-/// Runs the benchmark: one row per thread count.
-pub fn run(o: &KnnBenchOptions) -> Result<Vec<KnnBenchRow>, BenchError> {
-    let (prior_path, target_path) = match &o.files {
+/// The prior and target Parquet files: the options' own, or the peer's random data (drawn and
+/// written once per size and seed).
+pub fn data_files(o: &KnnBenchOptions) -> Result<(PathBuf, PathBuf), BenchError> {
+    Ok(match &o.files {
         Some(f) => f.clone(),
         None => {
             let (n, m, d, seed) = o.random;
@@ -192,7 +193,12 @@ pub fn run(o: &KnnBenchOptions) -> Result<Vec<KnnBenchRow>, BenchError> {
             }
             (prior, target)
         }
-    };
+    })
+}
+
+/// Runs the benchmark: one row per thread count.
+pub fn run(o: &KnnBenchOptions) -> Result<Vec<KnnBenchRow>, BenchError> {
+    let (prior_path, target_path) = data_files(o)?;
     let (prior, d) = vectors::read_parquet(&prior_path, &o.column).map_err(failed)?;
     let (target, dt) = vectors::read_parquet(&target_path, &o.column).map_err(failed)?;
     if d != dt {

@@ -3,6 +3,7 @@
 pub mod flow;
 pub mod ingest;
 pub mod knn;
+pub mod retrieve;
 pub mod vae;
 
 /// Errors of a benchmark.

@@ -59,7 +59,8 @@ pub struct VaeBenchReport {
     pub rows: Vec<VaeBenchRow>,
 }
 
-fn config(size: usize, latent: usize) -> VaeConfig {
+/// The peer's network at `size` x `size` input with `latent` dimensions.
+pub(super) fn config(size: usize, latent: usize) -> VaeConfig {
     VaeConfig {
         arch: Arch::Small,
         flow_height: size,

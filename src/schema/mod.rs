@@ -170,6 +170,26 @@ pub fn vae_loss_fields() -> Vec<Field> {
     ]
 }
 
+/// The columns of a retrieval manifest (`retrievals/<run>/manifest.parquet`), in order: one
+/// row per transition to train on, target or retrieved.
+pub fn manifest_fields() -> Vec<Field> {
+    vec![
+        Field::new("run", DataType::Utf8, false),
+        Field::new("method", DataType::Utf8, false),
+        Field::new("role", DataType::Utf8, false),
+        Field::new("dataset", DataType::Utf8, false),
+        Field::new("split", DataType::Utf8, false),
+        Field::new("episode_id", DataType::Utf8, false),
+        Field::new("step", DataType::UInt32, false),
+        Field::new("window_end", DataType::UInt32, false),
+        Field::new("episode_len", DataType::UInt32, false),
+        Field::new("distance", DataType::Float32, true),
+        Field::new("rank", DataType::UInt64, true),
+        Field::new("target_episode_id", DataType::Utf8, true),
+        Field::new("target_step", DataType::UInt32, true),
+    ]
+}
+
 /// A documented canonical column: name, type and nullability, as `schemas/*.md` lists them.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct DocumentedColumn {
@@ -250,6 +270,7 @@ pub fn documented_columns(table: &str) -> Vec<DocumentedColumn> {
             cols
         }
         "episodes" => episode_key_fields().iter().map(doc).collect(),
+        "manifest" => manifest_fields().iter().map(doc).collect(),
         "flows" => flow_fields(DataType::Float16, 1, 1)
             .iter()
             .map(|f| match f.name().as_str() {

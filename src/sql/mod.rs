@@ -69,6 +69,46 @@ pub enum OutputFormat {
     Json,
     /// Newline-delimited JSON, one object per row.
     Ndjson,
+    /// Parquet (with `--out FILE`).
+    Parquet,
+}
+
+/// Writes query results to a local Parquet file, atomically (a staged file renamed into
+/// place), so a failed write never leaves a partial file at `path`.
+pub fn write_parquet(
+    batches: &[RecordBatch],
+    schema: SchemaRef,
+    path: &std::path::Path,
+) -> Result<u64, SqlError> {
+    let fail = |problem: String| SqlError::Format {
+        format: "parquet".into(),
+        problem: format!("{}: {problem}", path.display()),
+    };
+    let name = path
+        .file_name()
+        .and_then(|n| n.to_str())
+        .ok_or_else(|| fail("not a file name".into()))?;
+    let staged = path.with_file_name(format!(
+        ".{name}{}{}",
+        layout::STAGING_INFIX,
+        std::process::id()
+    ));
+    let file = std::fs::File::create(&staged).map_err(|e| fail(e.to_string()))?;
+    let props = crate::store::parquet::writer_properties(&schema);
+    let mut w = parquet::arrow::ArrowWriter::try_new(file, schema, Some(props))
+        .map_err(|e| fail(e.to_string()))?;
+    let mut rows = 0;
+    for b in batches {
+        w.write(b).map_err(|e| fail(e.to_string()))?;
+        rows += b.num_rows() as u64;
+    }
+    let result = w.close().map_err(|e| fail(e.to_string()));
+    if let Err(e) = result {
+        let _ = std::fs::remove_file(&staged);
+        return Err(e);
+    }
+    std::fs::rename(&staged, path).map_err(|e| fail(e.to_string()))?;
+    Ok(rows)
 }
 
 /// Merges two datasets' versions of a column; `None` when they cannot share one column.
@@ -547,7 +587,7 @@ pub async fn session(
             layout::MANIFEST,
             layout::RETRIEVALS,
             &[],
-            crate::stages::retrieve::manifest_fields(),
+            schema::manifest_fields(),
         )
         .await?,
     );
@@ -632,6 +672,9 @@ pub fn format(batches: &[RecordBatch], format: OutputFormat) -> Result<String, S
         problem,
     };
     Ok(match format {
+        OutputFormat::Parquet => {
+            return Err(fmt_err("Parquet is binary: give --out FILE".into()));
+        }
         OutputFormat::Table => {
             let readable: Vec<RecordBatch> = batches
                 .iter()

@@ -14,7 +14,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use arrow::array::{Array, ArrayRef, AsArray, RecordBatch, StringArray};
-use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use arrow::datatypes::{Schema, SchemaRef};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
@@ -154,25 +154,6 @@ impl Default for RetrieveOptions {
             sql: None,
         }
     }
-}
-
-/// The columns of `retrievals/<run>/manifest.parquet`, in order.
-pub fn manifest_fields() -> Vec<Field> {
-    vec![
-        Field::new("run", DataType::Utf8, false),
-        Field::new("method", DataType::Utf8, false),
-        Field::new("role", DataType::Utf8, false),
-        Field::new("dataset", DataType::Utf8, false),
-        Field::new("split", DataType::Utf8, false),
-        Field::new("episode_id", DataType::Utf8, false),
-        Field::new("step", DataType::UInt32, false),
-        Field::new("window_end", DataType::UInt32, false),
-        Field::new("episode_len", DataType::UInt32, false),
-        Field::new("distance", DataType::Float32, true),
-        Field::new("rank", DataType::UInt64, true),
-        Field::new("target_episode_id", DataType::Utf8, true),
-        Field::new("target_step", DataType::UInt32, true),
-    ]
 }
 
 /// `retrievals/<run>/summary.json`.
@@ -567,7 +548,7 @@ impl RetrieveStage {
 /// The manifest's schema with flowret's table metadata.
 pub fn manifest_schema() -> SchemaRef {
     Arc::new(Schema::new_with_metadata(
-        manifest_fields(),
+        schema::manifest_fields(),
         schema::table_metadata(layout::MANIFEST),
     ))
 }

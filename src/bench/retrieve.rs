@@ -1,0 +1,251 @@
+//! `flowret bench retrieve`: the query overhead of a whole `flowret retrieve` run (job engine,
+//! SQL planning, the scalar UDF's kernel pass, the window ranking, the join back to `frames`,
+//! writing the manifest and summary) over the bare kernel on the same vectors.
+//!
+//! The root is synthetic but real in form: `frames` (key columns and `episode_len`) and
+//! `embeddings` Parquet files as the stages write them, with the random vectors of
+//! `flowret bench knn` (the FAISS peer's data) as `z`, under a model whose weights are a real
+//! (untrained) VAE so the run resolves it like any other.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use arrow::array::{
+    ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, RecordBatch, StringArray, UInt32Array,
+};
+use arrow::datatypes::{DataType, Field, Schema};
+use serde::Serialize;
+
+use super::knn::{self, KnnBenchOptions};
+use super::BenchError;
+use crate::retrieval::kernel::{self, TargetSet};
+use crate::retrieval::vectors;
+use crate::schema;
+use crate::stages::retrieve::{Method, RetrieveOptions, Strategy};
+use crate::store::parquet::TableWriter;
+use crate::store::{layout, Root};
+
+/// Frames per synthetic episode.
+const EPISODE_STEPS: usize = 100;
+/// Rows per embeddings (and frames) file: units of the size the embed stage writes for a
+/// typical shard.
+const FILE_ROWS: usize = 100_000;
+
+/// What to measure.
+#[derive(Debug, Clone)]
+pub struct RetrieveBenchOptions {
+    /// Where the random vectors come from (the knn benchmark's data and peer).
+    pub data: KnnBenchOptions,
+    /// Folder for the synthetic root (built once per size).
+    pub root_dir: PathBuf,
+    pub delta: f64,
+    pub repeat: usize,
+}
+
+/// The measurement.
+#[derive(Debug, Clone, Serialize)]
+pub struct RetrieveBenchReport {
+    pub n: usize,
+    pub m: usize,
+    pub d: usize,
+    pub delta: f64,
+    pub retrieved: u64,
+    /// Best time of the bare kernel (packing the targets and the nearest-target pass).
+    pub kernel_seconds: f64,
+    /// Best wall time of the whole `retrieve` run.
+    pub retrieve_seconds: f64,
+    /// The run's own query time (SQL, kernel, ranking, join) from its summary.
+    pub query_seconds: f64,
+    /// `retrieve_seconds / kernel_seconds`.
+    pub overhead: f64,
+}
+
+fn failed(e: impl std::fmt::Display) -> BenchError {
+    BenchError::Failed(e.to_string())
+}
+
+fn strings(v: impl Iterator<Item = String>) -> ArrayRef {
+    Arc::new(StringArray::from_iter_values(v))
+}
+
+/// Writes `dataset`'s frames and embeddings (`z` = `values`) under `root`.
+fn write_dataset(
+    root: &Root,
+    model: &str,
+    dataset: &str,
+    values: &[f32],
+    d: usize,
+) -> Result<(), BenchError> {
+    let n = values.len() / d;
+    let item = Arc::new(Field::new_list_field(DataType::Float32, true));
+    for (unit, start) in (0..n).step_by(FILE_ROWS).enumerate() {
+        let rows = FILE_ROWS.min(n - start);
+        let idx = start..start + rows;
+        let episode = |i: usize| format!("{dataset}-{:06}", i / EPISODE_STEPS);
+        let step: ArrayRef = Arc::new(UInt32Array::from_iter_values(
+            idx.clone().map(|i| (i % EPISODE_STEPS) as u32),
+        ));
+        let split = strings(idx.clone().map(|_| "train".to_string()));
+        let episode_id = strings(idx.clone().map(episode));
+        let unit_name = format!("{unit:05}");
+        // Frames: the key columns (no pictures: the retrieval joins on keys and reads only
+        // `episode_len`).
+        let frame_fields: Vec<Field> = schema::frame_key_fields().into_iter().take(6).collect();
+        let frames_schema = Arc::new(Schema::new_with_metadata(
+            frame_fields,
+            schema::table_metadata(layout::FRAMES),
+        ));
+        let len = |i: usize| EPISODE_STEPS.min(n - i / EPISODE_STEPS * EPISODE_STEPS) as u32;
+        let frames = RecordBatch::try_new(
+            frames_schema.clone(),
+            vec![
+                split.clone(),
+                episode_id.clone(),
+                step.clone(),
+                Arc::new(UInt32Array::from_iter_values(idx.clone().map(len))),
+                Arc::new(BooleanArray::from_iter(
+                    idx.clone().map(|i| Some(i % EPISODE_STEPS == 0)),
+                )),
+                Arc::new(BooleanArray::from_iter(
+                    idx.clone()
+                        .map(|i| Some(i % EPISODE_STEPS + 1 == len(i) as usize)),
+                )),
+            ],
+        )
+        .map_err(failed)?;
+        let mut w = TableWriter::create(
+            root,
+            &layout::table_part(layout::FRAMES, dataset, &unit_name),
+            &frames_schema,
+        )
+        .map_err(failed)?;
+        w.write_row_group(&frames).map_err(failed)?;
+        w.commit().map_err(failed)?;
+        let emb_schema = Arc::new(Schema::new_with_metadata(
+            schema::embedding_fields(d),
+            schema::table_metadata(layout::EMBEDDINGS),
+        ));
+        let z = FixedSizeListArray::try_new(
+            item.clone(),
+            d as i32,
+            Arc::new(Float32Array::from(
+                values[start * d..(start + rows) * d].to_vec(),
+            )),
+            None,
+        )
+        .map_err(failed)?;
+        let emb = RecordBatch::try_new(
+            emb_schema.clone(),
+            vec![
+                split,
+                episode_id,
+                step,
+                strings(idx.clone().map(|_| "image".to_string())),
+                Arc::new(UInt32Array::from_iter_values(
+                    idx.clone()
+                        .map(|i| (len(i) - 1 - (i % EPISODE_STEPS) as u32).min(1)),
+                )),
+                Arc::new(Float32Array::from_iter_values(idx.clone().map(|_| 2.0))),
+                Arc::new(Float32Array::from_iter_values(idx.clone().map(|_| 1.0))),
+                strings(idx.clone().map(|_| model.to_string())),
+                Arc::new(z),
+            ],
+        )
+        .map_err(failed)?;
+        let mut w = TableWriter::create(
+            root,
+            &layout::embedding_part(model, dataset, &unit_name),
+            &emb_schema,
+        )
+        .map_err(failed)?;
+        w.write_row_group(&emb).map_err(failed)?;
+        w.commit().map_err(failed)?;
+    }
+    Ok(())
+}
+
+fn build_root(
+    dir: &Path,
+    prior: &[f32],
+    target: &[f32],
+    d: usize,
+) -> Result<(Root, String), BenchError> {
+    let done = dir.join("_bench_root_complete");
+    let root = Root::open(&dir.display().to_string()).map_err(failed)?;
+    let vae = crate::model::vae::Vae::new(super::vae::config(64, d), 0).map_err(failed)?;
+    let model = crate::model::store::model_id(&vae).map_err(failed)?;
+    if done.exists() {
+        return Ok((root, model));
+    }
+    let _ = std::fs::remove_dir_all(dir);
+    std::fs::create_dir_all(dir).map_err(|e| failed(format!("{}: {e}", dir.display())))?;
+    crate::model::store::write_weights(&root, &vae).map_err(failed)?;
+    write_dataset(&root, &model, "bench_prior", prior, d)?;
+    write_dataset(&root, &model, "bench_target", target, d)?;
+    std::fs::write(&done, b"").map_err(|e| failed(format!("{}: {e}", done.display())))?;
+    Ok((root, model))
+}
+
+/// Runs the benchmark.
+pub fn run(o: &RetrieveBenchOptions) -> Result<RetrieveBenchReport, BenchError> {
+    let (prior_path, target_path) = knn::data_files(&o.data)?;
+    let (prior, d) = vectors::read_parquet(&prior_path, &o.data.column).map_err(failed)?;
+    let (target, _) = vectors::read_parquet(&target_path, &o.data.column).map_err(failed)?;
+    let (n, m) = (prior.len() / d, target.len() / d);
+    let dir = o.root_dir.join(format!("n{n}-m{m}-d{d}"));
+    let (root, model) = build_root(&dir, &prior, &target, d)?;
+    let mut kernel_seconds = f64::INFINITY;
+    for _ in 0..o.repeat.max(1) {
+        let t = Instant::now();
+        let set = TargetSet::new(&target, d).map_err(failed)?;
+        let r = kernel::nearest(&prior, &set).map_err(failed)?;
+        std::hint::black_box(r);
+        kernel_seconds = kernel_seconds.min(t.elapsed().as_secs_f64());
+    }
+    drop(prior);
+    let options = RetrieveOptions {
+        target: "bench_target".into(),
+        priors: vec!["bench_prior".into()],
+        delta: o.delta,
+        method: Method::Flow,
+        strategy: Strategy::TopDelta,
+        min_flow: Some(0.0),
+        model: Some(model),
+        run: Some("bench".into()),
+        ..Default::default()
+    };
+    let mut retrieve_seconds = f64::INFINITY;
+    let mut query_seconds = f64::INFINITY;
+    let mut retrieved = 0;
+    for _ in 0..o.repeat.max(1) {
+        let _ = std::fs::remove_dir_all(dir.join(layout::RETRIEVALS));
+        let _ =
+            std::fs::remove_dir_all(dir.join(layout::JOBS).join(crate::stages::retrieve::STAGE));
+        let t = Instant::now();
+        let report = crate::app::retrieve(
+            &dir.display().to_string(),
+            &options,
+            &crate::app::JobSettings::default(),
+        )
+        .map_err(failed)?;
+        retrieve_seconds = retrieve_seconds.min(t.elapsed().as_secs_f64());
+        let s = report
+            .summary
+            .ok_or_else(|| failed("the run wrote no summary"))?;
+        query_seconds = query_seconds.min(s.query_seconds);
+        retrieved = s.retrieved;
+    }
+    let _ = root;
+    Ok(RetrieveBenchReport {
+        n,
+        m,
+        d,
+        delta: o.delta,
+        retrieved,
+        kernel_seconds,
+        retrieve_seconds,
+        query_seconds,
+        overhead: retrieve_seconds / kernel_seconds,
+    })
+}
