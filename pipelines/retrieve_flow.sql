@@ -19,13 +19,13 @@
 CREATE VIEW target_frames AS
 SELECT dataset, split, episode_id, step, k_effective, z
 FROM embeddings
-WHERE model = {{model}} AND dataset = {{target}} AND max_magnitude >= {{min_flow}};
+WHERE model = {{model}} AND dataset = {{target}} AND max_magnitude >= CAST({{min_flow}} AS REAL);
 
 -- Candidates: every prior dataset's embeddings by the same model, minus near-static frames.
 CREATE VIEW prior_frames AS
 SELECT dataset, split, episode_id, step, k_effective, z
 FROM embeddings
-WHERE model = {{model}} AND dataset IN ({{priors}}) AND max_magnitude >= {{min_flow}};
+WHERE model = {{model}} AND dataset IN ({{priors}}) AND max_magnitude >= CAST({{min_flow}} AS REAL);
 
 WITH
 -- Score S(i) = -min_j ||z_i - z_j||: one pass of the kernel, the target set packed once. The

@@ -7,12 +7,12 @@
 CREATE VIEW target_frames AS
 SELECT dataset, split, episode_id, step, k_effective, z
 FROM embeddings
-WHERE model = {{model}} AND dataset = {{target}} AND max_magnitude >= {{min_flow}};
+WHERE model = {{model}} AND dataset = {{target}} AND max_magnitude >= CAST({{min_flow}} AS REAL);
 
 CREATE VIEW prior_frames AS
 SELECT dataset, split, episode_id, step, k_effective, z
 FROM embeddings
-WHERE model = {{model}} AND dataset IN ({{priors}}) AND max_magnitude >= {{min_flow}};
+WHERE model = {{model}} AND dataset IN ({{priors}}) AND max_magnitude >= CAST({{min_flow}} AS REAL);
 
 WITH
 nn AS (

@@ -15,7 +15,7 @@ JOIN flows fl
 JOIN frames g
   ON g.dataset = f.dataset AND g.split = f.split AND g.episode_id = f.episode_id
  AND g.step = f.step + fl.k_effective
-WHERE fl.max_magnitude >= {{min_flow}};
+WHERE fl.max_magnitude >= CAST({{min_flow}} AS REAL);
 
 CREATE VIEW target_frames AS SELECT * FROM proprio WHERE dataset = {{target}};
 CREATE VIEW prior_frames AS SELECT * FROM proprio WHERE dataset IN ({{priors}});

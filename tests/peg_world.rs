@@ -124,6 +124,30 @@ fn demo_runs_and_a_second_run_does_no_work() {
         first.contains(&format!("embed {id}/peg_prior,peg_target: 5 units")),
         "{first}"
     );
+    // Both retrievals ran; each kept exactly ceil(0.35 * N) prior frames, and after the grasp
+    // FlowRetrieval's frames come mostly from the useful demos (same motion, other look).
+    for run in ["flow-top-delta-peg_target", "proprio-top-delta-peg_target"] {
+        let s: serde_json::Value = serde_json::from_slice(
+            &std::fs::read(root.join(format!("retrievals/{run}/summary.json"))).unwrap(),
+        )
+        .unwrap();
+        let n = s["n_prior"].as_u64().unwrap();
+        assert_eq!(
+            s["retrieved"].as_u64().unwrap(),
+            (35 * n).div_ceil(100),
+            "{run}"
+        );
+    }
+    let share = sql_csv(
+        &root,
+        "SELECT avg(CASE WHEN f.\"steps/label_role\" = 'useful' THEN 1.0 ELSE 0.0 END) AS s \
+         FROM manifest m JOIN frames f USING (dataset, split, episode_id, step) \
+         WHERE m.run = 'flow-top-delta-peg_target' AND m.role = 'retrieved' \
+         AND f.\"steps/label_phase\" IN ('transport', 'place')",
+    );
+    let share: f64 = share.lines().nth(1).unwrap().parse().unwrap();
+    assert!(share > 0.6, "useful share after the grasp {share}");
+    assert!(first.contains("| useful_share |"), "{first}");
     let second =
         String::from_utf8(run_ok(&["demo", "--root", root.to_str().unwrap()]).stdout).unwrap();
     assert!(
