@@ -9,28 +9,11 @@ use std::path::Path;
 
 use common::*;
 
-fn add_dataset(root: &Path, work: &Path, dataset: &str, shards: usize, seed: u64) {
-    let src = work.join(format!("src-{dataset}"));
-    synth_rlds(&src, shards, 4, 12, seed);
-    ingest_json(root, dataset, &[], &[&src]);
-    run_ok(&[
-        "flow",
-        "--root",
-        root.to_str().unwrap(),
-        "--dataset",
-        dataset,
-        "--size",
-        "32",
-        "--k",
-        "2",
-    ]);
-}
-
 /// A root with a target and a prior dataset, a tiny VAE and every embedding.
 fn root_with_embeddings(work: &Path) -> std::path::PathBuf {
     let root = work.join("root");
-    add_dataset(&root, work, "tgt", 1, 11);
-    add_dataset(&root, work, "pri", 2, 12);
+    add_flow_dataset(&root, work, "tgt", 1, 4, 11);
+    add_flow_dataset(&root, work, "pri", 2, 4, 12);
     run_ok(&[
         "train-vae",
         "--root",

@@ -25,24 +25,6 @@ const TINY: &[&str] = &[
     "0.3",
 ];
 
-/// Writes a synthetic RLDS set, ingests it as `dataset` and computes 32x32 flows.
-fn add_dataset(root: &Path, work: &Path, dataset: &str, shards: usize, seed: u64) {
-    let src = work.join(format!("src-{dataset}"));
-    synth_rlds(&src, shards, 5, 12, seed);
-    ingest_json(root, dataset, &[], &[&src]);
-    run_ok(&[
-        "flow",
-        "--root",
-        root.to_str().unwrap(),
-        "--dataset",
-        dataset,
-        "--size",
-        "32",
-        "--k",
-        "2",
-    ]);
-}
-
 fn train(root: &Path, extra: &[&str]) -> serde_json::Value {
     let mut args = vec!["train-vae", "--root", root.to_str().unwrap(), "--json"];
     args.extend_from_slice(TINY);
@@ -95,7 +77,7 @@ fn checkpoint_exists(root: &Path) -> bool {
 fn killed_training_resumes_to_the_same_model_and_a_rerun_is_a_no_op() {
     let tmp = tempfile::tempdir().unwrap();
     let a = tmp.path().join("a");
-    add_dataset(&a, tmp.path(), "synth", 2, 1);
+    add_flow_dataset(&a, tmp.path(), "synth", 2, 5, 1);
     let b = tmp.path().join("b");
     std::fs::create_dir_all(&b).unwrap();
     copy_dir(&a, &b);
@@ -146,7 +128,7 @@ fn killed_training_resumes_to_the_same_model_and_a_rerun_is_a_no_op() {
 fn killed_embedding_resumes_to_identical_files() {
     let tmp = tempfile::tempdir().unwrap();
     let a = tmp.path().join("a");
-    add_dataset(&a, tmp.path(), "synth", 6, 2);
+    add_flow_dataset(&a, tmp.path(), "synth", 6, 5, 2);
     train(&a, &["--steps", "20"]);
     let b = tmp.path().join("b");
     std::fs::create_dir_all(&b).unwrap();
@@ -182,13 +164,13 @@ fn killed_embedding_resumes_to_identical_files() {
 fn a_new_dataset_is_embedded_alone_and_equals_a_from_scratch_run_then_gc_drops_old_models() {
     let tmp = tempfile::tempdir().unwrap();
     let inc = tmp.path().join("inc");
-    add_dataset(&inc, tmp.path(), "first", 2, 3);
+    add_flow_dataset(&inc, tmp.path(), "first", 2, 5, 3);
     let model = train(&inc, &["--steps", "20"])["model"]["model_id"]
         .as_str()
         .unwrap()
         .to_string();
     assert_eq!(embed(&inc, &[])["units_run"], 2);
-    add_dataset(&inc, tmp.path(), "second", 3, 4);
+    add_flow_dataset(&inc, tmp.path(), "second", 3, 5, 4);
     let second = embed(&inc, &[]);
     assert_eq!(second["units_run"], 3, "{second}");
     assert_eq!(second["units_skipped"], 2);
@@ -199,8 +181,8 @@ fn a_new_dataset_is_embedded_alone_and_equals_a_from_scratch_run_then_gc_drops_o
         .all(|u| u.as_str().unwrap().contains("/second/")));
 
     let scratch = tmp.path().join("scratch");
-    add_dataset(&scratch, &tmp.path().join("s"), "first", 2, 3);
-    add_dataset(&scratch, &tmp.path().join("s"), "second", 3, 4);
+    add_flow_dataset(&scratch, &tmp.path().join("s"), "first", 2, 5, 3);
+    add_flow_dataset(&scratch, &tmp.path().join("s"), "second", 3, 5, 4);
     std::fs::create_dir_all(scratch.join("models")).unwrap();
     copy_dir(&inc.join("models"), &scratch.join("models"));
     assert_eq!(embed(&scratch, &["--model", &model])["units_run"], 5);
@@ -246,7 +228,7 @@ fn bad_requests_name_what_is_wrong() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    add_dataset(&root, tmp.path(), "synth", 1, 5);
+    add_flow_dataset(&root, tmp.path(), "synth", 1, 5, 5);
     let out = run(&["train-vae", "--root", root.to_str().unwrap(), "--pool", "3"]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("pool 3"), "{err}");

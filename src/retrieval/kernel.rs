@@ -127,7 +127,7 @@ pub fn check_vectors(what: &'static str, values: &[f32], dim: usize) -> Result<u
     if dim == 0 {
         return Err(KernelError::ZeroDimension);
     }
-    if values.len() % dim != 0 {
+    if !values.len().is_multiple_of(dim) {
         return Err(KernelError::Ragged {
             what,
             len: values.len(),
@@ -396,6 +396,26 @@ fn tile_avx512(
     assert!(
         x.len() >= ROWS_AVX512 * d && tile.len() >= d * TILE_LANES && norms.len() >= TILE_LANES
     );
+    let acc = dots_avx512(x, d, tile);
+    let minus_two = _mm512_set1_ps(-2.0);
+    // SAFETY: norms holds at least 32 values (asserted above); out rows are 32 floats.
+    unsafe {
+        let n0 = _mm512_loadu_ps(norms.as_ptr());
+        let n1 = _mm512_loadu_ps(norms.as_ptr().add(16));
+        for (a, o) in acc.iter().zip(out.iter_mut()) {
+            _mm512_storeu_ps(o.as_mut_ptr(), _mm512_fmadd_ps(a[0], minus_two, n0));
+            _mm512_storeu_ps(o.as_mut_ptr().add(16), _mm512_fmadd_ps(a[1], minus_two, n1));
+        }
+    }
+}
+
+/// `x_r . y_lane` for the 12 rows of `x` and the 32 targets of `tile`, in registers.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+fn dots_avx512(x: &[f32], d: usize, tile: &[f32]) -> [[std::arch::x86_64::__m512; 2]; ROWS_AVX512] {
+    use std::arch::x86_64::*;
+    assert!(x.len() >= ROWS_AVX512 * d && tile.len() >= d * TILE_LANES);
     let mut acc = [[_mm512_setzero_ps(); 2]; ROWS_AVX512];
     let (xp, yp) = (x.as_ptr(), tile.as_ptr());
     for k in 0..d {
@@ -410,16 +430,7 @@ fn tile_avx512(
             }
         }
     }
-    let minus_two = _mm512_set1_ps(-2.0);
-    // SAFETY: norms holds at least 32 values (asserted above); out rows are 32 floats.
-    unsafe {
-        let n0 = _mm512_loadu_ps(norms.as_ptr());
-        let n1 = _mm512_loadu_ps(norms.as_ptr().add(16));
-        for (a, o) in acc.iter().zip(out.iter_mut()) {
-            _mm512_storeu_ps(o.as_mut_ptr(), _mm512_fmadd_ps(a[0], minus_two, n0));
-            _mm512_storeu_ps(o.as_mut_ptr().add(16), _mm512_fmadd_ps(a[1], minus_two, n1));
-        }
-    }
+    acc
 }
 
 /// The AVX-512 tile fused with the nearest-target epilogue: per row and lane, the best score
@@ -440,20 +451,7 @@ fn nearest_tile_avx512(
     assert!(
         x.len() >= ROWS_AVX512 * d && tile.len() >= d * TILE_LANES && norms.len() >= TILE_LANES
     );
-    let mut acc = [[_mm512_setzero_ps(); 2]; ROWS_AVX512];
-    let (xp, yp) = (x.as_ptr(), tile.as_ptr());
-    for k in 0..d {
-        // SAFETY: k < d, so k * 32 + 31 < tile.len() and r * d + k < x.len() (asserted above).
-        unsafe {
-            let y0 = _mm512_loadu_ps(yp.add(k * TILE_LANES));
-            let y1 = _mm512_loadu_ps(yp.add(k * TILE_LANES + 16));
-            for (r, a) in acc.iter_mut().enumerate() {
-                let xb = _mm512_set1_ps(*xp.add(r * d + k));
-                a[0] = _mm512_fmadd_ps(xb, y0, a[0]);
-                a[1] = _mm512_fmadd_ps(xb, y1, a[1]);
-            }
-        }
-    }
+    let acc = dots_avx512(x, d, tile);
     let minus_two = _mm512_set1_ps(-2.0);
     let tv = _mm512_set1_epi32(t as i32);
     // SAFETY: norms holds at least 32 values (asserted above); best and from rows are 32 wide.
@@ -611,9 +609,9 @@ fn knn_chunk_with<const R: usize>(
                     let thr = &acc.threshold[lanes.clone()];
                     let any = s.iter().zip(thr).fold(false, |a, (v, t)| a | (v < t));
                     if any {
-                        for l in 0..TILE_LANES {
-                            if s[l] < acc.threshold[lanes.start + l] {
-                                acc.insert(lanes.start + l, s[l], base + (r0 + r) as u32);
+                        for (l, &v) in s.iter().enumerate() {
+                            if v < acc.threshold[lanes.start + l] {
+                                acc.insert(lanes.start + l, v, base + (r0 + r) as u32);
                             }
                         }
                     }

@@ -287,3 +287,30 @@ pub fn synth_rlds(dir: &Path, shards: usize, episodes_per_shard: usize, steps: u
         &seed.to_string(),
     ]);
 }
+
+/// Writes a synthetic RLDS set (`episodes_per_shard` episodes of 12 steps per shard), ingests
+/// it as `dataset` under `root` and computes its 32x32 flows at k = 2: a small dataset for the
+/// VAE and retrieval stages.
+pub fn add_flow_dataset(
+    root: &Path,
+    work: &Path,
+    dataset: &str,
+    shards: usize,
+    episodes_per_shard: usize,
+    seed: u64,
+) {
+    let src = work.join(format!("src-{dataset}"));
+    synth_rlds(&src, shards, episodes_per_shard, 12, seed);
+    ingest_json(root, dataset, &[], &[&src]);
+    run_ok(&[
+        "flow",
+        "--root",
+        root.to_str().unwrap(),
+        "--dataset",
+        dataset,
+        "--size",
+        "32",
+        "--k",
+        "2",
+    ]);
+}
