@@ -141,14 +141,29 @@ fn s3_root_ingests_queries_and_resumes() {
         )))
         .unwrap()
     };
+    // A second dataset (DROID 1.0.1, 9 frames) to retrieve for, from the first one.
+    let t = flowret_s3(
+        port,
+        &[
+            "ingest",
+            "--root",
+            root,
+            "--dataset",
+            "tgt",
+            "--format",
+            "rlds",
+            data_fixture("droid/1.0.1").to_str().unwrap(),
+        ],
+    );
+    ok(t);
     let f = flow();
     assert_eq!(
         (f["units_run"].as_u64(), f["rows_written"].as_u64()),
-        (Some(2), Some(18))
+        (Some(3), Some(27))
     );
     let csv = ok(flowret_s3(port, &["sql", "--root", root, "--format", "csv", "SELECT count(*) AS n, min(width) AS w FROM frames f JOIN flows fl USING (dataset, split, episode_id, step)"]));
-    assert_eq!(csv, "n,w\n18,32\n");
-    assert_eq!(flow()["units_skipped"], 2);
+    assert_eq!(csv, "n,w\n27,32\n");
+    assert_eq!(flow()["units_skipped"], 3);
 
     // The motion VAE trains from the bucket's flows and writes its model there; embeddings
     // land beside them, one per flow row.
@@ -179,9 +194,42 @@ fn s3_root_ingests_queries_and_resumes() {
     assert_eq!(train["run"]["units_run"], 1, "{train}");
     let embed: serde_json::Value =
         serde_json::from_str(&ok(flowret_s3(port, &["embed", "--root", root, "--json"]))).unwrap();
-    assert_eq!(embed["rows_written"], 18, "{embed}");
+    assert_eq!(embed["rows_written"], 27, "{embed}");
     let csv = ok(flowret_s3(port, &["sql", "--root", root, "--format", "csv", "SELECT count(*) AS n FROM embeddings e JOIN flows f USING (dataset, split, episode_id, step)"]));
-    assert_eq!(csv, "n\n18\n");
+    assert_eq!(csv, "n\n27\n");
+
+    // Retrieval reads the bucket's embeddings and frames and writes its manifest there.
+    let r: serde_json::Value = serde_json::from_str(&ok(flowret_s3(
+        port,
+        &[
+            "retrieve",
+            "--root",
+            root,
+            "--target",
+            "tgt",
+            "--prior",
+            "droid",
+            "--delta",
+            "0.5",
+            "--min-flow",
+            "0",
+            "--json",
+        ],
+    )))
+    .unwrap();
+    assert_eq!(r["summary"]["retrieved"], 9, "{r}");
+    let csv = ok(flowret_s3(
+        port,
+        &[
+            "sql",
+            "--root",
+            root,
+            "--format",
+            "csv",
+            "SELECT role, count(*) AS n FROM manifest GROUP BY role ORDER BY role",
+        ],
+    ));
+    assert_eq!(csv, "role,n\nretrieved,9\ntarget,9\n");
 
     let status: serde_json::Value =
         serde_json::from_str(&ok(flowret_s3(port, &["status", "--root", root, "--json"]))).unwrap();
@@ -191,8 +239,8 @@ fn s3_root_ingests_queries_and_resumes() {
         .iter()
         .find(|s| s["stage"] == "ingest")
         .unwrap();
-    assert_eq!(ingest["done"], 2);
-    assert_eq!(ingest["rows"], 18);
+    assert_eq!(ingest["done"], 3);
+    assert_eq!(ingest["rows"], 27);
 
     // Credentials never appear in what flowret prints.
     let bad = flowret_s3(port, &["sql", "--root", root, "SELECT nope FROM frames"]);
