@@ -44,18 +44,28 @@ use super::vectors;
 
 /// Registers every function of this module in `ctx`.
 pub fn register(ctx: &SessionContext) {
+    register_with_pool(ctx, None);
+}
+
+/// Registers every function of this module in `ctx`, the kernel running on `pool` (`None`: the
+/// caller's rayon pool, rayon's global one from DataFusion's threads). A job's `--threads`
+/// bounds its retrieval through this.
+pub fn register_with_pool(ctx: &SessionContext, pool: Option<Arc<rayon::ThreadPool>>) {
     for output in [
         NearestOutput::Distance,
         NearestOutput::Index,
         NearestOutput::Match,
     ] {
-        ctx.register_udf(ScalarUDF::new_from_impl(NearestL2::new(output)));
+        ctx.register_udf(ScalarUDF::new_from_impl(NearestL2::new(
+            output,
+            pool.clone(),
+        )));
     }
     for kind in [VectorOpKind::Sub, VectorOpKind::Concat] {
         ctx.register_udf(ScalarUDF::new_from_impl(VectorOp::new(kind)));
     }
     ctx.register_udf(ScalarUDF::new_from_impl(L2Distance::new()));
-    ctx.register_udtf("knn", Arc::new(KnnFunction));
+    ctx.register_udtf("knn", Arc::new(KnnFunction { pool }));
 }
 
 fn is_vector_type(t: &DataType) -> bool {
@@ -105,14 +115,24 @@ struct NearestL2 {
     /// The last target set packed, with the array it came from (kept alive so its address
     /// identifies it): a scalar subquery's value is the same array for every batch.
     cache: Mutex<Option<(ArrayRef, Arc<TargetSet>)>>,
+    pool: Option<Arc<rayon::ThreadPool>>,
+}
+
+/// Runs `f` on `pool`, or on the caller's rayon pool.
+fn on_pool<T: Send>(pool: &Option<Arc<rayon::ThreadPool>>, f: impl FnOnce() -> T + Send) -> T {
+    match pool {
+        Some(p) => p.install(f),
+        None => f(),
+    }
 }
 
 impl NearestL2 {
-    fn new(output: NearestOutput) -> Self {
+    fn new(output: NearestOutput, pool: Option<Arc<rayon::ThreadPool>>) -> Self {
         NearestL2 {
             output,
             signature: Signature::any(2, Volatility::Immutable),
             cache: Mutex::new(None),
+            pool,
         }
     }
 
@@ -225,7 +245,8 @@ impl ScalarUDFImpl for NearestL2 {
         let nearest = if v.rows == 0 {
             vec![]
         } else {
-            kernel::nearest(&v.values, &targets).map_err(|e| df_err(name, e))?
+            on_pool(&self.pool, || kernel::nearest(&v.values, &targets))
+                .map_err(|e| df_err(name, e))?
         };
         let out: ArrayRef = match self.output {
             NearestOutput::Distance => Arc::new(Float32Array::from_iter_values(
@@ -424,7 +445,9 @@ impl ScalarUDFImpl for VectorOp {
 
 /// The `knn(prior, target, k [, column])` table function.
 #[derive(Debug)]
-struct KnnFunction;
+struct KnnFunction {
+    pool: Option<Arc<rayon::ThreadPool>>,
+}
 
 /// Number of `knn` arguments without / with the optional column.
 const KNN_ARGS: std::ops::RangeInclusive<usize> = 3..=4;
@@ -490,6 +513,7 @@ impl TableFunctionImpl for KnnFunction {
             k,
             column,
             schema,
+            pool: self.pool.clone(),
         }))
     }
 }
@@ -533,6 +557,7 @@ struct KnnTable {
     k: usize,
     column: String,
     schema: SchemaRef,
+    pool: Option<Arc<rayon::ThreadPool>>,
 }
 
 /// A query's rows as one batch.
@@ -566,7 +591,8 @@ impl KnnTable {
                 );
             }
             let set = TargetSet::new(&tv.values, tv.dim).map_err(|e| df_err("knn", e))?;
-            let lists = kernel::knn(&pv.values, &set, self.k).map_err(|e| df_err("knn", e))?;
+            let lists = on_pool(&self.pool, || kernel::knn(&pv.values, &set, self.k))
+                .map_err(|e| df_err("knn", e))?;
             for (j, list) in lists.iter().enumerate() {
                 for (r, n) in list.iter().enumerate() {
                     t_index.push(j as u32);

@@ -427,6 +427,20 @@ impl RetrieveStage {
         let (ctx, _warnings) = sql::session(&self.root, ledger)
             .await
             .map_err(|e| e.to_string())?;
+        // The job's thread count bounds the query: as many DataFusion partitions, and the
+        // kernel on a pool of that size rather than rayon's global one. (This future is driven
+        // by `block_on` on the engine's worker, so the current pool is the job's.)
+        let threads = rayon::current_num_threads();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .map_err(|e| e.to_string())?;
+        crate::retrieval::udf::register_with_pool(&ctx, Some(Arc::new(pool)));
+        ctx.sql(&format!(
+            "SET datafusion.execution.target_partitions = {threads}"
+        ))
+        .await
+        .map_err(|e| e.to_string())?;
         let statements = datafusion::sql::parser::DFParser::parse_sql(&self.sql)
             .map_err(|e| format!("{}: {e}", self.sql_source))?;
         let n = statements.len();
