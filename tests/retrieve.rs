@@ -293,6 +293,12 @@ fn bad_requests_name_what_is_wrong_and_write_nothing() {
     );
     fails(
         &[
+            "retrieve", "--root", r, "--target", "tgt", "--prior", "typo",
+        ],
+        "no data for prior dataset typo",
+    );
+    fails(
+        &[
             "retrieve", "--root", r, "--target", "tgt", "--prior", "pri", "--model", "feedbeef",
         ],
         "feedbeef",

@@ -388,15 +388,36 @@ impl RetrieveStage {
                 }
             }
         }
-        if !inputs
-            .iter()
-            .any(|i| i.path.contains(&format!("dataset={}/", opts.target)))
-        {
-            return bad(format!(
-                "{}: no data for target dataset {}",
-                root.display(),
-                opts.target
-            ));
+        // Every named dataset must have what the method reads: a typo in a prior's name would
+        // otherwise retrieve from nothing without a word.
+        let has = |table: &str, d: &str| {
+            inputs
+                .iter()
+                .any(|i| i.path.starts_with(table) && i.path.contains(&format!("dataset={d}/")))
+        };
+        for d in std::iter::once(&opts.target).chain(&opts.priors) {
+            let role = if *d == opts.target { "target" } else { "prior" };
+            if !has(layout::FRAMES, d) {
+                return bad(format!(
+                    "{}: no data for {role} dataset {d}",
+                    root.display()
+                ));
+            }
+            match &model_id {
+                Some(m) if !has(layout::EMBEDDINGS, d) => {
+                    return bad(format!(
+                        "{}: model {m} has no embeddings of {role} dataset {d} (run flowret embed --model {m})",
+                        root.display()
+                    ))
+                }
+                None if !has(layout::FLOWS, d) => {
+                    return bad(format!(
+                        "{}: {role} dataset {d} has no flows (run flowret flow): ProprioRetrieval takes k from them",
+                        root.display()
+                    ))
+                }
+                _ => {}
+            }
         }
         Ok(RetrieveStage {
             root: root.clone(),
