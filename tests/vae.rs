@@ -128,7 +128,8 @@ fn killed_training_resumes_to_the_same_model_and_a_rerun_is_a_no_op() {
 fn killed_embedding_resumes_to_identical_files() {
     let tmp = tempfile::tempdir().unwrap();
     let a = tmp.path().join("a");
-    add_flow_dataset(&a, tmp.path(), "synth", 6, 5, 2);
+    // Large enough (1,440 rows) that the embedding outlives the poll below.
+    add_flow_dataset(&a, tmp.path(), "synth", 6, 20, 2);
     train(&a, &["--steps", "20"]);
     let b = tmp.path().join("b");
     std::fs::create_dir_all(&b).unwrap();
@@ -139,15 +140,30 @@ fn killed_embedding_resumes_to_identical_files() {
         &a,
         "SELECT (SELECT count(*) FROM flows) AS flows, (SELECT count(*) FROM embeddings) AS z",
     );
-    assert_eq!(rows, "flows,z\n360,360\n", "one embedding per flow row");
+    assert_eq!(rows, "flows,z\n1440,1440\n", "one embedding per flow row");
 
     let args: Vec<String> = ["embed", "--root", b.to_str().unwrap(), "--threads", "1"]
         .iter()
         .map(|s| s.to_string())
         .collect();
-    kill_once(&args, Duration::from_secs(120), || {
-        !parquet_files(&b.join("embeddings")).is_empty()
-    });
+    // Killed once a unit's ledger record exists (its output may be committed a moment before
+    // the record, and such a unit is rightly redone), so at least one unit is skipped after.
+    let records = |root: &Path| {
+        let mut n = 0;
+        let mut stack = vec![root.join("_jobs/embed")];
+        while let Some(d) = stack.pop() {
+            for e in std::fs::read_dir(d).into_iter().flatten().flatten() {
+                let p = e.path();
+                if p.is_dir() && !p.ends_with("_plans") {
+                    stack.push(p);
+                } else if p.extension().is_some_and(|x| x == "json") {
+                    n += 1;
+                }
+            }
+        }
+        n
+    };
+    kill_once(&args, Duration::from_secs(120), || records(&b) >= 1);
     let resumed = embed(&b, &["--threads", "2"]);
     assert!(resumed["units_skipped"].as_u64().unwrap() >= 1, "{resumed}");
     assert_eq!(hashes(&a.join("embeddings")), hashes(&b.join("embeddings")));
