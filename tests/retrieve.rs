@@ -14,25 +14,15 @@ fn root_with_embeddings(work: &Path) -> std::path::PathBuf {
     let root = work.join("root");
     add_flow_dataset(&root, work, "tgt", 1, 4, 11);
     add_flow_dataset(&root, work, "pri", 2, 4, 12);
-    run_ok(&[
+    let mut train = vec![
         "train-vae",
         "--root",
         root.to_str().unwrap(),
         "--steps",
         "20",
-        "--batch",
-        "8",
-        "--channels",
-        "4,8",
-        "--latent",
-        "4",
-        "--pool",
-        "2",
-        "--eval-every",
-        "10",
-        "--val-fraction",
-        "0.3",
-    ]);
+    ];
+    train.extend_from_slice(TINY_VAE);
+    run_ok(&train);
     run_ok(&["embed", "--root", root.to_str().unwrap()]);
     root
 }

@@ -9,25 +9,9 @@ use std::time::Duration;
 
 use common::*;
 
-/// A tiny network so tests train in seconds: 16x16 inputs (32x32 flows pooled by 2).
-const TINY: &[&str] = &[
-    "--batch",
-    "8",
-    "--channels",
-    "4,8",
-    "--latent",
-    "4",
-    "--pool",
-    "2",
-    "--eval-every",
-    "10",
-    "--val-fraction",
-    "0.3",
-];
-
 fn train(root: &Path, extra: &[&str]) -> serde_json::Value {
     let mut args = vec!["train-vae", "--root", root.to_str().unwrap(), "--json"];
-    args.extend_from_slice(TINY);
+    args.extend_from_slice(TINY_VAE);
     args.extend_from_slice(extra);
     serde_json::from_slice(&run_ok(&args).stdout).expect("train-vae --json prints JSON")
 }
@@ -90,7 +74,7 @@ fn killed_training_resumes_to_the_same_model_and_a_rerun_is_a_no_op() {
         .iter()
         .map(|s| s.to_string())
         .collect();
-    args.extend(TINY.iter().chain(&opts).map(|s| s.to_string()));
+    args.extend(TINY_VAE.iter().chain(&opts).map(|s| s.to_string()));
     kill_once(&args, Duration::from_secs(120), || checkpoint_exists(&b));
     assert!(
         !b.join(format!("models/{model}")).exists(),

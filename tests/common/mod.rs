@@ -314,3 +314,20 @@ pub fn add_flow_dataset(
         "2",
     ]);
 }
+
+/// `train-vae` options for a tiny network so tests train in seconds: 16x16 inputs (the 32x32
+/// flows of [`add_flow_dataset`] pooled by 2).
+pub const TINY_VAE: &[&str] = &[
+    "--batch",
+    "8",
+    "--channels",
+    "4,8",
+    "--latent",
+    "4",
+    "--pool",
+    "2",
+    "--eval-every",
+    "10",
+    "--val-fraction",
+    "0.3",
+];
