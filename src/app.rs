@@ -338,11 +338,14 @@ pub fn format_retrieve(r: &RetrieveReport) -> String {
     let mut out = format_run(&r.run);
     if let Some(s) = &r.summary {
         out.push_str(&format!(
-            "run {}: {} of {} candidate prior frames retrieved (delta {}, eta {}), {} target frames; per dataset: {}\nmanifest: retrievals/{}/manifest.parquet (SQL table manifest), summary: retrievals/{}/summary.json; query {:.2}s\n",
+            "run {}: {} of {} candidate prior frames retrieved ({}, eta {}), {} target frames; per dataset: {}\nmanifest: retrievals/{}/manifest.parquet (SQL table manifest), summary: retrievals/{}/summary.json; query {:.2}s\n",
             s.run,
             s.retrieved,
             s.n_prior.map_or("?".into(), |n| n.to_string()),
-            s.delta,
+            match s.strategy {
+                crate::stages::retrieve::Strategy::TopDelta => format!("delta {}", s.delta),
+                crate::stages::retrieve::Strategy::Knn => format!("{} per target frame", s.k),
+            },
             s.eta.map_or("-".into(), |e| format!("{e:.4}")),
             s.n_target,
             s.retrieved_per_dataset

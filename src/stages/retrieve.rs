@@ -41,6 +41,8 @@ pub const FLOW_SQL: &str = include_str!("../../pipelines/retrieve_flow.sql");
 pub const FLOW_KNN_SQL: &str = include_str!("../../pipelines/retrieve_flow_knn.sql");
 /// ProprioRetrieval.
 pub const PROPRIO_SQL: &str = include_str!("../../pipelines/retrieve_proprio.sql");
+/// ProprioRetrieval's k-NN variant.
+pub const PROPRIO_KNN_SQL: &str = include_str!("../../pipelines/retrieve_proprio_knn.sql");
 
 /// Errors setting up a retrieval run.
 #[derive(Debug, thiserror::Error)]
@@ -334,11 +336,10 @@ impl RetrieveStage {
                 PROPRIO_SQL.to_string(),
                 "pipelines/retrieve_proprio.sql".into(),
             ),
-            (None, Method::Proprio, Strategy::Knn) => {
-                return bad(
-                    "--method proprio --strategy knn has no built-in SQL; give --sql FILE".into(),
-                )
-            }
+            (None, Method::Proprio, Strategy::Knn) => (
+                PROPRIO_KNN_SQL.to_string(),
+                "pipelines/retrieve_proprio_knn.sql".into(),
+            ),
         };
         let params = BTreeMap::from([
             ("run", literal(&run)),
@@ -681,7 +682,7 @@ mod tests {
             "k",
         ];
         let p: BTreeMap<&str, String> = names.iter().map(|n| (*n, "1".to_string())).collect();
-        for sql in [FLOW_SQL, FLOW_KNN_SQL, PROPRIO_SQL] {
+        for sql in [FLOW_SQL, FLOW_KNN_SQL, PROPRIO_SQL, PROPRIO_KNN_SQL] {
             bind(sql, "built-in", &p).unwrap();
             datafusion::sql::parser::DFParser::parse_sql(&bind(sql, "built-in", &p).unwrap())
                 .unwrap();

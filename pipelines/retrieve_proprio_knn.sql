@@ -1,0 +1,57 @@
+-- ProprioRetrieval, k-NN variant: each target frame retrieves the k prior frames whose
+-- proprioceptive feature (state_t, ee_pos_{t+k} - ee_pos_t) is nearest its own. Run by
+-- `flowret retrieve --method proprio --strategy knn`. Parameters as in retrieve_flow.sql;
+-- {{k}} is the neighbours per target frame ({{model}} and {{delta_ppm}} are not used).
+
+-- One feature per frame that has a flow: state at t, end-effector motion from t to t + k.
+CREATE VIEW proprio AS
+SELECT f.dataset, f.split, f.episode_id, f.step, fl.k_effective,
+       vector_concat(f.state, vector_sub(g.ee_pos, f.ee_pos)) AS z
+FROM frames f
+JOIN flows fl
+  ON fl.dataset = f.dataset AND fl.split = f.split AND fl.episode_id = f.episode_id
+ AND fl.step = f.step
+JOIN frames g
+  ON g.dataset = f.dataset AND g.split = f.split AND g.episode_id = f.episode_id
+ AND g.step = f.step + fl.k_effective
+WHERE fl.max_magnitude >= CAST({{min_flow}} AS REAL);
+
+CREATE VIEW target_frames AS SELECT * FROM proprio WHERE dataset = {{target}};
+CREATE VIEW prior_frames AS SELECT * FROM proprio WHERE dataset IN ({{priors}});
+
+WITH
+nn AS (
+  -- Both queries ordered by the frame key: among equally near frames the earlier row wins,
+  -- so the order makes the result deterministic.
+  SELECT * FROM knn('SELECT dataset, split, episode_id, step, k_effective, z FROM prior_frames
+                     ORDER BY dataset, split, episode_id, step',
+                    'SELECT episode_id, step, z FROM target_frames
+                     ORDER BY dataset, split, episode_id, step', {{k}})
+),
+-- A prior frame near several target frames is retrieved once, at its smallest distance.
+best AS (
+  SELECT prior_dataset AS dataset, prior_split AS split, prior_episode_id AS episode_id,
+         prior_step AS step, prior_k_effective AS k_effective, min(distance) AS distance,
+         first_value(target_episode_id ORDER BY distance, target_episode_id, target_step)
+           AS target_episode_id,
+         first_value(target_step ORDER BY distance, target_episode_id, target_step) AS target_step
+  FROM nn
+  GROUP BY prior_dataset, prior_split, prior_episode_id, prior_step, prior_k_effective
+),
+rows AS (
+  SELECT 'retrieved' AS role, dataset, split, episode_id, step, k_effective, distance,
+         row_number() OVER (ORDER BY distance, dataset, split, episode_id, step) AS rank,
+         target_episode_id, target_step
+  FROM best
+  UNION ALL
+  SELECT 'target', dataset, split, episode_id, step, k_effective, NULL, NULL, NULL, NULL
+  FROM target_frames
+)
+SELECT {{run}} AS run, {{method}} AS method, x.role, x.dataset, x.split, x.episode_id, x.step,
+       x.step + x.k_effective AS window_end, f.episode_len, x.distance, x.rank,
+       x.target_episode_id, x.target_step
+FROM rows x
+JOIN frames f
+  ON f.dataset = x.dataset AND f.split = x.split AND f.episode_id = x.episode_id
+ AND f.step = x.step
+ORDER BY x.role DESC, x.rank, x.dataset, x.split, x.episode_id, x.step;
