@@ -31,6 +31,10 @@ use crate::store::{layout, Root};
 pub const STAGE: &str = "retrieve";
 /// Bumped when the same SQL and inputs give a different manifest.
 pub const RETRIEVE_OUTPUT_VERSION: u32 = 1;
+/// DataFusion batch size for a retrieval: 4x its default of 8,192 rows, so the kernel sees
+/// larger blocks and the sorts merge fewer runs (measured on `flowret bench retrieve`'s query:
+/// 2.95 s at 32,768 rows against 3.1 - 3.2 s at 8,192 and 3.1 s at 65,536).
+pub const RETRIEVE_BATCH_ROWS: usize = 32_768;
 /// Delta is bound in parts per million so `ceil(delta * N)` is exact integer arithmetic.
 pub const DELTA_SCALE: f64 = 1e6;
 /// The paper's small-motion threshold (the research code's 1 px on the largest flow).
@@ -458,11 +462,14 @@ impl RetrieveStage {
             .build()
             .map_err(|e| e.to_string())?;
         crate::retrieval::udf::register_with_pool(&ctx, Some(Arc::new(pool)));
-        ctx.sql(&format!(
-            "SET datafusion.execution.target_partitions = {threads}"
-        ))
-        .await
-        .map_err(|e| e.to_string())?;
+        for setting in [
+            format!("datafusion.execution.target_partitions = {threads}"),
+            format!("datafusion.execution.batch_size = {RETRIEVE_BATCH_ROWS}"),
+        ] {
+            ctx.sql(&format!("SET {setting}"))
+                .await
+                .map_err(|e| e.to_string())?;
+        }
         let statements = datafusion::sql::parser::DFParser::parse_sql(&self.sql)
             .map_err(|e| format!("{}: {e}", self.sql_source))?;
         let n = statements.len();
