@@ -383,18 +383,15 @@ pub fn flow_vis(
 ) -> Result<(u32, u32), AppError> {
     use arrow::array::AsArray;
     let root = Root::open(root)?;
-    let ledger = sql::ledger_tables(&root)?;
-    let lit = |s: &str| format!("'{}'", s.replace('\'', "''"));
     let vis_err = AppError::FlowVis;
-    let ctx = crate::store::runtime()
-        .block_on(async { Ok::<_, sql::SqlError>(sql::session(&root, ledger).await?.0) })?;
+    let (ctx, _) = sql::open_session(&root)?;
     let batches = crate::store::runtime().block_on(sql::query(
         &ctx,
         &format!(
             "SELECT camera, k_effective, width, height, flow FROM flows \
              WHERE dataset = {} AND episode_id = {} AND step = {step}",
-            lit(dataset),
-            lit(episode_id)
+            sql::literal(dataset),
+            sql::literal(episode_id)
         ),
     ))?;
     let row = batches.iter().find(|b| b.num_rows() > 0).ok_or_else(|| {
@@ -443,8 +440,8 @@ pub fn flow_vis(
         &ctx,
         &format!(
             "SELECT step, \"{camera}\" FROM frames WHERE dataset = {} AND episode_id = {} AND step IN ({step}, {}) ORDER BY step",
-            lit(dataset),
-            lit(episode_id),
+            sql::literal(dataset),
+            sql::literal(episode_id),
             step + gap
         ),
     ))?;
@@ -512,14 +509,9 @@ pub fn sql(
     query: &str,
     format: OutputFormat,
 ) -> Result<(String, Vec<String>), AppError> {
-    let root = Root::open(root)?;
-    let ledger = sql::ledger_tables(&root)?;
-    let out = crate::store::runtime().block_on(async {
-        let (ctx, warnings) = sql::session(&root, ledger).await?;
-        let batches = sql::query(&ctx, query).await?;
-        Ok::<_, sql::SqlError>((sql::format(&batches, format)?, warnings))
-    })?;
-    Ok(out)
+    let (ctx, warnings) = sql::open_session(&Root::open(root)?)?;
+    let batches = crate::store::runtime().block_on(sql::query(&ctx, query))?;
+    Ok((sql::format(&batches, format)?, warnings))
 }
 
 /// Runs one SQL query and writes its result to `out` (Parquet, or the text of `format`);
@@ -530,14 +522,12 @@ pub fn sql_to_file(
     format: OutputFormat,
     out: &std::path::Path,
 ) -> Result<(u64, Vec<String>), AppError> {
-    let root = Root::open(root)?;
-    let ledger = sql::ledger_tables(&root)?;
-    let (batches, schema, warnings) = crate::store::runtime().block_on(async {
-        let (ctx, warnings) = sql::session(&root, ledger).await?;
+    let (ctx, warnings) = sql::open_session(&Root::open(root)?)?;
+    let (batches, schema) = crate::store::runtime().block_on(async {
         let df = ctx.sql(query).await.map_err(sql::SqlError::from)?;
         let schema: arrow::datatypes::SchemaRef = Arc::new(df.schema().as_arrow().clone());
         let batches = df.collect().await.map_err(sql::SqlError::from)?;
-        Ok::<_, sql::SqlError>((batches, schema, warnings))
+        Ok::<_, sql::SqlError>((batches, schema))
     })?;
     let rows = batches.iter().map(|b| b.num_rows() as u64).sum();
     if format == OutputFormat::Parquet {
@@ -557,10 +547,8 @@ pub fn sql_to_file(
 /// runs once a line ends with `;`; `\q` (or end of input) quits, `\d` lists the tables.
 pub fn sql_prompt(root: &str, format: OutputFormat) -> Result<(), AppError> {
     use rustyline::error::ReadlineError;
-    let root = Root::open(root)?;
-    let ledger = sql::ledger_tables(&root)?;
     let rt = crate::store::runtime();
-    let (ctx, warnings) = rt.block_on(sql::session(&root, ledger))?;
+    let (ctx, warnings) = sql::open_session(&Root::open(root)?)?;
     for w in warnings {
         eprintln!("warning: {w}");
     }

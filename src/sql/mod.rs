@@ -367,8 +367,9 @@ async fn register_partitioned(
 }
 
 /// The ledger as two tables, `jobs` (one row per unit record) and `job_errors` (one row per
-/// quarantined record). Synchronous: read before a [`session`] is built.
-pub fn ledger_tables(root: &Root) -> Result<LedgerTables, SqlError> {
+/// quarantined record), and the retrieval summaries. Synchronous: read before a [`session`] is
+/// built.
+fn ledger_tables(root: &Root) -> Result<LedgerTables, SqlError> {
     let mut stage = vec![];
     let mut unit = vec![];
     let mut status = vec![];
@@ -527,15 +528,16 @@ fn retrieval_summaries(root: &Root) -> Result<RecordBatch, SqlError> {
 
 /// The tables read before a session is built (the ledger's and the retrieval summaries), see
 /// [`ledger_tables`].
-pub struct LedgerTables {
-    pub jobs: RecordBatch,
-    pub errors: RecordBatch,
-    pub retrievals: RecordBatch,
+struct LedgerTables {
+    jobs: RecordBatch,
+    errors: RecordBatch,
+    retrievals: RecordBatch,
 }
 
 /// A DataFusion session over the root with every table registered (`ledger` from
-/// [`ledger_tables`]). Returns the warnings collected while reconciling dataset schemas.
-pub async fn session(
+/// [`ledger_tables`]; synchronous callers use [`open_session`]). Returns the warnings collected
+/// while reconciling dataset schemas.
+async fn session(
     root: &Root,
     ledger: LedgerTables,
 ) -> Result<(SessionContext, Vec<String>), SqlError> {
@@ -612,6 +614,18 @@ pub async fn session(
         Arc::new(MemTable::try_new(errors.schema(), vec![vec![errors]])?),
     )?;
     Ok((ctx, warnings))
+}
+
+/// A session over `root` for synchronous callers: the tables read before the session (whose
+/// store calls block, so they may not run inside the runtime), then [`session`] on the runtime.
+pub fn open_session(root: &Root) -> Result<(SessionContext, Vec<String>), SqlError> {
+    let ledger = ledger_tables(root)?;
+    crate::store::runtime().block_on(session(root, ledger))
+}
+
+/// `s` as an SQL string literal (single quotes doubled).
+pub fn literal(s: &str) -> String {
+    format!("'{}'", s.replace('\'', "''"))
 }
 
 /// Runs one query and collects its result.

@@ -221,11 +221,6 @@ pub fn summaries(root: &Root) -> Result<Vec<RetrievalSummary>, crate::store::Sto
     Ok(out)
 }
 
-/// An SQL string literal.
-fn literal(s: &str) -> String {
-    format!("'{}'", s.replace('\'', "''"))
-}
-
 /// Replaces every `{{name}}` of `template` by its value; unknown names are errors.
 pub fn bind(
     template: &str,
@@ -346,15 +341,15 @@ impl RetrieveStage {
             ),
         };
         let params = BTreeMap::from([
-            ("run", literal(&run)),
-            ("method", literal(opts.method.name())),
-            ("model", literal(model_id.as_deref().unwrap_or(""))),
-            ("target", literal(&opts.target)),
+            ("run", sql::literal(&run)),
+            ("method", sql::literal(opts.method.name())),
+            ("model", sql::literal(model_id.as_deref().unwrap_or(""))),
+            ("target", sql::literal(&opts.target)),
             (
                 "priors",
                 opts.priors
                     .iter()
-                    .map(|p| literal(p))
+                    .map(|p| sql::literal(p))
                     .collect::<Vec<_>>()
                     .join(", "),
             ),
@@ -448,11 +443,8 @@ impl RetrieveStage {
 
     async fn query(
         &self,
-        ledger: sql::LedgerTables,
+        ctx: &datafusion::prelude::SessionContext,
     ) -> Result<(Vec<RecordBatch>, Option<u64>, u64), String> {
-        let (ctx, _warnings) = sql::session(&self.root, ledger)
-            .await
-            .map_err(|e| e.to_string())?;
         // The job's thread count bounds the query: as many DataFusion partitions, and the
         // kernel on a pool of that size rather than rayon's global one. (This future is driven
         // by `block_on` on the engine's worker, so the current pool is the job's.)
@@ -461,7 +453,7 @@ impl RetrieveStage {
             .num_threads(threads)
             .build()
             .map_err(|e| e.to_string())?;
-        crate::retrieval::udf::register_with_pool(&ctx, Some(Arc::new(pool)));
+        crate::retrieval::udf::register_with_pool(ctx, Some(Arc::new(pool)));
         for setting in [
             format!("datafusion.execution.target_partitions = {threads}"),
             format!("datafusion.execution.batch_size = {RETRIEVE_BATCH_ROWS}"),
@@ -618,9 +610,9 @@ impl Stage for RetrieveStage {
 
     fn run_unit(&self, _unit: &UnitSpec, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
         let t = Instant::now();
-        // Read before the session: the ledger and summaries use blocking store calls.
-        let ledger = sql::ledger_tables(&self.root).map_err(|e| e.to_string())?;
-        let (batches, n_prior, n_target) = crate::store::runtime().block_on(self.query(ledger))?;
+        let (session, _warnings) = sql::open_session(&self.root).map_err(|e| e.to_string())?;
+        let (batches, n_prior, n_target) =
+            crate::store::runtime().block_on(self.query(&session))?;
         let manifest = self.conform(&batches)?;
         let query_seconds = t.elapsed().as_secs_f64();
         if ctx.aborted() {
@@ -667,7 +659,7 @@ mod tests {
 
     #[test]
     fn binding_quotes_literals_and_refuses_unknown_names() {
-        let p = BTreeMap::from([("target", literal("o'brien")), ("k", "3".to_string())]);
+        let p = BTreeMap::from([("target", sql::literal("o'brien")), ("k", "3".to_string())]);
         assert_eq!(
             bind("a {{target}} b {{ k }}", "f.sql", &p).unwrap(),
             "a 'o''brien' b 3"
