@@ -24,6 +24,8 @@ pub enum AppError {
     #[error("sql prompt: {0}")]
     Prompt(String),
     #[error(transparent)]
+    Write(#[from] crate::store::parquet::WriteError),
+    #[error(transparent)]
     Store(#[from] crate::store::StoreError),
     #[error(transparent)]
     Ingest(#[from] crate::stages::ingest::IngestError),
@@ -531,7 +533,7 @@ pub fn sql_to_file(
     })?;
     let rows = batches.iter().map(|b| b.num_rows() as u64).sum();
     if format == OutputFormat::Parquet {
-        sql::write_parquet(&batches, schema, out)?;
+        crate::store::parquet::write_local_file(out, &schema, &batches)?;
     } else {
         let text = sql::format(&batches, format)?;
         std::fs::write(out, text).map_err(|source| AppError::Output {

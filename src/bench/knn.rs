@@ -20,8 +20,7 @@ use serde::Serialize;
 use super::BenchError;
 use crate::retrieval::kernel::{self, Isa, TargetSet};
 use crate::retrieval::vectors;
-use crate::store::parquet::TableWriter;
-use crate::store::Root;
+use crate::store::parquet::write_local_file;
 
 /// What to measure.
 #[derive(Debug, Clone)]
@@ -134,11 +133,6 @@ fn write_distances(path: &Path, result: &[kernel::Nearest]) -> Result<(), BenchE
         .filter(|p| !p.as_os_str().is_empty())
         .unwrap_or(Path::new("."));
     std::fs::create_dir_all(parent).map_err(|e| failed(format!("{}: {e}", parent.display())))?;
-    let root = Root::open(&parent.display().to_string()).map_err(failed)?;
-    let name = path
-        .file_name()
-        .and_then(|n| n.to_str())
-        .ok_or_else(|| failed(format!("{}: not a file name", path.display())))?;
     let schema = Arc::new(Schema::new(vec![
         Field::new("distance", DataType::Float32, false),
         Field::new("target", DataType::UInt32, false),
@@ -155,9 +149,7 @@ fn write_distances(path: &Path, result: &[kernel::Nearest]) -> Result<(), BenchE
         ],
     )
     .map_err(failed)?;
-    let mut w = TableWriter::create(&root, name, &schema).map_err(failed)?;
-    w.write_row_group(&batch).map_err(failed)?;
-    w.commit().map_err(failed)?;
+    write_local_file(path, &schema, &[batch]).map_err(failed)?;
     Ok(())
 }
 

@@ -73,44 +73,6 @@ pub enum OutputFormat {
     Parquet,
 }
 
-/// Writes query results to a local Parquet file, atomically (a staged file renamed into
-/// place), so a failed write never leaves a partial file at `path`.
-pub fn write_parquet(
-    batches: &[RecordBatch],
-    schema: SchemaRef,
-    path: &std::path::Path,
-) -> Result<u64, SqlError> {
-    let fail = |problem: String| SqlError::Format {
-        format: "parquet".into(),
-        problem: format!("{}: {problem}", path.display()),
-    };
-    let name = path
-        .file_name()
-        .and_then(|n| n.to_str())
-        .ok_or_else(|| fail("not a file name".into()))?;
-    let staged = path.with_file_name(format!(
-        ".{name}{}{}",
-        layout::STAGING_INFIX,
-        std::process::id()
-    ));
-    let file = std::fs::File::create(&staged).map_err(|e| fail(e.to_string()))?;
-    let props = crate::store::parquet::writer_properties(&schema);
-    let mut w = parquet::arrow::ArrowWriter::try_new(file, schema, Some(props))
-        .map_err(|e| fail(e.to_string()))?;
-    let mut rows = 0;
-    for b in batches {
-        w.write(b).map_err(|e| fail(e.to_string()))?;
-        rows += b.num_rows() as u64;
-    }
-    let result = w.close().map_err(|e| fail(e.to_string()));
-    if let Err(e) = result {
-        let _ = std::fs::remove_file(&staged);
-        return Err(e);
-    }
-    std::fs::rename(&staged, path).map_err(|e| fail(e.to_string()))?;
-    Ok(rows)
-}
-
 /// Merges two datasets' versions of a column; `None` when they cannot share one column.
 /// Integers widen to Int64, mixed numbers to Float64, lists of different widths or element
 /// types to `List` of the merged element.

@@ -142,6 +142,42 @@ pub fn writer_properties(schema: &Schema) -> WriterProperties {
     b.build()
 }
 
+/// Writes `batches` as one Parquet file (one row group) at a local `path`, through a staged
+/// file like every table file, so a failed write leaves nothing at `path`. The folder must
+/// exist. Returns rows and bytes written.
+pub fn write_local_file(
+    path: &std::path::Path,
+    schema: &std::sync::Arc<Schema>,
+    batches: &[RecordBatch],
+) -> Result<(u64, u64), WriteError> {
+    let display = path.display().to_string();
+    let folder = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(std::path::Path::new("."));
+    // Root::open would create a missing folder; an output path names an existing one.
+    std::fs::metadata(folder).map_err(|source| StoreError::Io {
+        path: folder.display().to_string(),
+        source,
+    })?;
+    let name = path
+        .file_name()
+        .and_then(|n| n.to_str())
+        .ok_or_else(|| StoreError::Io {
+            path: display.clone(),
+            source: std::io::Error::new(std::io::ErrorKind::InvalidInput, "not a file name"),
+        })?;
+    let batch =
+        arrow::compute::concat_batches(schema, batches).map_err(|e| WriteError::Parquet {
+            path: display.clone(),
+            source: ParquetError::ArrowError(e.to_string()),
+        })?;
+    let root = Root::open(&folder.display().to_string())?;
+    let mut w = TableWriter::create(&root, name, schema)?;
+    w.write_row_group(&batch)?;
+    w.commit()
+}
+
 /// A Parquet file being written to a staged file; visible only after [`TableWriter::commit`].
 pub struct TableWriter {
     rel: String,
