@@ -61,10 +61,13 @@ pub fn register_with_pool(ctx: &SessionContext, pool: Option<Arc<rayon::ThreadPo
             pool.clone(),
         )));
     }
-    for kind in [VectorOpKind::Sub, VectorOpKind::Concat] {
+    for kind in [
+        VectorOpKind::Sub,
+        VectorOpKind::Concat,
+        VectorOpKind::Distance,
+    ] {
         ctx.register_udf(ScalarUDF::new_from_impl(VectorOp::new(kind)));
     }
-    ctx.register_udf(ScalarUDF::new_from_impl(L2Distance::new()));
     ctx.register_udtf("knn", Arc::new(KnnFunction { pool }));
 }
 
@@ -272,73 +275,16 @@ impl ScalarUDFImpl for NearestL2 {
     }
 }
 
-/// `l2_distance(a, b)`.
-#[derive(Debug, PartialEq, Eq, Hash)]
-struct L2Distance {
-    signature: Signature,
-}
-
-impl L2Distance {
-    fn new() -> Self {
-        L2Distance {
-            signature: Signature::any(2, Volatility::Immutable),
-        }
-    }
-}
-
-impl ScalarUDFImpl for L2Distance {
-    fn name(&self) -> &str {
-        "l2_distance"
-    }
-
-    fn signature(&self) -> &Signature {
-        &self.signature
-    }
-
-    fn return_type(&self, arg_types: &[DataType]) -> Result<DataType> {
-        for t in arg_types {
-            if !is_vector_type(t) {
-                return plan_err!("l2_distance: arguments must be vectors, got {t}");
-            }
-        }
-        Ok(DataType::Float32)
-    }
-
-    fn invoke_with_args(&self, args: ScalarFunctionArgs) -> Result<ColumnarValue> {
-        let n = args.number_rows;
-        let side = |c: &ColumnarValue| -> Result<(ArrayRef, bool)> {
-            Ok(match c {
-                ColumnarValue::Scalar(s) => (s.to_array()?, true),
-                ColumnarValue::Array(a) => (a.clone(), false),
-            })
-        };
-        let (a, a_const) = side(&args.args[0])?;
-        let (b, b_const) = side(&args.args[1])?;
-        let va = vectors::vectors("a", a.as_ref()).map_err(|e| df_err("l2_distance", e))?;
-        let vb = vectors::vectors("b", b.as_ref()).map_err(|e| df_err("l2_distance", e))?;
-        if va.dim != vb.dim {
-            return exec_err!("l2_distance: vectors of {} and {} elements", va.dim, vb.dim);
-        }
-        let d = va.dim;
-        fn row<'v>(v: &'v vectors::Vectors, constant: bool, i: usize, d: usize) -> &'v [f32] {
-            let i = if constant { 0 } else { i };
-            &v.values[i * d..(i + 1) * d]
-        }
-        let out = Float32Array::from_iter_values(
-            (0..n).map(|i| kernel::l2(row(&va, a_const, i, d), row(&vb, b_const, i, d))),
-        );
-        Ok(ColumnarValue::Array(Arc::new(out)))
-    }
-}
-
-/// Which element-wise vector function.
+/// Which two-vector function.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 enum VectorOpKind {
     Sub,
     Concat,
+    Distance,
 }
 
-/// `vector_sub(a, b)` / `vector_concat(a, b)`.
+/// `vector_sub(a, b)`, `vector_concat(a, b)` and `l2_distance(a, b)`: row by row over two
+/// vector arguments, either of which may be a constant.
 #[derive(Debug, PartialEq, Eq, Hash)]
 struct VectorOp {
     kind: VectorOpKind,
@@ -361,11 +307,20 @@ fn list_width(t: &DataType) -> Option<usize> {
     }
 }
 
+/// `FixedSizeList<Float32, width>`, what the vector functions return.
+fn vector_of(width: usize) -> DataType {
+    DataType::FixedSizeList(
+        Arc::new(Field::new_list_field(DataType::Float32, true)),
+        width as i32,
+    )
+}
+
 impl ScalarUDFImpl for VectorOp {
     fn name(&self) -> &str {
         match self.kind {
             VectorOpKind::Sub => "vector_sub",
             VectorOpKind::Concat => "vector_concat",
+            VectorOpKind::Distance => "l2_distance",
         }
     }
 
@@ -382,57 +337,59 @@ impl ScalarUDFImpl for VectorOp {
             }
             widths.push(list_width(t));
         }
-        let item = Arc::new(Field::new_list_field(DataType::Float32, true));
         Ok(match (self.kind, widths[0], widths[1]) {
+            (VectorOpKind::Distance, _, _) => DataType::Float32,
             (VectorOpKind::Sub, Some(a), Some(b)) if a != b => {
                 return plan_err!("{name}: vectors of {a} and {b} elements")
             }
-            (VectorOpKind::Sub, Some(a), _) | (VectorOpKind::Sub, _, Some(a)) => {
-                DataType::FixedSizeList(item, a as i32)
-            }
-            (VectorOpKind::Concat, Some(a), Some(b)) => {
-                DataType::FixedSizeList(item, (a + b) as i32)
-            }
-            _ => DataType::List(item),
+            (VectorOpKind::Sub, Some(a), _) | (VectorOpKind::Sub, _, Some(a)) => vector_of(a),
+            (VectorOpKind::Concat, Some(a), Some(b)) => vector_of(a + b),
+            _ => DataType::List(Arc::new(Field::new_list_field(DataType::Float32, true))),
         })
     }
 
     fn invoke_with_args(&self, args: ScalarFunctionArgs) -> Result<ColumnarValue> {
         let name = self.name();
         let n = args.number_rows;
-        let a = args.args[0].to_array(n)?;
-        let b = args.args[1].to_array(n)?;
+        // A constant argument stays one row, read for every output row.
+        let operand = |c: &ColumnarValue| -> Result<(ArrayRef, bool)> {
+            Ok(match c {
+                ColumnarValue::Scalar(s) => (s.to_array()?, true),
+                ColumnarValue::Array(a) => (a.clone(), false),
+            })
+        };
+        let (a, a_const) = operand(&args.args[0])?;
+        let (b, b_const) = operand(&args.args[1])?;
         let va = vectors::vectors("a", a.as_ref()).map_err(|e| df_err(name, e))?;
         let vb = vectors::vectors("b", b.as_ref()).map_err(|e| df_err(name, e))?;
         let (da, db) = (va.dim, vb.dim);
-        let mut out = Vec::with_capacity(n * (da + db));
-        for i in 0..n {
-            let (x, y) = (
-                &va.values[i * da..(i + 1) * da],
-                &vb.values[i * db..(i + 1) * db],
-            );
-            match self.kind {
-                VectorOpKind::Sub => {
-                    if da != db {
-                        return exec_err!("{name}: row {i}: vectors of {da} and {db} elements");
-                    }
-                    out.extend(x.iter().zip(y).map(|(p, q)| p - q));
-                }
-                VectorOpKind::Concat => {
-                    out.extend_from_slice(x);
-                    out.extend_from_slice(y);
-                }
-            }
+        if self.kind != VectorOpKind::Concat && da != db {
+            return exec_err!("{name}: vectors of {da} and {db} elements");
         }
-        let width = match self.kind {
-            VectorOpKind::Sub => da,
-            VectorOpKind::Concat => da + db,
+        fn row<'v>(v: &'v vectors::Vectors, constant: bool, i: usize) -> &'v [f32] {
+            let i = if constant { 0 } else { i };
+            &v.values[i * v.dim..(i + 1) * v.dim]
+        }
+        let rows = (0..n).map(|i| (row(&va, a_const, i), row(&vb, b_const, i)));
+        let (values, width): (Vec<f32>, usize) = match self.kind {
+            VectorOpKind::Distance => {
+                let d = Float32Array::from_iter_values(rows.map(|(x, y)| kernel::l2(x, y)));
+                return Ok(ColumnarValue::Array(Arc::new(d)));
+            }
+            VectorOpKind::Sub => (
+                rows.flat_map(|(x, y)| x.iter().zip(y).map(|(p, q)| p - q))
+                    .collect(),
+                da,
+            ),
+            VectorOpKind::Concat => (
+                rows.flat_map(|(x, y)| x.iter().chain(y).copied()).collect(),
+                da + db,
+            ),
         };
-        let item = Arc::new(Field::new_list_field(DataType::Float32, true));
         let fsl = arrow::array::FixedSizeListArray::try_new(
-            item,
+            Arc::new(Field::new_list_field(DataType::Float32, true)),
             width as i32,
-            Arc::new(Float32Array::from(out)),
+            Arc::new(Float32Array::from(values)),
             None,
         )?;
         let result: ArrayRef = match args.return_type() {
