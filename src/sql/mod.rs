@@ -224,8 +224,7 @@ async fn table_schemas(
         })?;
     let mut files: Vec<(String, ObjectPath, u64)> = metas
         .into_iter()
-        .filter(|m| m.location.as_ref().ends_with(".parquet"))
-        .filter(|m| !m.location.filename().unwrap_or("").starts_with(['.', '_']))
+        .filter(|m| layout::is_table_file(m.location.filename().unwrap_or("")))
         .filter_map(|m| {
             let rel: Vec<String> = m
                 .location

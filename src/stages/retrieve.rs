@@ -361,62 +361,49 @@ impl RetrieveStage {
             ("k", opts.k.to_string()),
         ]);
         let sql = bind(&template, &source, &params)?;
+        // The files the SQL reads are the unit's inputs. Every named dataset must have what
+        // the method reads: a typo in a prior's name would otherwise retrieve from nothing
+        // without a word.
         let mut inputs = Vec::new();
-        let mut folders = vec![];
-        for d in std::iter::once(&opts.target).chain(&opts.priors) {
-            folders.push(format!("{}/dataset={d}", layout::FRAMES));
-            folders.push(format!("{}/dataset={d}", layout::FLOWS));
-            if let Some(m) = &model_id {
-                folders.push(format!("{}/model={m}/dataset={d}", layout::EMBEDDINGS));
-            }
-        }
-        for f in folders {
-            for o in root.list(&f)? {
-                if o.rel.ends_with(".parquet")
-                    && !o
-                        .rel
-                        .rsplit('/')
-                        .next()
-                        .unwrap_or("")
-                        .starts_with(['.', '_'])
-                {
-                    inputs.push(InputFingerprint {
-                        path: o.rel,
-                        size: o.size,
-                        version: o.version,
-                    });
-                }
-            }
-        }
-        // Every named dataset must have what the method reads: a typo in a prior's name would
-        // otherwise retrieve from nothing without a word.
-        let has = |table: &str, d: &str| {
-            inputs
-                .iter()
-                .any(|i| i.path.starts_with(table) && i.path.contains(&format!("dataset={d}/")))
-        };
+        let at = root.display();
         for d in std::iter::once(&opts.target).chain(&opts.priors) {
             let role = if *d == opts.target { "target" } else { "prior" };
-            if !has(layout::FRAMES, d) {
-                return bad(format!(
-                    "{}: no data for {role} dataset {d}",
-                    root.display()
-                ));
-            }
+            // (table folder, the error when it has no file for `d`: `None` if optional).
+            let mut tables = vec![(
+                layout::FRAMES.to_string(),
+                Some(format!("{at}: no data for {role} dataset {d}")),
+            )];
             match &model_id {
-                Some(m) if !has(layout::EMBEDDINGS, d) => {
-                    return bad(format!(
-                        "{}: model {m} has no embeddings of {role} dataset {d} (run flowret embed --model {m})",
-                        root.display()
-                    ))
+                Some(m) => tables.extend([
+                    (layout::FLOWS.to_string(), None),
+                    (
+                        format!("{}/model={m}", layout::EMBEDDINGS),
+                        Some(format!(
+                            "{at}: model {m} has no embeddings of {role} dataset {d} (run flowret embed --model {m})"
+                        )),
+                    ),
+                ]),
+                None => tables.push((
+                    layout::FLOWS.to_string(),
+                    Some(format!(
+                        "{at}: {role} dataset {d} has no flows (run flowret flow): ProprioRetrieval takes k from them"
+                    )),
+                )),
+            }
+            for (folder, missing) in tables {
+                let before = inputs.len();
+                for o in root.list(&format!("{folder}/dataset={d}"))? {
+                    if layout::is_table_file(o.rel.rsplit('/').next().unwrap_or("")) {
+                        inputs.push(InputFingerprint {
+                            path: o.rel,
+                            size: o.size,
+                            version: o.version,
+                        });
+                    }
                 }
-                None if !has(layout::FLOWS, d) => {
-                    return bad(format!(
-                        "{}: {role} dataset {d} has no flows (run flowret flow): ProprioRetrieval takes k from them",
-                        root.display()
-                    ))
+                if let Some(message) = missing.filter(|_| inputs.len() == before) {
+                    return bad(message);
                 }
-                _ => {}
             }
         }
         Ok(RetrieveStage {

@@ -30,6 +30,13 @@ pub fn staging_pid(file_name: &str) -> Option<u32> {
     tail.split('-').next()?.parse().ok()
 }
 
+/// True for the files of a table folder: Parquet, neither staged (`.`) nor private (`_`) —
+/// what readers (DataFusion, DuckDB, pyarrow) read, so what a stage that reads the table must
+/// fingerprint.
+pub fn is_table_file(file_name: &str) -> bool {
+    file_name.ends_with(".parquet") && !file_name.starts_with(['.', '_'])
+}
+
 /// True for names a dataset (partition value) may take: letters, digits, `_`, `-`, `.`, not
 /// starting with `.` or `_` (which readers treat as hidden).
 pub fn valid_dataset_name(name: &str) -> bool {
