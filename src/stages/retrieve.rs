@@ -517,7 +517,7 @@ impl RetrieveStage {
             };
             cols.push(col);
         }
-        let role = cols[2].as_string::<i32>();
+        let role = cols[schema.index_of("role").expect("manifest has a role")].as_string::<i32>();
         if let Some(i) = (0..rows).find(|&i| !matches!(role.value(i), "target" | "retrieved")) {
             return Err(format!(
                 "{}: row {i} has role {:?}; roles are 'target' and 'retrieved'",
@@ -529,9 +529,11 @@ impl RetrieveStage {
     }
 
     fn summarize(&self, m: &RecordBatch, n_prior: Option<u64>, n_target: u64) -> RetrievalSummary {
-        let role = m.column(2).as_string::<i32>();
-        let dataset = m.column(3).as_string::<i32>();
-        let distance = m.column(9).as_primitive::<arrow::datatypes::Float32Type>();
+        // The manifest's own schema (`conform`), so the columns are there.
+        let col = |name: &str| m.column_by_name(name).expect("manifest column");
+        let role = col("role").as_string::<i32>();
+        let dataset = col("dataset").as_string::<i32>();
+        let distance = col("distance").as_primitive::<arrow::datatypes::Float32Type>();
         let mut per = BTreeMap::new();
         let mut eta: Option<f32> = None;
         let mut retrieved = 0;
