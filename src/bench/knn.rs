@@ -72,29 +72,13 @@ fn failed(e: impl std::fmt::Display) -> BenchError {
     BenchError::Failed(e.to_string())
 }
 
-fn last_json_line(text: &str) -> Result<serde_json::Value, BenchError> {
-    let line = text
-        .lines()
-        .rev()
-        .find(|l| l.starts_with('{'))
-        .unwrap_or("");
-    serde_json::from_str(line).map_err(|e| failed(format!("peer output is not JSON: {e}: {text}")))
-}
-
 fn run_peer(python: &str, script: &Path, args: &[String]) -> Result<serde_json::Value, BenchError> {
     let out = Command::new(python)
         .arg(script)
         .args(args)
         .output()
         .map_err(|e| failed(format!("{python} {}: {e}", script.display())))?;
-    if !out.status.success() {
-        return Err(failed(format!(
-            "{} failed: {}",
-            script.display(),
-            String::from_utf8_lossy(&out.stderr)
-        )));
-    }
-    last_json_line(&String::from_utf8_lossy(&out.stdout))
+    super::peer_json(script, &out)
 }
 
 /// Reads a `.npy` file of little-endian float32 (what the peer's `--out` writes).

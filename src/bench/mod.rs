@@ -6,6 +6,33 @@ pub mod knn;
 pub mod retrieve;
 pub mod vae;
 
+/// The JSON object a peer script printed last on its standard output, once it has succeeded
+/// (the peers print one object per run on its own line, after whatever their frameworks log).
+fn peer_json(
+    script: &std::path::Path,
+    out: &std::process::Output,
+) -> Result<serde_json::Value, BenchError> {
+    if !out.status.success() {
+        return Err(BenchError::Failed(format!(
+            "{} failed: {}",
+            script.display(),
+            String::from_utf8_lossy(&out.stderr)
+        )));
+    }
+    let text = String::from_utf8_lossy(&out.stdout);
+    let line = text
+        .lines()
+        .rev()
+        .find(|l| l.starts_with('{'))
+        .unwrap_or("");
+    serde_json::from_str(line).map_err(|e| {
+        BenchError::Failed(format!(
+            "{}: output is not JSON: {e}: {text}",
+            script.display()
+        ))
+    })
+}
+
 /// Errors of a benchmark.
 #[derive(Debug, thiserror::Error)]
 pub enum BenchError {

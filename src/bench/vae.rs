@@ -155,22 +155,7 @@ fn peer(
         .stderr(Stdio::piped())
         .output()
         .map_err(|e| BenchError::Failed(format!("{python} {}: {e}", script.display())))?;
-    if !out.status.success() {
-        return Err(BenchError::Failed(format!(
-            "{} failed: {}",
-            script.display(),
-            String::from_utf8_lossy(&out.stderr)
-        )));
-    }
-    let text = String::from_utf8_lossy(&out.stdout);
-    let line = text
-        .lines()
-        .rev()
-        .find(|l| l.starts_with('{'))
-        .unwrap_or("");
-    let v: serde_json::Value = serde_json::from_str(line).map_err(|e| {
-        BenchError::Failed(format!("{}: output is not JSON: {e}", script.display()))
-    })?;
+    let v = super::peer_json(script, &out)?;
     Ok((
         v["train_samples_per_s"].as_f64().unwrap_or(0.0),
         v["encode_frames_per_s"].as_f64().unwrap_or(0.0),
