@@ -165,26 +165,21 @@ fn write_dataset(
     Ok(())
 }
 
-fn build_root(
-    dir: &Path,
-    prior: &[f32],
-    target: &[f32],
-    d: usize,
-) -> Result<(Root, String), BenchError> {
+/// Builds the synthetic root in `dir` once (an unfinished one is rebuilt); returns its model id.
+fn build_root(dir: &Path, prior: &[f32], target: &[f32], d: usize) -> Result<String, BenchError> {
     let done = dir.join("_bench_root_complete");
-    let root = Root::open(&dir.display().to_string()).map_err(failed)?;
     let vae = crate::model::vae::Vae::new(super::vae::config(64, d), 0).map_err(failed)?;
     let model = crate::model::store::model_id(&vae).map_err(failed)?;
     if done.exists() {
-        return Ok((root, model));
+        return Ok(model);
     }
     let _ = std::fs::remove_dir_all(dir);
-    std::fs::create_dir_all(dir).map_err(|e| failed(format!("{}: {e}", dir.display())))?;
+    let root = Root::open(&dir.display().to_string()).map_err(failed)?;
     crate::model::store::write_weights(&root, &vae).map_err(failed)?;
     write_dataset(&root, &model, "bench_prior", prior, d)?;
     write_dataset(&root, &model, "bench_target", target, d)?;
     std::fs::write(&done, b"").map_err(|e| failed(format!("{}: {e}", done.display())))?;
-    Ok((root, model))
+    Ok(model)
 }
 
 /// Runs the benchmark.
@@ -194,7 +189,7 @@ pub fn run(o: &RetrieveBenchOptions) -> Result<RetrieveBenchReport, BenchError> 
     let (target, _) = vectors::read_parquet(&target_path, &o.data.column).map_err(failed)?;
     let (n, m) = (prior.len() / d, target.len() / d);
     let dir = o.root_dir.join(format!("n{n}-m{m}-d{d}"));
-    let (root, model) = build_root(&dir, &prior, &target, d)?;
+    let model = build_root(&dir, &prior, &target, d)?;
     let mut kernel_seconds = f64::INFINITY;
     for _ in 0..o.repeat.max(1) {
         let t = Instant::now();
@@ -236,7 +231,6 @@ pub fn run(o: &RetrieveBenchOptions) -> Result<RetrieveBenchReport, BenchError> 
         query_seconds = query_seconds.min(s.query_seconds);
         retrieved = s.retrieved;
     }
-    let _ = root;
     Ok(RetrieveBenchReport {
         n,
         m,
