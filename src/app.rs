@@ -677,6 +677,9 @@ pub fn demo(root: &str) -> Result<String, AppError> {
     let file = std::path::Path::new("pipelines/demo.toml");
     let pipeline = crate::pipeline::Pipeline::parse(crate::pipeline::DEMO_PIPELINE, file)?;
     let mut out = crate::pipeline::run(&pipeline, file, Some(root))?;
+    // One session for every query below: each would otherwise list the root and read every
+    // file's footer again.
+    let (ctx, _) = sql::open_session(&Root::open(root)?)?;
     for q in [
         "SELECT dataset, \"steps/label_role\" AS role, count(DISTINCT episode_id) AS episodes, count(*) AS frames, min(episode_len) AS min_len, max(episode_len) AS max_len FROM frames GROUP BY 1, 2 ORDER BY 1, 2",
         "SELECT \"steps/label_role\" AS role, \"steps/label_phase\" AS phase, count(*) AS frames FROM frames GROUP BY 1, 2 ORDER BY 1, 2",
@@ -687,7 +690,8 @@ pub fn demo(root: &str) -> Result<String, AppError> {
         DEMO_RETRIEVAL_SHARE_SQL,
     ] {
         out.push_str(&format!("\n> {q}\n"));
-        out.push_str(&sql(root, q, OutputFormat::Table)?.0);
+        let batches = crate::store::runtime().block_on(sql::query(&ctx, q))?;
+        out.push_str(&sql::format(&batches, OutputFormat::Table)?);
     }
     out.push('\n');
     out.push_str(&format_status(root, &status(root)?));
