@@ -263,20 +263,32 @@ pub fn train_vae(
 pub fn format_train(r: &TrainReport) -> String {
     let mut out = format_run(&r.run);
     if let Some(m) = &r.model {
+        let (w, h) = (m.config.input_size().1, m.config.input_size().0);
+        let (source, unit) = match &m.config.input {
+            crate::model::vae::VaeInput::Flow => (
+                format!(
+                    "{w}x{h} from {}x{} flows",
+                    m.config.flow_width, m.config.flow_height
+                ),
+                " px²",
+            ),
+            crate::model::vae::VaeInput::ImageAction {
+                camera, action_dim, ..
+            } => (
+                format!("{w}x{h} {camera} pictures and {action_dim} action values"),
+                "",
+            ),
+        };
         out.push_str(&format!(
-            "model {} ({} parameters, {} MFLOP forward per sample, input {}x{} from {}x{} flows): final train loss {:.5}",
+            "model {} ({} parameters, {} MFLOP forward per sample, input {source}): final train loss {:.5}",
             m.model_id,
             m.parameters,
             m.forward_flops_per_sample / 1_000_000,
-            m.config.input_size().1,
-            m.config.input_size().0,
-            m.config.flow_width,
-            m.config.flow_height,
             m.final_train_loss
         ));
         if let (Some(v), Some(b)) = (m.val_mse_px2, m.baseline_mse_px2) {
             out.push_str(&format!(
-                "; validation MSE {v:.4} px² vs {b:.4} px² for the mean field ({:.1}% of it) over {} rows",
+                "; validation MSE {v:.4}{unit} vs {b:.4}{unit} for the mean input ({:.1}% of it) over {} rows",
                 100.0 * v / b,
                 m.validation_rows
             ));
@@ -289,15 +301,17 @@ pub fn format_train(r: &TrainReport) -> String {
     out
 }
 
-/// Embeds flows with a model (`None`: the latest trained).
+/// Embeds flows (or frames) with a model (`None`: the latest trained of `kind`, flow by
+/// default).
 pub fn embed(
     root: &str,
     model: Option<&str>,
+    kind: Option<crate::model::vae::InputKind>,
     datasets: &[String],
     job: &JobSettings,
 ) -> Result<RunSummary, AppError> {
     let root = Root::open(root)?.with_fsync(job.fsync);
-    let stage = crate::stages::embed::EmbedStage::new(&root, model, datasets)?;
+    let stage = crate::stages::embed::EmbedStage::new(&root, model, kind, datasets)?;
     Ok(job::run(&root, &stage, &job.run_options()?)?)
 }
 
@@ -344,9 +358,10 @@ pub fn format_retrieve(r: &RetrieveReport) -> String {
             s.run,
             s.retrieved,
             s.n_prior.map_or("?".into(), |n| n.to_string()),
-            match s.strategy {
-                crate::stages::retrieve::Strategy::TopDelta => format!("delta {}", s.delta),
-                crate::stages::retrieve::Strategy::Knn => format!("{} per target frame", s.k),
+            match (s.threshold, s.strategy) {
+                (Some(t), _) => format!("normalised score >= {t}"),
+                (None, crate::stages::retrieve::Strategy::TopDelta) => format!("delta {}", s.delta),
+                (None, crate::stages::retrieve::Strategy::Knn) => format!("{} per target frame", s.k),
             },
             s.eta.map_or("-".into(), |e| format!("{e:.4}")),
             s.n_target,

@@ -73,58 +73,14 @@ enum Command {
         #[command(flatten)]
         job: JobArgs,
     },
-    /// Train the motion VAE on the flows table (checkpointed: a killed run resumes).
+    /// Train the motion VAE on the flows table, or Behavior Retrieval's image-action VAE on
+    /// the frames table (checkpointed: a killed run resumes).
     TrainVae {
         /// Dataset root: a local folder or file://, s3://, gs://, az:// URL.
         #[arg(long)]
         root: String,
-        /// Datasets to train on (repeatable; default: every dataset with flows).
-        #[arg(long)]
-        dataset: Vec<String>,
-        #[arg(long, default_value_t = 1000)]
-        steps: u64,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        #[arg(long, default_value_t = 64)]
-        batch: usize,
-        #[arg(long, value_enum, default_value_t = flowret::model::vae::Arch::Small)]
-        arch: flowret::model::vae::Arch,
-        /// Latent dimension D of the embedding.
-        #[arg(long, default_value_t = 64)]
-        latent: usize,
-        /// Encoder widths, comma-separated (default 32,64,128,256; the decoder mirrors them).
-        #[arg(long, value_delimiter = ',')]
-        channels: Option<Vec<usize>>,
-        /// Average-pooling factor from stored flows to the model input (default: down to 64 px).
-        #[arg(long)]
-        pool: Option<usize>,
-        /// Multiplier of flow values before the encoder (default: 1 / RMS of training flows).
-        #[arg(long)]
-        input_scale: Option<f32>,
-        #[arg(long, default_value_t = 3e-4)]
-        lr: f64,
-        /// Linear warm-up steps (default: 5% of --steps, at most 2000).
-        #[arg(long)]
-        warmup_steps: Option<u64>,
-        /// Decoupled weight decay (AdamW; 0 = Adam).
-        #[arg(long, default_value_t = 0.0)]
-        weight_decay: f64,
-        /// KL weight.
-        #[arg(long, default_value_t = flowret::model::vae::DEFAULT_BETA)]
-        beta: f64,
-        #[arg(long, default_value_t = 100)]
-        checkpoint_every: u64,
-        #[arg(long, default_value_t = 100)]
-        eval_every: u64,
-        /// Share of episodes held out for validation.
-        #[arg(long, default_value_t = 0.1)]
-        val_fraction: f64,
-        /// Most validation rows evaluated.
-        #[arg(long, default_value_t = 2048)]
-        val_rows: usize,
-        /// Memory for buffered training rows, MiB.
-        #[arg(long, default_value_t = 512)]
-        buffer_mib: usize,
+        #[command(flatten)]
+        options: flowret::stages::train_vae::TrainVaeOptions,
         /// Threads (default: every core).
         #[arg(long)]
         threads: Option<usize>,
@@ -137,10 +93,14 @@ enum Command {
     Embed {
         #[arg(long)]
         root: String,
-        /// Model id (default: the latest trained).
+        /// Model id (default: the latest trained of --input).
         #[arg(long)]
         model: Option<String>,
-        /// Datasets to embed (repeatable; default: every dataset with flows).
+        /// Without --model: embed with the latest model of this input kind.
+        #[arg(long, value_enum)]
+        input: Option<flowret::model::vae::InputKind>,
+        /// Datasets to embed (repeatable; default: every dataset with flows, or frames for
+        /// image-action models).
         #[arg(long)]
         dataset: Vec<String>,
         #[command(flatten)]
@@ -542,48 +502,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::TrainVae {
             root,
-            dataset,
-            steps,
-            seed,
-            batch,
-            arch,
-            latent,
-            channels,
-            pool,
-            input_scale,
-            lr,
-            warmup_steps,
-            weight_decay,
-            beta,
-            checkpoint_every,
-            eval_every,
-            val_fraction,
-            val_rows,
-            buffer_mib,
+            options,
             threads,
             fsync,
             json,
         } => {
-            let options = flowret::stages::train_vae::TrainVaeOptions {
-                datasets: dataset,
-                steps,
-                seed,
-                batch,
-                arch,
-                latent,
-                channels,
-                pool,
-                input_scale,
-                lr,
-                warmup_steps,
-                weight_decay,
-                beta,
-                checkpoint_every,
-                eval_every,
-                val_fraction,
-                val_rows,
-                buffer_mib,
-            };
             // One unit: a failed training is the command's failure.
             let settings = app::JobSettings {
                 threads,
@@ -602,11 +525,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Embed {
             root,
             model,
+            input,
             dataset,
             job,
         } => {
             let json = job.json;
-            let run = app::embed(&root, model.as_deref(), &dataset, &job.settings())?;
+            let run = app::embed(&root, model.as_deref(), input, &dataset, &job.settings())?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&run)?);
             } else {

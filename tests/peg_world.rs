@@ -147,6 +147,15 @@ fn demo_runs_and_a_second_run_does_no_work() {
     );
     let share: f64 = share.lines().nth(1).unwrap().parse().unwrap();
     assert!(share > 0.6, "useful share after the grasp {share}");
+    // Behavior Retrieval ran on its own image-action model and kept its score cut.
+    let br: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(root.join("retrievals/br-peg_target/summary.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(br["threshold"], 0.85);
+    assert_ne!(br["model_id"].as_str(), Some(id));
+    let kept = br["retrieved"].as_u64().unwrap();
+    assert!(kept > 0 && kept < br["n_prior"].as_u64().unwrap(), "{br}");
     assert!(first.contains("| useful_share |"), "{first}");
     let second =
         String::from_utf8(run_ok(&["demo", "--root", root.to_str().unwrap()]).stdout).unwrap();

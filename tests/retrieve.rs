@@ -340,3 +340,138 @@ fn bad_requests_name_what_is_wrong_and_write_nothing() {
                 .is_none()
     );
 }
+
+#[test]
+fn behavior_retrieval_keeps_the_prior_frames_above_the_normalised_score_cut() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = root_with_embeddings(tmp.path());
+    let r = root.to_str().unwrap();
+    let flow_model = serde_json::from_slice::<serde_json::Value>(
+        &run_ok(&[
+            "retrieve", "--root", r, "--target", "tgt", "--prior", "pri", "--json",
+        ])
+        .stdout,
+    )
+    .unwrap()["summary"]["model_id"]
+        .clone();
+    // Without an image-action model, br says what to train; a cut outside [0, 1] is refused.
+    let none = run(&[
+        "retrieve", "--root", r, "--target", "tgt", "--prior", "pri", "--method", "br",
+    ]);
+    let msg = String::from_utf8_lossy(&none.stderr);
+    assert!(
+        !none.status.success() && msg.contains("train-vae --input image-action"),
+        "{msg}"
+    );
+    let cut = run(&[
+        "retrieve",
+        "--root",
+        r,
+        "--target",
+        "tgt",
+        "--prior",
+        "pri",
+        "--method",
+        "br",
+        "--threshold",
+        "1.5",
+    ]);
+    assert!(String::from_utf8_lossy(&cut.stderr).contains("--threshold 1.5"));
+    // Behavior Retrieval's VAE over (picture, action) pairs of the frames table.
+    let mut train = vec![
+        "train-vae",
+        "--root",
+        r,
+        "--input",
+        "image-action",
+        "--image-side",
+        "16",
+        "--steps",
+        "20",
+        "--json",
+    ];
+    train.extend(TINY_VAE.iter().filter(|a| !["--pool", "2"].contains(a)));
+    let trained: serde_json::Value = serde_json::from_slice(&run_ok(&train).stdout).unwrap();
+    let model = trained["model"]["model_id"].as_str().unwrap().to_string();
+    assert_eq!(trained["model"]["config"]["input"]["kind"], "image-action");
+    let embedded: serde_json::Value = serde_json::from_slice(
+        &run_ok(&["embed", "--root", r, "--input", "image-action", "--json"]).stdout,
+    )
+    .unwrap();
+    let frames: u64 = scalar(&root, "SELECT count(*) FROM frames")
+        .parse()
+        .unwrap();
+    assert_eq!(embedded["rows_written"], frames, "one embedding per frame");
+    // Frames have no flow: NULL flow columns, the camera the flows are of (the primary one).
+    let camera = scalar(&root, "SELECT DISTINCT camera FROM flows");
+    assert_eq!(
+        scalar(
+            &root,
+            &format!("SELECT count(*) FROM embeddings WHERE model = '{model}' AND k_effective IS NULL AND camera = '{camera}'")
+        ),
+        frames.to_string()
+    );
+    // The flow model stays the default of flow retrieval and embedding.
+    let again = retrieve(&root, &["--run", "flow-again"]);
+    assert_eq!(again["summary"]["model_id"], flow_model);
+    let out = retrieve(
+        &root,
+        &["--method", "br", "--threshold", "0.6", "--run", "br"],
+    );
+    let s = &out["summary"];
+    assert_eq!(s["model_id"], model.as_str());
+    assert_eq!(s["threshold"], 0.6);
+    assert_eq!(
+        scalar(&root, "SELECT threshold FROM retrievals WHERE run = 'br'"),
+        "0.6"
+    );
+    assert_eq!(
+        s["n_prior"],
+        scalar(&root, "SELECT count(*) FROM frames WHERE dataset = 'pri'")
+            .parse::<u64>()
+            .unwrap()
+    );
+    // Brute force: concat(mu, action), every pair's distance, the prior's min-max bounds.
+    let brute = format!(
+        "WITH f AS (SELECT e.dataset, e.episode_id, e.step, vector_concat(e.z, fr.action) AS x \
+         FROM embeddings e JOIN frames fr ON fr.dataset = e.dataset AND fr.episode_id = e.episode_id AND fr.step = e.step \
+         WHERE e.model = '{model}'), \
+         d AS (SELECT p.episode_id, p.step, min(l2_distance(p.x, t.x)) AS dmin FROM f p CROSS JOIN f t \
+         WHERE p.dataset = 'pri' AND t.dataset = 'tgt' GROUP BY 1, 2), \
+         b AS (SELECT min(dmin) AS lo, max(dmin) AS hi FROM d) "
+    );
+    let want: u64 = scalar(
+        &root,
+        &format!("{brute} SELECT count(*) FROM d, b WHERE (hi - dmin) / (hi - lo) >= 0.6"),
+    )
+    .parse()
+    .unwrap();
+    assert!(want > 0 && want < s["n_prior"].as_u64().unwrap(), "{want}");
+    assert_eq!(s["retrieved"], want);
+    let err: f64 = scalar(
+        &root,
+        &format!(
+            "{brute} SELECT max(abs(m.distance - d.dmin) / greatest(d.dmin, 1e-6)) FROM manifest m \
+             JOIN d ON m.episode_id = d.episode_id AND m.step = d.step WHERE m.run = 'br' AND m.role = 'retrieved'"
+        ),
+    )
+    .parse()
+    .unwrap();
+    assert!(err < 1e-5, "relative distance error {err}");
+    assert_eq!(
+        scalar(&root, "SELECT count(DISTINCT method) || method FROM manifest WHERE run = 'br' GROUP BY method"),
+        "1br"
+    );
+    // A flow model is not an image-action model.
+    let flow_id = flow_model.as_str().unwrap();
+    let bad = run(&[
+        "retrieve", "--root", r, "--target", "tgt", "--prior", "pri", "--method", "br", "--model",
+        flow_id,
+    ]);
+    assert!(!bad.status.success());
+    let msg = String::from_utf8_lossy(&bad.stderr);
+    assert!(
+        msg.contains(flow_id) && msg.contains("image-action"),
+        "{msg}"
+    );
+}

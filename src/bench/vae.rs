@@ -62,6 +62,7 @@ pub struct VaeBenchReport {
 /// The peer's network at `size` x `size` input with `latent` dimensions.
 pub(super) fn config(size: usize, latent: usize) -> VaeConfig {
     VaeConfig {
+        input: crate::model::vae::VaeInput::Flow,
         arch: Arch::Small,
         flow_height: size,
         flow_width: size,

@@ -1,6 +1,8 @@
 //! Trained models in a dataset root: `models/<model-id>/model.safetensors` (weights, with the
 //! config in the file's metadata) beside `model.json` (config and training summary), and the
-//! pointer `models/latest.json` naming the model the last finished training produced.
+//! pointers `models/latest.json` and `models/latest-image-action.json` naming the model the
+//! last finished training of each input kind produced (flow and image-action models serve
+//! different retrieval methods, so one never replaces the other as the default).
 //!
 //! The model id is the first 16 hex digits of SHA-256 over the config JSON and every
 //! parameter's name, shape and little-endian bytes: the same weights and config give the same
@@ -13,7 +15,7 @@ use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use super::vae::{Vae, VaeConfig};
+use super::vae::{InputKind, Vae, VaeConfig};
 use super::ModelError;
 use crate::store::{Root, StoreError};
 
@@ -32,8 +34,11 @@ pub fn info_path(id: &str) -> String {
     format!("{MODELS}/{id}/model.json")
 }
 
-fn latest_path() -> String {
-    format!("{MODELS}/latest.json")
+fn latest_path(kind: InputKind) -> String {
+    match kind {
+        InputKind::Flow => format!("{MODELS}/latest.json"),
+        other => format!("{MODELS}/latest-{}.json", other.name()),
+    }
 }
 
 /// Errors of the model store.
@@ -53,6 +58,15 @@ pub enum ModelStoreError {
     },
     #[error("{root}: no trained model (run `flowret train-vae` first)")]
     NoModel { root: String },
+    #[error("{root}: no trained {kind} model (run `flowret train-vae --input {kind}` first)")]
+    NoModelOfKind { root: String, kind: &'static str },
+    #[error("{root}: model {id} reads {found} inputs; this needs a {wanted} model")]
+    WrongKind {
+        root: String,
+        id: String,
+        found: &'static str,
+        wanted: &'static str,
+    },
 }
 
 /// The id of a model's weights and config.
@@ -108,10 +122,10 @@ pub fn write_weights(root: &Root, vae: &Vae) -> Result<String, ModelStoreError> 
     Ok(id)
 }
 
-/// Records `id` as the latest trained model.
-pub fn set_latest(root: &Root, id: &str) -> Result<(), ModelStoreError> {
+/// Records `id` as the latest trained model of its input kind.
+pub fn set_latest(root: &Root, id: &str, kind: InputKind) -> Result<(), ModelStoreError> {
     let body = serde_json::json!({ "model_id": id }).to_string();
-    root.write(&latest_path(), Bytes::from(body))?;
+    root.write(&latest_path(kind), Bytes::from(body))?;
     Ok(())
 }
 
@@ -130,23 +144,49 @@ pub fn list_models(root: &Root) -> Result<Vec<String>, ModelStoreError> {
     Ok(ids)
 }
 
-/// The model `id`, or the latest trained one.
+/// The model `id` (of any kind), or the latest trained flow model.
 pub fn resolve(root: &Root, id: Option<&str>) -> Result<String, ModelStoreError> {
-    let available = list_models(root)?;
     match id {
-        Some(id) if available.iter().any(|a| a == id) => Ok(id.to_string()),
-        Some(id) => Err(ModelStoreError::Unknown {
-            root: root.display().to_string(),
-            id: id.to_string(),
-            available,
-        }),
+        Some(_) => resolve_kind(root, id, None),
+        None => resolve_kind(root, None, Some(InputKind::Flow)),
+    }
+}
+
+/// The model `id`, checked to be of `kind` when one is given, or the latest trained model of
+/// `kind` (flow when `None`).
+pub fn resolve_kind(
+    root: &Root,
+    id: Option<&str>,
+    kind: Option<InputKind>,
+) -> Result<String, ModelStoreError> {
+    let available = list_models(root)?;
+    let id = match id {
+        Some(id) if available.iter().any(|a| a == id) => id.to_string(),
+        Some(id) => {
+            return Err(ModelStoreError::Unknown {
+                root: root.display().to_string(),
+                id: id.to_string(),
+                available,
+            })
+        }
         None => {
-            let path = latest_path();
+            let kind = kind.unwrap_or_default();
+            let path = latest_path(kind);
             let Some(bytes) = root.read(&path)? else {
-                return match available.as_slice() {
+                let mut of_kind = Vec::new();
+                for a in &available {
+                    if config_of(root, a)?.input.kind() == kind {
+                        of_kind.push(a.clone());
+                    }
+                }
+                return match of_kind.as_slice() {
                     [only] => Ok(only.clone()),
-                    _ => Err(ModelStoreError::NoModel {
+                    _ if kind == InputKind::Flow => Err(ModelStoreError::NoModel {
                         root: root.display().to_string(),
+                    }),
+                    _ => Err(ModelStoreError::NoModelOfKind {
+                        root: root.display().to_string(),
+                        kind: kind.name(),
                     }),
                 };
             };
@@ -159,9 +199,35 @@ pub fn resolve(root: &Root, id: Option<&str>) -> Result<String, ModelStoreError>
                 path: path.clone(),
                 problem: "no model_id".into(),
             })?;
-            resolve(root, Some(id))
+            return resolve_kind(root, Some(id), Some(kind));
+        }
+    };
+    if let Some(wanted) = kind {
+        let found = config_of(root, &id)?.input.kind();
+        if found != wanted {
+            return Err(ModelStoreError::WrongKind {
+                root: root.display().to_string(),
+                id,
+                found: found.name(),
+                wanted: wanted.name(),
+            });
         }
     }
+    Ok(id)
+}
+
+/// The config of model `id`, from its `model.json` (no weights read).
+pub fn config_of(root: &Root, id: &str) -> Result<VaeConfig, ModelStoreError> {
+    #[derive(Deserialize)]
+    struct Info {
+        config: VaeConfig,
+    }
+    read_info::<Info>(root, id)?
+        .map(|i| i.config)
+        .ok_or_else(|| ModelStoreError::Bad {
+            path: info_path(id),
+            problem: "missing (the model's training summary)".into(),
+        })
 }
 
 /// Loads model `id`, checking that its weights still hash to its id.

@@ -30,6 +30,75 @@ pub const SMALL_CHANNELS: [usize; 4] = [32, 64, 128, 256];
 /// Stride-2 layers of the encoder: model inputs must be divisible by `2^4`.
 pub const DOWNSAMPLING: usize = 16;
 
+/// What a model reads, and so how many channels its input planes have.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(tag = "kind", rename_all = "kebab-case")]
+pub enum VaeInput {
+    /// Optical flow fields from the `flows` table: two planes `(u, v)` in pixels (FlowRetrieval).
+    #[default]
+    Flow,
+    /// Behavior Retrieval's (image, action) pairs from the `frames` table: the RGB picture of
+    /// `camera` resized to the model input, values in `[0, 1]` less 0.5, followed by the action
+    /// broadcast to `action_dim` constant planes, each dimension standardised with the training
+    /// data's mean and standard deviation. The decoder reconstructs every plane, so the latent
+    /// codes what the scene looks like and what the robot does in it.
+    ImageAction {
+        camera: String,
+        action_dim: usize,
+        action_mean: Vec<f32>,
+        action_std: Vec<f32>,
+    },
+}
+
+/// Offset subtracted from `[0, 1]` pixel values, so image planes are centred like flows.
+pub const PIXEL_OFFSET: f32 = 0.5;
+/// Colour planes of an image-action input.
+pub const COLOUR_PLANES: usize = 3;
+
+impl VaeInput {
+    /// True for flow models (the default, left out of stored configs so their ids stay put).
+    pub fn is_flow(&self) -> bool {
+        matches!(self, VaeInput::Flow)
+    }
+
+    /// The name used on the command line and in pipeline files.
+    pub fn kind(&self) -> InputKind {
+        match self {
+            VaeInput::Flow => InputKind::Flow,
+            VaeInput::ImageAction { .. } => InputKind::ImageAction,
+        }
+    }
+
+    /// Planes of one model input.
+    pub fn channels(&self) -> usize {
+        match self {
+            VaeInput::Flow => 2,
+            VaeInput::ImageAction { action_dim, .. } => COLOUR_PLANES + action_dim,
+        }
+    }
+}
+
+/// The kinds of [`VaeInput`], as users name them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum InputKind {
+    /// Optical flow (FlowRetrieval's motion VAE).
+    #[default]
+    Flow,
+    /// (image, action) pairs (Behavior Retrieval's state-action VAE).
+    ImageAction,
+}
+
+impl InputKind {
+    /// The label used in messages and file names.
+    pub fn name(self) -> &'static str {
+        match self {
+            InputKind::Flow => "flow",
+            InputKind::ImageAction => "image-action",
+        }
+    }
+}
+
 /// Network architecture.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
@@ -43,7 +112,11 @@ pub enum Arch {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct VaeConfig {
     pub arch: Arch,
-    /// Resolution of the stored flow fields the model reads (height, width).
+    /// What the model reads (flows unless the stored config says otherwise).
+    #[serde(default, skip_serializing_if = "VaeInput::is_flow")]
+    pub input: VaeInput,
+    /// Resolution of the stored flow fields the model reads (height, width); for image-action
+    /// models, the side the pictures are resized to (with `pool` 1).
     pub flow_height: usize,
     pub flow_width: usize,
     /// Average-pooling factor from the stored field to the model input (1 = none): the model
@@ -67,10 +140,36 @@ impl VaeConfig {
         (self.flow_height / self.pool, self.flow_width / self.pool)
     }
 
+    /// Planes of one model input.
+    pub fn in_channels(&self) -> usize {
+        self.input.channels()
+    }
+
     /// Values of one model input.
     pub fn input_len(&self) -> usize {
         let (h, w) = self.input_size();
-        h * w * 2
+        h * w * self.in_channels()
+    }
+
+    /// Turns raw inputs (flows in pixels; pixels in `[0, 1]` and raw actions) into the values
+    /// the encoder reads, in place. Training, validation and embedding all go through here.
+    pub fn normalise(&self, x: &mut [f32]) {
+        match &self.input {
+            VaeInput::Flow => x.iter_mut().for_each(|v| *v *= self.input_scale),
+            VaeInput::ImageAction {
+                action_mean,
+                action_std,
+                ..
+            } => {
+                for px in x.chunks_exact_mut(self.in_channels()) {
+                    let (rgb, act) = px.split_at_mut(COLOUR_PLANES);
+                    rgb.iter_mut().for_each(|v| *v -= PIXEL_OFFSET);
+                    for ((v, m), s) in act.iter_mut().zip(action_mean).zip(action_std) {
+                        *v = (*v - m) / s;
+                    }
+                }
+            }
+        }
     }
 
     /// Checks the shape constraints, naming what is wrong.
@@ -92,6 +191,25 @@ impl VaeConfig {
                 "the model input {w}x{h} (flows {}x{} pooled by {}) must be divisible by {levels} for {} encoder levels",
                 self.flow_width, self.flow_height, self.pool, self.channels.len()
             ));
+        }
+        if let VaeInput::ImageAction {
+            action_dim,
+            action_mean,
+            action_std,
+            ..
+        } = &self.input
+        {
+            if action_mean.len() != *action_dim
+                || action_std.len() != *action_dim
+                || action_std.iter().any(|s| !(s.is_finite() && *s > 0.0))
+                || action_mean.iter().any(|m| !m.is_finite())
+            {
+                return bad(format!(
+                    "image-action input: {action_dim} action dimensions need as many finite means and positive standard deviations (have {} and {})",
+                    action_mean.len(),
+                    action_std.len()
+                ));
+            }
         }
         if self.latent == 0 || !(self.input_scale.is_finite() && self.input_scale > 0.0) {
             return bad(format!(
@@ -123,7 +241,7 @@ impl VaeConfig {
     fn flops(&self) -> (u64, u64) {
         let (mut h, mut w) = self.input_size();
         let mut f = 0u64;
-        let mut cin = 2;
+        let mut cin = self.in_channels();
         let down = Conv3x3 {
             stride: 2,
             upsample: false,
@@ -142,7 +260,8 @@ impl VaeConfig {
             upsample: true,
             relu: true,
         };
-        for &c in self.channels.iter().rev().skip(1).chain([&2]) {
+        let planes = self.in_channels();
+        for &c in self.channels.iter().rev().skip(1).chain([&planes]) {
             f += forward_flops(&up, h, w, cin, c);
             (h, w, cin) = (up.out_side(h), up.out_side(w), c);
         }
@@ -175,7 +294,7 @@ fn specs(cfg: &VaeConfig) -> Vec<ParamSpec> {
             init_std: 0.0,
         });
     };
-    let mut cin = 2;
+    let mut cin = cfg.in_channels();
     for (i, &c) in cfg.channels.iter().enumerate() {
         layer(format!("enc{i}"), vec![3, 3, cin, c], 9 * cin, true);
         cin = c;
@@ -189,7 +308,12 @@ fn specs(cfg: &VaeConfig) -> Vec<ParamSpec> {
         layer(format!("dec{i}"), vec![3, 3, cin, c], 9 * cin, true);
         cin = c;
     }
-    layer("out".into(), vec![3, 3, cin, 2], 9 * cin, false);
+    layer(
+        "out".into(),
+        vec![3, 3, cin, cfg.in_channels()],
+        9 * cin,
+        false,
+    );
     out
 }
 
@@ -271,7 +395,7 @@ impl Vae {
         Ok(op.apply(x, w, b)?)
     }
 
-    /// `(mu, log_std)` of inputs `[B, h, w, 2]` (already pooled and scaled).
+    /// `(mu, log_std)` of inputs `[B, h, w, in_channels]` (already pooled and normalised).
     pub fn encode(&self, x: &Tensor) -> Result<(Tensor, Tensor), ModelError> {
         let mut h = x.clone();
         let down = Conv3x3 {
@@ -292,7 +416,7 @@ impl Vae {
         Ok((mu, log_std))
     }
 
-    /// Reconstructions `[B, h, w, 2]` (scaled units) of latents `[B, latent]`.
+    /// Reconstructions `[B, h, w, in_channels]` (normalised units) of latents `[B, latent]`.
     pub fn decode(&self, z: &Tensor) -> Result<Tensor, ModelError> {
         let (bh, bw, bc) = self.config.bottleneck();
         let b = z.dim(0)?;
@@ -348,6 +472,7 @@ mod tests {
     pub(crate) fn tiny() -> VaeConfig {
         VaeConfig {
             arch: Arch::Small,
+            input: VaeInput::Flow,
             flow_height: 32,
             flow_width: 32,
             pool: 2,
@@ -386,6 +511,56 @@ mod tests {
         s *= 2;
         f += 2 * s * s * 9 * cin * 2;
         assert_eq!(cfg.forward_flops(), f);
+    }
+
+    fn image_action(action_dim: usize) -> VaeConfig {
+        VaeConfig {
+            input: VaeInput::ImageAction {
+                camera: "cam".into(),
+                action_dim,
+                action_mean: vec![1.0; action_dim],
+                action_std: vec![2.0; action_dim],
+            },
+            flow_height: 16,
+            flow_width: 16,
+            pool: 1,
+            ..tiny()
+        }
+    }
+
+    #[test]
+    fn image_action_models_read_colour_and_action_planes() {
+        let cfg = image_action(2);
+        assert_eq!(cfg.in_channels(), 5);
+        assert_eq!(cfg.input_len(), 16 * 16 * 5);
+        let vae = Vae::new(cfg.clone(), 0).expect("vae");
+        let x = Tensor::zeros((2, 16, 16, 5), DType::F32, &Device::Cpu).expect("x");
+        let (mu, _) = vae.encode(&x).expect("encode");
+        assert_eq!(vae.decode(&mu).expect("decode").dims(), &[2, 16, 16, 5]);
+        // Pixels lose the offset, actions are standardised, at every pixel.
+        let mut px = [0.5, 1.0, 0.0, 3.0, -1.0].repeat(2);
+        cfg.normalise(&mut px);
+        assert_eq!(px, [0.0, 0.5, -0.5, 1.0, -1.0].repeat(2));
+        // A flow model's stored config has no input key, so its id does not move.
+        let json = serde_json::to_value(tiny()).expect("json");
+        assert!(json.get("input").is_none(), "{json}");
+        let back: VaeConfig = serde_json::from_value(json).expect("parse");
+        assert_eq!(back.input, VaeInput::Flow);
+        let bad = Vae::new(
+            VaeConfig {
+                input: VaeInput::ImageAction {
+                    camera: "cam".into(),
+                    action_dim: 2,
+                    action_mean: vec![0.0; 2],
+                    action_std: vec![0.0, 1.0],
+                },
+                ..image_action(2)
+            },
+            0,
+        )
+        .err()
+        .expect("zero std");
+        assert!(bad.to_string().contains("standard deviations"), "{bad}");
     }
 
     #[test]

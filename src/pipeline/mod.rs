@@ -59,8 +59,12 @@ pub struct Pipeline {
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Embed {
-    /// Model id (default: the model the last `[[train_vae]]` of this file trained).
+    /// Model id (default: the model the last `[[train_vae]]` of this file trained for
+    /// `input`).
     pub model: Option<String>,
+    /// The input kind of the default model: `flow` (default) or `image-action`.
+    #[serde(default)]
+    pub input: crate::model::vae::InputKind,
     /// Datasets (default: every dataset with flows).
     #[serde(default)]
     pub datasets: Vec<String>,
@@ -279,7 +283,8 @@ pub fn run(pipeline: &Pipeline, file: &Path, root: Option<&str>) -> Result<Strin
         progress: true,
         ..Default::default()
     };
-    let mut trained = None;
+    // The model each input kind's last training produced.
+    let mut trained = std::collections::BTreeMap::new();
     for t in &pipeline.train_vae {
         let train_job = app::JobSettings {
             on_error: OnError::Fail,
@@ -287,13 +292,19 @@ pub fn run(pipeline: &Pipeline, file: &Path, root: Option<&str>) -> Result<Strin
         };
         let report = app::train_vae(&root, t.clone(), &train_job)?;
         out.push_str(&app::format_train(&report));
-        trained = report.model.map(|m| m.model_id);
+        if let Some(m) = report.model {
+            trained.insert(t.input.name(), m.model_id);
+        }
     }
     for e in &pipeline.embed {
-        let model = e.model.clone().or_else(|| trained.clone());
+        let model = e
+            .model
+            .clone()
+            .or_else(|| trained.get(e.input.name()).cloned());
         out.push_str(&app::format_run(&app::embed(
             &root,
             model.as_deref(),
+            Some(e.input),
             &e.datasets,
             &job,
         )?));
@@ -301,7 +312,10 @@ pub fn run(pipeline: &Pipeline, file: &Path, root: Option<&str>) -> Result<Strin
     for r in &pipeline.retrieve {
         let mut r = r.clone();
         if r.model.is_none() {
-            r.model = trained.clone();
+            r.model = r
+                .method
+                .input_kind()
+                .and_then(|k| trained.get(k.name()).cloned());
         }
         if let Some(sql) = &r.sql {
             if sql.is_relative() {

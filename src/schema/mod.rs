@@ -139,9 +139,10 @@ pub fn embedding_fields(latent: usize) -> Vec<Field> {
         Field::new("episode_id", DataType::Utf8, false),
         Field::new("step", DataType::UInt32, false),
         Field::new("camera", DataType::Utf8, false),
-        Field::new("k_effective", DataType::UInt32, false),
-        Field::new("max_magnitude", DataType::Float32, false),
-        Field::new("mean_magnitude", DataType::Float32, false),
+        // NULL for image-action models, which read frames, not flows.
+        Field::new("k_effective", DataType::UInt32, true),
+        Field::new("max_magnitude", DataType::Float32, true),
+        Field::new("mean_magnitude", DataType::Float32, true),
         Field::new("model_id", DataType::Utf8, false),
         Field::new("z", vector_type(latent), false),
     ]

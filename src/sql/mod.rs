@@ -437,6 +437,7 @@ fn retrieval_summaries(root: &Root) -> Result<RecordBatch, SqlError> {
         Field::new("priors", DataType::Utf8, false),
         Field::new("delta", DataType::Float64, false),
         Field::new("k", DataType::UInt64, false),
+        Field::new("threshold", DataType::Float64, true),
         Field::new("min_flow", DataType::Float32, false),
         Field::new("model_id", DataType::Utf8, true),
         Field::new("n_prior", DataType::UInt64, true),
@@ -459,6 +460,9 @@ fn retrieval_summaries(root: &Root) -> Result<RecordBatch, SqlError> {
             )),
             Arc::new(UInt64Array::from_iter_values(
                 runs.iter().map(|r| r.k as u64),
+            )),
+            Arc::new(arrow::array::Float64Array::from(
+                runs.iter().map(|r| r.threshold).collect::<Vec<_>>(),
             )),
             Arc::new(arrow::array::Float32Array::from_iter_values(
                 runs.iter().map(|r| r.min_flow),

@@ -1,23 +1,23 @@
-//! `flowret embed`: the VAE's posterior mean `mu` of every flows row, into
-//! `embeddings/model=<id>/dataset=<name>/part-<unit>.parquet`.
+//! `flowret embed`: the VAE's posterior mean `mu` of every flows row (of every frames row, for
+//! image-action models), into `embeddings/model=<id>/dataset=<name>/part-<unit>.parquet`.
 //!
-//! One job unit per (flows file, model id): a new flows file is embedded alone, a new model
+//! One job unit per (input file, model id): a new flows file is embedded alone, a new model
 //! embeds everything for itself, and embeddings of other models stay until `flowret gc`.
 
 use std::sync::Arc;
 
-use arrow::array::{ArrayRef, FixedSizeListArray, Float32Array, StringArray};
+use arrow::array::{new_null_array, ArrayRef, FixedSizeListArray, Float32Array, StringArray};
 use arrow::datatypes::{Field, Schema, SchemaRef};
 use arrow::record_batch::RecordBatch;
 use candle_core::{Device, Tensor};
 use sha2::{Digest, Sha256};
 
-use super::vae_data::{field_inputs, flow_files, FlowDataError, FlowFile};
+use super::vae_data::{flow_files, frame_files, FlowDataError, FlowFile, InputSource};
 use crate::job::{
     InputFingerprint, JobError, OutputFile, Stage, UnitContext, UnitFailure, UnitOutcome, UnitSpec,
 };
 use crate::model::store::{self as models, ModelStoreError};
-use crate::model::vae::Vae;
+use crate::model::vae::{InputKind, Vae, VaeInput};
 use crate::schema;
 use crate::store::parquet::TableWriter;
 use crate::store::{layout, ObjectInfo, Root};
@@ -28,6 +28,16 @@ pub const STAGE: &str = "embed";
 pub const EMBED_OUTPUT_VERSION: u32 = 1;
 /// Flows rows encoded per forward pass (and per row group written).
 const EMBED_BATCH: usize = 256;
+/// The embeddings columns before `model_id` and `z`, as the flows table names them.
+const EMBEDDING_KEYS: [&str; 7] = [
+    "split",
+    "episode_id",
+    "step",
+    "camera",
+    "k_effective",
+    "max_magnitude",
+    "mean_magnitude",
+];
 /// Key of the embeddings files' metadata naming the model.
 pub const META_EMBED: &str = "flowret.embed";
 
@@ -42,7 +52,7 @@ pub enum EmbedError {
     Store(#[from] crate::store::StoreError),
 }
 
-/// An embedding job: one model over the flows of some datasets.
+/// An embedding job: one model over the flows (or frames) of some datasets.
 pub struct EmbedStage {
     root: Root,
     model_id: String,
@@ -52,9 +62,15 @@ pub struct EmbedStage {
 }
 
 impl EmbedStage {
-    /// Loads the model (`None`: the latest trained) and lists the flows files.
-    pub fn new(root: &Root, model: Option<&str>, datasets: &[String]) -> Result<Self, EmbedError> {
-        let model_id = models::resolve(root, model)?;
+    /// Loads the model (`None`: the latest trained of `kind`, flow by default) and lists the
+    /// files it reads: flows, or frames for image-action models.
+    pub fn new(
+        root: &Root,
+        model: Option<&str>,
+        kind: Option<InputKind>,
+        datasets: &[String],
+    ) -> Result<Self, EmbedError> {
+        let model_id = models::resolve_kind(root, model, kind)?;
         let vae = models::load(root, &model_id)?;
         let rel = models::weights_path(&model_id);
         let weights = root
@@ -64,7 +80,12 @@ impl EmbedStage {
             .ok_or_else(|| ModelStoreError::NoModel {
                 root: root.display().to_string(),
             })?;
-        let files = flow_files(root, datasets)?;
+        let files = match &vae.config.input {
+            VaeInput::Flow => flow_files(root, datasets)?,
+            VaeInput::ImageAction { camera, .. } => {
+                frame_files(root, datasets, Some(camera))?.files
+            }
+        };
         Ok(EmbedStage {
             root: root.clone(),
             model_id,
@@ -102,7 +123,7 @@ impl EmbedStage {
 
     fn embed_file(&self, f: &FlowFile, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
         let cfg = &self.vae.config;
-        if (f.height, f.width) != (cfg.flow_height, cfg.flow_width) {
+        if cfg.input.is_flow() && (f.height, f.width) != (cfg.flow_height, cfg.flow_width) {
             return Err(UnitFailure::Failed(format!(
                 "{}: flows are {}x{}, model {} reads {}x{} fields",
                 f.display, f.width, f.height, self.model_id, cfg.flow_width, cfg.flow_height
@@ -112,23 +133,26 @@ impl EmbedStage {
         let rel = layout::embedding_part(&self.model_id, &f.dataset, &f.unit);
         let mut writer =
             TableWriter::create(&self.root, &rel, &out_schema).map_err(|e| e.to_string())?;
-        let keys = [
-            "split",
-            "episode_id",
-            "step",
-            "camera",
-            "k_effective",
-            "max_magnitude",
-            "mean_magnitude",
-            "flow",
-        ];
+        let source = InputSource::of(cfg);
+        // Columns copied from the input: all of them for flows; frames have no flow, so a
+        // frames row's camera is the model's and its flow columns are NULL.
+        let (copied, image_camera): (&[&str], Option<&str>) = match &cfg.input {
+            VaeInput::Flow => (&EMBEDDING_KEYS, None),
+            VaeInput::ImageAction { camera, .. } => (&EMBEDDING_KEYS[..3], Some(camera.as_str())),
+        };
+        let mut read: Vec<&str> = copied.to_vec();
+        for c in source.columns() {
+            if !read.contains(&c) {
+                read.push(c);
+            }
+        }
         let (ih, iw) = cfg.input_size();
         let d = cfg.latent;
         let item = Arc::new(Field::new_list_field(
             arrow::datatypes::DataType::Float32,
             true,
         ));
-        let mut reader = f.read(&self.root, None, &keys).map_err(|e| e.to_string())?;
+        let mut reader = f.read(&self.root, None, &read).map_err(|e| e.to_string())?;
         // Batches of the reader are READ_BATCH_ROWS long; encode them as they come.
         for batch in &mut reader {
             if ctx.aborted() {
@@ -139,11 +163,10 @@ impl EmbedStage {
             for start in (0..n).step_by(EMBED_BATCH) {
                 let part = batch.slice(start, EMBED_BATCH.min(n - start));
                 let m = part.num_rows();
-                let mut x = field_inputs(&part, &f.display, f.height, f.width, cfg.pool)
+                let mut x = source.inputs(&part, f).map_err(|e| e.to_string())?;
+                cfg.normalise(&mut x);
+                let xt = Tensor::from_vec(x, (m, ih, iw, cfg.in_channels()), &Device::Cpu)
                     .map_err(|e| e.to_string())?;
-                x.iter_mut().for_each(|v| *v *= cfg.input_scale);
-                let xt =
-                    Tensor::from_vec(x, (m, ih, iw, 2), &Device::Cpu).map_err(|e| e.to_string())?;
                 let (mu, _) = self.vae.encode(&xt).map_err(|e| e.to_string())?;
                 let z: Vec<f32> = mu
                     .flatten_all()
@@ -156,14 +179,20 @@ impl EmbedStage {
                     None,
                 )
                 .map_err(|e| format!("internal: z column: {e}"))?;
-                let mut cols: Vec<ArrayRef> = keys[..7]
-                    .iter()
-                    .map(|k| {
-                        part.column_by_name(k)
+                let mut cols: Vec<ArrayRef> = Vec::with_capacity(out_schema.fields().len());
+                for field in &out_schema.fields()[..EMBEDDING_KEYS.len()] {
+                    let name = field.name().as_str();
+                    let col: ArrayRef = if copied.contains(&name) {
+                        part.column_by_name(name)
                             .cloned()
-                            .ok_or_else(|| format!("{}: no column {k:?}", f.display))
-                    })
-                    .collect::<Result<_, _>>()?;
+                            .ok_or_else(|| format!("{}: no column {name:?}", f.display))?
+                    } else if name == "camera" {
+                        Arc::new(StringArray::from(vec![image_camera.unwrap_or(""); m]))
+                    } else {
+                        new_null_array(field.data_type(), m)
+                    };
+                    cols.push(col);
+                }
                 cols.push(Arc::new(StringArray::from(vec![self.model_id.as_str(); m])));
                 cols.push(Arc::new(z));
                 let out = RecordBatch::try_new(out_schema.clone(), cols)
@@ -241,10 +270,15 @@ pub struct GcSummary {
 }
 
 /// Removes the embeddings (files and ledger records) of every model not in `keep`
-/// (default: the latest trained model). With `dry_run`, only reports.
+/// (default: the latest trained model of each input kind). With `dry_run`, only reports.
 pub fn gc(root: &Root, keep: &[String], dry_run: bool) -> Result<GcSummary, EmbedError> {
     let kept = if keep.is_empty() {
-        vec![models::resolve(root, None)?]
+        // The latest model of each input kind that has one.
+        let mut kept = vec![models::resolve(root, None)?];
+        if let Ok(m) = models::resolve_kind(root, None, Some(InputKind::ImageAction)) {
+            kept.push(m);
+        }
+        kept
     } else {
         keep.to_vec()
     };

@@ -22,6 +22,7 @@ use crate::job::{
     InputFingerprint, JobError, OutputFile, Stage, UnitContext, UnitFailure, UnitOutcome, UnitSpec,
 };
 use crate::model::store as models;
+use crate::model::vae::InputKind;
 use crate::schema;
 use crate::sql;
 use crate::store::parquet::TableWriter;
@@ -47,6 +48,10 @@ pub const FLOW_KNN_SQL: &str = include_str!("../../pipelines/retrieve_flow_knn.s
 pub const PROPRIO_SQL: &str = include_str!("../../pipelines/retrieve_proprio.sql");
 /// ProprioRetrieval's k-NN variant.
 pub const PROPRIO_KNN_SQL: &str = include_str!("../../pipelines/retrieve_proprio_knn.sql");
+/// Behavior Retrieval.
+pub const BR_SQL: &str = include_str!("../../pipelines/retrieve_br.sql");
+/// Behavior Retrieval's cut on the min-max normalised score (method.md: "e.g. 0.85").
+pub const DEFAULT_BR_THRESHOLD: f64 = 0.85;
 
 /// Errors setting up a retrieval run.
 #[derive(Debug, thiserror::Error)]
@@ -78,6 +83,9 @@ pub enum Method {
     Flow,
     /// ProprioRetrieval: `(state_t, ee_pos_{t+k} - ee_pos_t)`.
     Proprio,
+    /// Behavior Retrieval: `concat(mu, action)` of an image-action VAE, min-max normalised
+    /// score cut at `--threshold`.
+    Br,
 }
 
 impl Method {
@@ -86,6 +94,16 @@ impl Method {
         match self {
             Method::Flow => "flow",
             Method::Proprio => "proprio",
+            Method::Br => "br",
+        }
+    }
+
+    /// The kind of model whose embeddings the method compares (`None`: no model).
+    pub fn input_kind(self) -> Option<InputKind> {
+        match self {
+            Method::Flow => Some(InputKind::Flow),
+            Method::Proprio => None,
+            Method::Br => Some(InputKind::ImageAction),
         }
     }
 }
@@ -131,13 +149,20 @@ pub struct RetrieveOptions {
     /// Neighbours per target frame (knn).
     #[arg(long, default_value_t = 10)]
     pub k: usize,
-    /// Small-motion filter in px of largest flow (default 1 for flow, 0 = off for proprio).
+    /// Behavior Retrieval's cut: prior frames whose min-max normalised score is at least this
+    /// are kept (br only; top-delta is not used).
+    #[arg(long, default_value_t = DEFAULT_BR_THRESHOLD)]
+    pub threshold: f64,
+    /// Small-motion filter in px of largest flow (default 1 for flow, 0 = off for proprio
+    /// and br).
     #[arg(long)]
     pub min_flow: Option<f32>,
-    /// The VAE whose embeddings are compared (default: the latest trained).
+    /// The VAE whose embeddings are compared (default: the latest trained of the method's
+    /// kind: flow for flow, image-action for br).
     #[arg(long)]
     pub model: Option<String>,
-    /// Run name, the folder under retrievals/ (default: <method>-<strategy>-<target>).
+    /// Run name, the folder under retrievals/ (default: <method>-<strategy>-<target>;
+    /// br-<target> for br).
     #[arg(long)]
     pub run: Option<String>,
     /// Run this SQL file instead of the built-in one (copy pipelines/retrieve_*.sql to start).
@@ -154,6 +179,7 @@ impl Default for RetrieveOptions {
             method: Method::Flow,
             strategy: Strategy::TopDelta,
             k: 10,
+            threshold: DEFAULT_BR_THRESHOLD,
             min_flow: None,
             model: None,
             run: None,
@@ -172,6 +198,9 @@ pub struct RetrievalSummary {
     pub priors: Vec<String>,
     pub delta: f64,
     pub k: usize,
+    /// Behavior Retrieval's cut on the normalised score (br runs only).
+    #[serde(default)]
+    pub threshold: Option<f64>,
     pub min_flow: f32,
     pub model_id: Option<String>,
     /// Candidate prior frames (after the small-motion filter): the N of ceil(delta * N).
@@ -293,9 +322,17 @@ impl RetrieveStage {
         if opts.k == 0 {
             return bad("--k: must be at least 1".into());
         }
+        if !(0.0..=1.0).contains(&opts.threshold) {
+            return bad(format!("--threshold {}: must be in [0, 1]", opts.threshold));
+        }
+        if opts.method == Method::Br && opts.strategy == Strategy::Knn && opts.sql.is_none() {
+            return bad(
+                "--method br has no knn variant (Behavior Retrieval keeps a score cut); use --strategy top-delta or --sql FILE".into(),
+            );
+        }
         let min_flow = opts.min_flow.unwrap_or(match opts.method {
             Method::Flow => DEFAULT_MIN_FLOW,
-            Method::Proprio => 0.0,
+            Method::Proprio | Method::Br => 0.0,
         });
         if !(min_flow >= 0.0 && min_flow.is_finite()) {
             return bad(format!(
@@ -303,18 +340,23 @@ impl RetrieveStage {
             ));
         }
         let strategy_name = opts.strategy.name();
-        let run = opts
-            .run
-            .clone()
-            .unwrap_or_else(|| format!("{}-{strategy_name}-{}", opts.method.name(), opts.target));
+        let run = opts.run.clone().unwrap_or_else(|| match opts.method {
+            // A score cut, not a strategy.
+            Method::Br => format!("br-{}", opts.target),
+            m => format!("{}-{strategy_name}-{}", m.name(), opts.target),
+        });
         if !layout::valid_dataset_name(&run) {
             return bad(format!(
                 "--run {run:?}: letters, digits, '-', '_' and '.' only"
             ));
         }
-        let model_id = match opts.method {
-            Method::Flow => Some(models::resolve(root, opts.model.as_deref())?),
-            Method::Proprio => None,
+        let model_id = match opts.method.input_kind() {
+            Some(kind) => Some(models::resolve_kind(
+                root,
+                opts.model.as_deref(),
+                Some(kind),
+            )?),
+            None => None,
         };
         let (template, source) = match (&opts.sql, opts.method, opts.strategy) {
             (Some(p), _, _) => (
@@ -339,6 +381,7 @@ impl RetrieveStage {
                 PROPRIO_KNN_SQL.to_string(),
                 "pipelines/retrieve_proprio_knn.sql".into(),
             ),
+            (None, Method::Br, _) => (BR_SQL.to_string(), "pipelines/retrieve_br.sql".into()),
         };
         let params = BTreeMap::from([
             ("run", sql::literal(&run)),
@@ -357,6 +400,10 @@ impl RetrieveStage {
                 "delta_ppm",
                 format!("{}", (opts.delta * DELTA_SCALE).round() as u64),
             ),
+            (
+                "threshold_ppm",
+                format!("{}", (opts.threshold * DELTA_SCALE).round() as u64),
+            ),
             ("min_flow", format!("{min_flow:?}")),
             ("k", opts.k.to_string()),
         ]);
@@ -373,9 +420,15 @@ impl RetrieveStage {
                 layout::FRAMES.to_string(),
                 Some(format!("{at}: no data for {role} dataset {d}")),
             )];
+            let flows_required = opts.method != Method::Flow;
             match &model_id {
                 Some(m) => tables.extend([
-                    (layout::FLOWS.to_string(), None),
+                    (
+                        layout::FLOWS.to_string(),
+                        flows_required.then(|| format!(
+                            "{at}: {role} dataset {d} has no flows (run flowret flow): the method takes each frame's window from them"
+                        )),
+                    ),
                     (
                         format!("{}/model={m}", layout::EMBEDDINGS),
                         Some(format!(
@@ -554,6 +607,7 @@ impl RetrieveStage {
             priors: self.opts.priors.clone(),
             delta: self.opts.delta,
             k: self.opts.k,
+            threshold: (self.opts.method == Method::Br).then_some(self.opts.threshold),
             min_flow: self.min_flow,
             model_id: self.model_id.clone(),
             n_prior,

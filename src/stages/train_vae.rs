@@ -19,14 +19,19 @@ use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use super::vae_data::{flow_files, FlowDataError, StreamConfig, TrainData};
+use super::vae_data::{
+    flow_files, frame_files, FlowDataError, FlowFile, InputSource, StreamConfig, TrainData,
+};
 use crate::job::{
     InputFingerprint, JobError, OutputFile, Stage, UnitContext, UnitFailure, UnitOutcome, UnitSpec,
 };
 use crate::model::adam::{Adam, AdamConfig, Moments};
 use crate::model::store::{self as models, MODELS};
 use crate::model::trainer::Trainer;
-use crate::model::vae::{Arch, Vae, VaeConfig, DEFAULT_BETA, LOG_STD_RANGE, SMALL_CHANNELS};
+use crate::model::vae::{
+    Arch, InputKind, Vae, VaeConfig, VaeInput, COLOUR_PLANES, DEFAULT_BETA, LOG_STD_RANGE,
+    SMALL_CHANNELS,
+};
 use crate::model::{rng, ModelError};
 use crate::store::parquet::TableWriter;
 use crate::store::{layout, Root};
@@ -42,47 +47,104 @@ pub const CPU_INPUT_SIDE: usize = 64;
 /// Key of the checkpoint's metadata holding its state.
 const META_CHECKPOINT: &str = "flowret.checkpoint";
 
-/// What the user asks of a training run. Everything here is part of the run's identity.
-/// Pipeline files' `[[train_vae]]` tables take the same keys (missing ones default).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// What the user asks of a training run: the `flowret train-vae` flags and the keys of
+/// `[[train_vae]]` in a pipeline file (one declaration for both; missing keys default).
+/// Everything here is part of the run's identity.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, clap::Args)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrainVaeOptions {
-    /// Datasets to train on; empty means every dataset with flows.
+    /// Datasets to train on (repeatable; default: every dataset with flows, or with frames for
+    /// image-action models).
+    #[arg(long = "dataset")]
     pub datasets: Vec<String>,
+    /// What the model reads: flow (FlowRetrieval's motion VAE) or image-action (Behavior
+    /// Retrieval's VAE over a camera's pictures and the actions).
+    #[arg(long, value_enum, default_value_t = InputKind::Flow)]
+    pub input: InputKind,
+    /// Camera of image-action models (default: the primary camera).
+    #[arg(long)]
+    pub camera: Option<String>,
+    /// Side image-action pictures are resized to (the model input is side x side).
+    #[arg(long, default_value_t = CPU_INPUT_SIDE)]
+    pub image_side: usize,
+    #[arg(long, default_value_t = DEFAULT_STEPS)]
     pub steps: u64,
+    #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    #[arg(long, default_value_t = DEFAULT_BATCH)]
     pub batch: usize,
+    #[arg(long, value_enum, default_value_t = Arch::Small)]
     pub arch: Arch,
+    /// Latent dimension D of the embedding.
+    #[arg(long, default_value_t = DEFAULT_LATENT)]
     pub latent: usize,
-    /// Encoder widths; `None` is the architecture's default.
+    /// Encoder widths, comma-separated (default 32,64,128,256; the decoder mirrors them).
+    #[arg(long, value_delimiter = ',')]
     pub channels: Option<Vec<usize>>,
-    /// Pooling factor from stored flows to the model input; `None` pools to at most
-    /// [`CPU_INPUT_SIDE`] px.
+    /// Average-pooling factor from stored flows to the model input (default: down to
+    /// [`CPU_INPUT_SIDE`] px).
+    #[arg(long)]
     pub pool: Option<usize>,
-    /// Input multiplier; `None` is 1 / RMS of the first chunk's training flows.
+    /// Multiplier of flow values before the encoder (default: 1 / RMS of the first chunk's
+    /// training flows).
+    #[arg(long)]
     pub input_scale: Option<f32>,
+    #[arg(long, default_value_t = AdamConfig::default().lr)]
     pub lr: f64,
-    /// Warm-up steps; `None` is 5% of the steps, at most the authors' 2,000.
+    /// Linear warm-up steps (default: 5% of --steps, at most the authors' 2,000).
+    #[arg(long)]
     pub warmup_steps: Option<u64>,
+    /// Decoupled weight decay (AdamW; 0 = Adam).
+    #[arg(long, default_value_t = 0.0)]
     pub weight_decay: f64,
+    /// KL weight.
+    #[arg(long, default_value_t = DEFAULT_BETA)]
     pub beta: f64,
+    #[arg(long, default_value_t = DEFAULT_EVERY)]
     pub checkpoint_every: u64,
+    #[arg(long, default_value_t = DEFAULT_EVERY)]
     pub eval_every: u64,
+    /// Share of episodes held out for validation.
+    #[arg(long, default_value_t = DEFAULT_VAL_FRACTION)]
     pub val_fraction: f64,
+    /// Most validation rows evaluated.
+    #[arg(long, default_value_t = DEFAULT_VAL_ROWS)]
     pub val_rows: usize,
     /// Memory for buffered training rows, in MiB.
+    #[arg(long, default_value_t = DEFAULT_BUFFER_MIB)]
     pub buffer_mib: usize,
 }
+
+/// Default training steps.
+pub const DEFAULT_STEPS: u64 = 1000;
+/// Default batch (the authors' 256 is for accelerators).
+pub const DEFAULT_BATCH: usize = 64;
+/// Default latent width.
+pub const DEFAULT_LATENT: usize = 64;
+/// Default steps between checkpoints and between validations.
+pub const DEFAULT_EVERY: u64 = 100;
+/// Default share of episodes held out.
+pub const DEFAULT_VAL_FRACTION: f64 = 0.1;
+/// Default most validation rows.
+pub const DEFAULT_VAL_ROWS: usize = 2048;
+/// Default buffer for training rows, MiB.
+pub const DEFAULT_BUFFER_MIB: usize = 512;
+/// Action dimensions whose training standard deviation is below this (a gripper that never
+/// moves) are standardised by 1 instead, so they stay finite.
+const MIN_ACTION_STD: f32 = 1e-6;
 
 impl Default for TrainVaeOptions {
     fn default() -> Self {
         TrainVaeOptions {
             datasets: vec![],
-            steps: 1000,
+            input: InputKind::Flow,
+            camera: None,
+            image_side: CPU_INPUT_SIDE,
+            steps: DEFAULT_STEPS,
             seed: 0,
-            batch: 64,
+            batch: DEFAULT_BATCH,
             arch: Arch::Small,
-            latent: 64,
+            latent: DEFAULT_LATENT,
             channels: None,
             pool: None,
             input_scale: None,
@@ -90,11 +152,11 @@ impl Default for TrainVaeOptions {
             warmup_steps: None,
             weight_decay: 0.0,
             beta: DEFAULT_BETA,
-            checkpoint_every: 100,
-            eval_every: 100,
-            val_fraction: 0.1,
-            val_rows: 2048,
-            buffer_mib: 512,
+            checkpoint_every: DEFAULT_EVERY,
+            eval_every: DEFAULT_EVERY,
+            val_fraction: DEFAULT_VAL_FRACTION,
+            val_rows: DEFAULT_VAL_ROWS,
+            buffer_mib: DEFAULT_BUFFER_MIB,
         }
     }
 }
@@ -121,9 +183,11 @@ pub struct ModelInfo {
     pub datasets: Vec<String>,
     pub train_rows: usize,
     pub validation_rows: usize,
-    /// Validation MSE of the reconstruction from `mu`, px² at the model input resolution.
+    /// Validation MSE of the reconstruction from `mu`, px² at the model input resolution
+    /// (image-action models: in normalised input units).
     pub val_mse_px2: Option<f64>,
-    /// Validation MSE of predicting the training mean field, px² (the trivial baseline).
+    /// Validation MSE of predicting the training mean input, in the same units (the trivial
+    /// baseline).
     pub baseline_mse_px2: Option<f64>,
     pub final_train_loss: f64,
 }
@@ -139,11 +203,43 @@ struct LogRow {
     kl: f32,
 }
 
-/// A training job over the flows of some datasets.
+/// The shape of the data a run trains on, known from the footers.
+#[derive(Debug, Clone, PartialEq)]
+enum DataShape {
+    /// Flow fields of this (height, width).
+    Flow { height: usize, width: usize },
+    /// Pictures of `camera` with actions of `action_dim` values.
+    ImageAction { camera: String, action_dim: usize },
+}
+
+/// What training measures on its first chunk before the model exists.
+struct InputStats {
+    scale: f32,
+    action_mean: Vec<f32>,
+    action_std: Vec<f32>,
+}
+
+impl InputStats {
+    /// Neutral statistics, for checking the options' shapes.
+    fn neutral(shape: &DataShape) -> Self {
+        let n = match shape {
+            DataShape::Flow { .. } => 0,
+            DataShape::ImageAction { action_dim, .. } => *action_dim,
+        };
+        InputStats {
+            scale: 1.0,
+            action_mean: vec![0.0; n],
+            action_std: vec![1.0; n],
+        }
+    }
+}
+
+/// A training job over the flows (or the frames) of some datasets.
 pub struct TrainVaeStage {
     root: Root,
     opts: TrainVaeOptions,
-    files: Vec<super::vae_data::FlowFile>,
+    files: Vec<FlowFile>,
+    shape: DataShape,
     run_id: String,
     progress: bool,
 }
@@ -164,9 +260,32 @@ impl TrainVaeStage {
                 opts.val_fraction
             ));
         }
-        let files = flow_files(root, &opts.datasets)?;
-        let (h, w) = files.first().map_or((0, 0), |f| (f.height, f.width));
-        model_config(&opts, h, w, 1.0)
+        if opts.input == InputKind::ImageAction
+            && (opts.pool.is_some() || opts.input_scale.is_some())
+        {
+            return bad(
+                "--pool and --input-scale apply to flow models; image-action models read --image-side pictures, normalised by the training data".into(),
+            );
+        }
+        if opts.input == InputKind::Flow && opts.camera.is_some() {
+            return bad("--camera applies to image-action models (flows have their camera)".into());
+        }
+        let (files, shape) = match opts.input {
+            InputKind::Flow => {
+                let files = flow_files(root, &opts.datasets)?;
+                let (height, width) = files.first().map_or((0, 0), |f| (f.height, f.width));
+                (files, DataShape::Flow { height, width })
+            }
+            InputKind::ImageAction => {
+                let f = frame_files(root, &opts.datasets, opts.camera.as_deref())?;
+                let shape = DataShape::ImageAction {
+                    camera: f.camera,
+                    action_dim: f.action_dim,
+                };
+                (f.files, shape)
+            }
+        };
+        model_config(&opts, &shape, &InputStats::neutral(&shape))
             .validate()
             .map_err(|e| TrainVaeError::Options(format!("{}: {e}", root.display())))?;
         let mut h = Sha256::new();
@@ -182,6 +301,7 @@ impl TrainVaeStage {
             root: root.clone(),
             opts,
             files,
+            shape,
             run_id,
             progress,
         })
@@ -212,15 +332,14 @@ impl TrainVaeStage {
 
     fn train(&self, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
         let err = |e: &dyn std::fmt::Display| e.to_string();
-        let (height, width) = (self.files[0].height, self.files[0].width);
-        // Checked by `new`; the scale does not change the shapes.
-        let probe = model_config(&self.opts, height, width, 1.0);
+        // Checked by `new`; the statistics do not change the shapes.
+        let probe = model_config(&self.opts, &self.shape, &InputStats::neutral(&self.shape));
         let row_bytes = probe.input_len() * 4;
         let stream = StreamConfig {
             seed: self.opts.seed,
             batch: self.opts.batch,
             buffer_rows: ((self.opts.buffer_mib << 20) / row_bytes).max(self.opts.batch),
-            pool: probe.pool,
+            source: InputSource::of(&probe),
             val_fraction: self.opts.val_fraction,
             val_rows: self.opts.val_rows,
         };
@@ -228,41 +347,43 @@ impl TrainVaeStage {
             TrainData::new(&self.root, self.files.clone(), stream).map_err(|e| err(&e))?;
         let len = data.input_len;
 
-        // Input statistics from the first chunk: the scale and the baseline's mean field.
+        // Input statistics from the first chunk, then the baseline's mean input (normalised).
         let (n0, rows0) = data.first_chunk_rows().map_err(|e| err(&e))?;
-        let mut mean_field = vec![0.0f64; len];
-        let mut sq = 0.0f64;
+        let stats = self.input_stats(&rows0[..n0 * len], len);
+        let fresh = model_config(&self.opts, &self.shape, &stats);
+        let mut mean_input = vec![0.0f64; len];
         for r in rows0.chunks_exact(len).take(n0) {
-            for (m, v) in mean_field.iter_mut().zip(r) {
+            let mut r = r.to_vec();
+            fresh.normalise(&mut r);
+            for (m, v) in mean_input.iter_mut().zip(&r) {
                 *m += *v as f64;
-                sq += (*v as f64) * (*v as f64);
             }
         }
-        let count = n0.max(1) as f64;
-        mean_field.iter_mut().for_each(|m| *m /= count);
-        let rms = (sq / (count * len as f64)).sqrt();
-        let auto_scale = if rms > 0.0 { (1.0 / rms) as f32 } else { 1.0 };
-        let scale = self.opts.input_scale.unwrap_or(auto_scale);
+        mean_input.iter_mut().for_each(|m| *m /= n0.max(1) as f64);
 
         let val = data.validation().map_err(|e| err(&e))?;
         let n_val = val.len() / len;
+        let s2 = (fresh.input_scale as f64).powi(2);
         let baseline = (n_val > 0).then(|| {
             val.chunks_exact(len)
                 .flat_map(|r| {
-                    r.iter()
-                        .zip(&mean_field)
-                        .map(|(v, m)| (*v as f64 - m).powi(2))
+                    let mut r = r.to_vec();
+                    fresh.normalise(&mut r);
+                    r.into_iter()
+                        .zip(&mean_input)
+                        .map(|(v, m)| (v as f64 - m).powi(2))
+                        .collect::<Vec<_>>()
                 })
                 .sum::<f64>()
                 / (n_val * len) as f64
+                / s2
         });
 
         let adam_cfg = self.adam_config();
         let (vae, adam, mut log, start) = match self.load_checkpoint().map_err(|e| err(&e))? {
             Some(c) => c,
             None => {
-                let cfg = model_config(&self.opts, height, width, scale);
-                let vae = Vae::new(cfg, self.opts.seed).map_err(|e| err(&e))?;
+                let vae = Vae::new(fresh.clone(), self.opts.seed).map_err(|e| err(&e))?;
                 let sizes: Vec<usize> = vae.params.values().map(|v| v.elem_count()).collect();
                 (vae, Adam::new(adam_cfg.clone(), &sizes), Vec::new(), 0)
             }
@@ -279,8 +400,9 @@ impl TrainVaeStage {
                 return Err(UnitFailure::Aborted);
             }
             let mut x = data.batch(step).map_err(|e| err(&e))?;
-            x.iter_mut().for_each(|v| *v *= cfg.input_scale);
-            let xt = Tensor::from_vec(x, (b, ih, iw, 2), &Device::Cpu).map_err(|e| err(&e))?;
+            cfg.normalise(&mut x);
+            let xt = Tensor::from_vec(x, (b, ih, iw, cfg.in_channels()), &Device::Cpu)
+                .map_err(|e| err(&e))?;
             let base = step * (b * d) as u64;
             let eps: Vec<f32> = (0..(b * d) as u64)
                 .map(|i| rng::normal(self.opts.seed, STREAM_NOISE, base + i))
@@ -335,7 +457,6 @@ impl TrainVaeStage {
             .map_err(|e| err(&e))?;
         let png_rel = format!("{MODELS}/{model_id}/loss.png");
         self.root.write(&png_rel, png.into()).map_err(|e| err(&e))?;
-        let s2 = (cfg.input_scale as f64).powi(2);
         let info = ModelInfo {
             model_id: model_id.clone(),
             run_id: self.run_id.clone(),
@@ -364,7 +485,7 @@ impl TrainVaeStage {
                 .map_or(f64::NAN, |r| r.loss as f64),
         };
         models::write_info(&self.root, &model_id, &info).map_err(|e| err(&e))?;
-        models::set_latest(&self.root, &model_id).map_err(|e| err(&e))?;
+        models::set_latest(&self.root, &model_id, self.opts.input).map_err(|e| err(&e))?;
         let listed = self
             .root
             .list(&format!("{MODELS}/{model_id}"))
@@ -396,6 +517,56 @@ impl TrainVaeStage {
             rows: self.opts.steps,
             quarantined: vec![],
         })
+    }
+
+    /// The input scale (flows: 1 / RMS unless set) or the per-dimension action mean and
+    /// standard deviation (image-action) of `rows`, raw inputs of `len` values each.
+    fn input_stats(&self, rows: &[f32], len: usize) -> InputStats {
+        let n = (rows.len() / len.max(1)).max(1) as f64;
+        match &self.shape {
+            DataShape::Flow { .. } => {
+                let sq: f64 = rows.iter().map(|v| (*v as f64).powi(2)).sum();
+                let rms = (sq / (n * len as f64)).sqrt();
+                let auto = if rms > 0.0 { (1.0 / rms) as f32 } else { 1.0 };
+                InputStats {
+                    scale: self.opts.input_scale.unwrap_or(auto),
+                    action_mean: vec![],
+                    action_std: vec![],
+                }
+            }
+            DataShape::ImageAction { action_dim, .. } => {
+                // The action is repeated at every pixel: the first pixel's copy is enough.
+                let (mut sum, mut sq) = (vec![0.0f64; *action_dim], vec![0.0f64; *action_dim]);
+                for r in rows.chunks_exact(len) {
+                    for (j, v) in r[COLOUR_PLANES..COLOUR_PLANES + action_dim]
+                        .iter()
+                        .enumerate()
+                    {
+                        sum[j] += *v as f64;
+                        sq[j] += (*v as f64).powi(2);
+                    }
+                }
+                let mean: Vec<f32> = sum.iter().map(|s| (s / n) as f32).collect();
+                let std = sq
+                    .iter()
+                    .zip(&sum)
+                    .map(|(q, s)| {
+                        let var = (q / n - (s / n).powi(2)).max(0.0);
+                        let sd = var.sqrt() as f32;
+                        if sd < MIN_ACTION_STD {
+                            1.0
+                        } else {
+                            sd
+                        }
+                    })
+                    .collect();
+                InputStats {
+                    scale: 1.0,
+                    action_mean: mean,
+                    action_std: std,
+                }
+            }
+        }
     }
 
     fn save_checkpoint(&self, vae: &Vae, adam: &Adam, log: &[LogRow]) -> Result<(), ModelError> {
@@ -525,17 +696,34 @@ impl TrainVaeStage {
     }
 }
 
-/// The network the options ask for, reading `height x width` flows scaled by `scale`.
-fn model_config(opts: &TrainVaeOptions, height: usize, width: usize, scale: f32) -> VaeConfig {
-    let pool = opts
-        .pool
-        .unwrap_or_else(|| (height.max(width) / CPU_INPUT_SIDE).max(1));
+/// The network the options ask for, reading data of `shape` normalised by `stats`.
+fn model_config(opts: &TrainVaeOptions, shape: &DataShape, stats: &InputStats) -> VaeConfig {
+    let (height, width, pool, input) = match shape {
+        DataShape::Flow { height, width } => {
+            let pool = opts
+                .pool
+                .unwrap_or_else(|| (height.max(width) / CPU_INPUT_SIDE).max(1));
+            (*height, *width, pool, VaeInput::Flow)
+        }
+        DataShape::ImageAction { camera, action_dim } => (
+            opts.image_side,
+            opts.image_side,
+            1,
+            VaeInput::ImageAction {
+                camera: camera.clone(),
+                action_dim: *action_dim,
+                action_mean: stats.action_mean.clone(),
+                action_std: stats.action_std.clone(),
+            },
+        ),
+    };
     VaeConfig {
         arch: opts.arch,
+        input,
         flow_height: height,
         flow_width: width,
         pool,
-        input_scale: scale,
+        input_scale: stats.scale,
         latent: opts.latent,
         channels: opts
             .channels
@@ -555,11 +743,9 @@ fn validate(vae: &Vae, val: &[f32], n: usize, b: usize, step: u64) -> Result<Log
     let (mut se, mut kl) = (0.0f64, 0.0f64);
     for start in (0..n).step_by(b) {
         let m = b.min(n - start);
-        let x: Vec<f32> = val[start * len..(start + m) * len]
-            .iter()
-            .map(|v| v * cfg.input_scale)
-            .collect();
-        let xt = Tensor::from_vec(x, (m, ih, iw, 2), &Device::Cpu)?;
+        let mut x = val[start * len..(start + m) * len].to_vec();
+        cfg.normalise(&mut x);
+        let xt = Tensor::from_vec(x, (m, ih, iw, cfg.in_channels()), &Device::Cpu)?;
         let (mu, log_std) = vae.encode(&xt)?;
         let recon = vae.decode(&mu)?;
         se += (recon - &xt)?.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;

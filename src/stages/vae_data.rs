@@ -1,5 +1,7 @@
-//! Reading the `flows` table for the motion VAE: the fields of a row group as model inputs,
-//! the train/validation split by episode, and a bounded, seed-deterministic training stream.
+//! Reading a VAE's training data: the `flows` table for the motion VAE, or the `frames`
+//! table's (picture, action) pairs for Behavior Retrieval's state-action VAE; the rows of a row
+//! group as model inputs, the train/validation split by episode, and a bounded,
+//! seed-deterministic training stream.
 //!
 //! The stream never holds the dataset in memory. Row groups are visited in a seeded random
 //! order per epoch; consecutive row groups are loaded into a buffer of at most
@@ -7,14 +9,20 @@
 //! order, one batch per step. Which chunk and which rows a step uses is computed from the
 //! footers alone, so a resumed run loads exactly the chunk an uninterrupted run would have.
 
-use arrow::array::{Array, FixedSizeListArray, Float16Array, Float32Array, StringArray};
+use arrow::array::{
+    Array, BinaryArray, FixedSizeListArray, Float16Array, Float32Array, StringArray, StructArray,
+    UInt32Array,
+};
 use arrow::datatypes::DataType;
 use arrow::record_batch::RecordBatch;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::ProjectionMask;
 use sha2::{Digest, Sha256};
 
+use rayon::prelude::*;
+
 use crate::model::rng;
+use crate::model::vae::{VaeConfig, VaeInput};
 use crate::store::parquet::ParquetInput;
 use crate::store::{layout, ObjectInfo, Root};
 
@@ -44,9 +52,82 @@ pub enum FlowDataError {
     },
     #[error("{root}: no flows table (run `flowret flow` first)")]
     Empty { root: String },
+    #[error("{root}: no frames for dataset {dataset:?} (run `flowret ingest` first); datasets with frames: {available:?}")]
+    NoFrames {
+        root: String,
+        dataset: String,
+        available: Vec<String>,
+    },
+    #[error("{root}: no frames table (run `flowret ingest` first)")]
+    NoFramesTable { root: String },
 }
 
-/// One file of the flows table, with what its footer says.
+/// Where a model's inputs come from, and how a row becomes one.
+#[derive(Debug, Clone, PartialEq)]
+pub enum InputSource {
+    /// The `flow` column of the flows table, average-pooled by `pool`.
+    Flow { pool: usize },
+    /// The `camera` picture of the frames table resized to `side x side` RGB in `[0, 1]`, with
+    /// the `action` broadcast to `action_dim` further planes (raw values).
+    ImageAction {
+        camera: String,
+        side: usize,
+        action_dim: usize,
+    },
+}
+
+impl InputSource {
+    /// How the model of `cfg` reads its rows.
+    pub fn of(cfg: &VaeConfig) -> Self {
+        match &cfg.input {
+            VaeInput::Flow => InputSource::Flow { pool: cfg.pool },
+            VaeInput::ImageAction {
+                camera, action_dim, ..
+            } => InputSource::ImageAction {
+                camera: camera.clone(),
+                side: cfg.flow_height,
+                action_dim: *action_dim,
+            },
+        }
+    }
+
+    /// Values of one input built from `file`'s rows.
+    fn input_len(&self, file: &FlowFile) -> usize {
+        match self {
+            InputSource::Flow { pool } => 2 * (file.height / pool) * (file.width / pool),
+            InputSource::ImageAction {
+                side, action_dim, ..
+            } => side * side * (crate::model::vae::COLOUR_PLANES + action_dim),
+        }
+    }
+
+    /// Every row of `batches` (read from `file` with [`InputSource::columns`]) as inputs.
+    pub fn inputs(&self, batch: &RecordBatch, file: &FlowFile) -> Result<Vec<f32>, FlowDataError> {
+        match self {
+            InputSource::Flow { pool } => {
+                field_inputs(batch, &file.display, file.height, file.width, *pool)
+            }
+            InputSource::ImageAction {
+                camera,
+                side,
+                action_dim,
+            } => image_action_inputs(batch, &file.display, camera, *side, *action_dim),
+        }
+    }
+
+    /// The columns [`InputSource::inputs`] reads.
+    pub fn columns(&self) -> Vec<&str> {
+        match self {
+            InputSource::Flow { .. } => vec!["flow"],
+            InputSource::ImageAction { camera, .. } => {
+                vec!["episode_id", "step", camera.as_str(), "action"]
+            }
+        }
+    }
+}
+
+/// One file of the flows table (or of the frames table, for image-action models), with what
+/// its footer says.
 #[derive(Debug, Clone)]
 pub struct FlowFile {
     pub dataset: String,
@@ -55,10 +136,219 @@ pub struct FlowFile {
     pub info: ObjectInfo,
     /// The path as the user sees it, for messages.
     pub display: String,
+    /// The stored flow fields' size (0 for frames files).
     pub height: usize,
     pub width: usize,
     /// Rows of each row group.
     pub row_groups: Vec<usize>,
+}
+
+/// What the frames files of an image-action model hold: the camera and the action width.
+#[derive(Debug, Clone)]
+pub struct FramesInputs {
+    pub files: Vec<FlowFile>,
+    /// The camera read: the one asked for, else the first file's primary (first image) camera.
+    pub camera: String,
+    pub action_dim: usize,
+}
+
+/// Every frames file of the chosen datasets (all when empty), sorted, with their footers read
+/// and checked to hold `camera` (default: the primary camera) and a float `action` vector of
+/// one width.
+pub fn frame_files(
+    root: &Root,
+    datasets: &[String],
+    camera: Option<&str>,
+) -> Result<FramesInputs, FlowDataError> {
+    let mut files = Vec::new();
+    let mut available = std::collections::BTreeSet::new();
+    for info in root.list(layout::FRAMES)? {
+        let Some((d, u)) = layout::parse_table_part(layout::FRAMES, &info.rel) else {
+            continue;
+        };
+        available.insert(d.to_string());
+        if !datasets.is_empty() && !datasets.iter().any(|x| x == d) {
+            continue;
+        }
+        let display = format!("{}/{}", root.display().trim_end_matches('/'), info.rel);
+        files.push(FlowFile {
+            dataset: d.to_string(),
+            unit: u.to_string(),
+            info: info.clone(),
+            display,
+            height: 0,
+            width: 0,
+            row_groups: vec![],
+        });
+    }
+    if available.is_empty() {
+        return Err(FlowDataError::NoFramesTable {
+            root: root.display().to_string(),
+        });
+    }
+    for d in datasets {
+        if !available.contains(d) {
+            return Err(FlowDataError::NoFrames {
+                root: root.display().to_string(),
+                dataset: d.clone(),
+                available: available.iter().cloned().collect(),
+            });
+        }
+    }
+    files.sort_by(|a, b| (&a.dataset, &a.unit).cmp(&(&b.dataset, &b.unit)));
+    let mut chosen: Option<String> = camera.map(str::to_string);
+    let mut action_dim: Option<(usize, String)> = None;
+    for f in &mut files {
+        let builder = f.reader(root)?;
+        f.row_groups = builder
+            .metadata()
+            .row_groups()
+            .iter()
+            .map(|g| g.num_rows() as usize)
+            .collect();
+        let schema = builder.schema();
+        let cameras: Vec<&str> = schema
+            .fields()
+            .iter()
+            .filter(|x| x.data_type() == &crate::schema::image_type())
+            .map(|x| x.name().as_str())
+            .collect();
+        let cam = chosen.get_or_insert_with(|| cameras.first().unwrap_or(&"").to_string());
+        if !cameras.contains(&cam.as_str()) {
+            return Err(FlowDataError::Bad(format!(
+                "{}: no camera column {cam:?}; its cameras are {cameras:?}",
+                f.display
+            )));
+        }
+        let width = match schema.field_with_name("action").map(|x| x.data_type()) {
+            Ok(DataType::FixedSizeList(item, n)) if item.data_type() == &DataType::Float32 => {
+                *n as usize
+            }
+            Ok(other) => {
+                return Err(FlowDataError::Bad(format!(
+                    "{}: column \"action\" is {other}, not a fixed-size list of f32",
+                    f.display
+                )))
+            }
+            Err(_) => {
+                return Err(FlowDataError::Bad(format!(
+                    "{}: no \"action\" column (the dataset's mapping gives it no action)",
+                    f.display
+                )))
+            }
+        };
+        match &action_dim {
+            Some((n, first)) if *n != width => {
+                return Err(FlowDataError::Bad(format!(
+                    "{}: actions have {width} dimensions, but {first} has {n}; train on datasets of one action width (--dataset)",
+                    f.display
+                )))
+            }
+            Some(_) => {}
+            None => action_dim = Some((width, f.display.clone())),
+        }
+    }
+    Ok(FramesInputs {
+        files,
+        camera: chosen.unwrap_or_default(),
+        action_dim: action_dim.map_or(0, |(n, _)| n),
+    })
+}
+
+/// The `camera` pictures and `action` vectors of a frames batch as image-action inputs: per
+/// pixel of the `side x side` RGB picture (bilinear resize, values in `[0, 1]`), the three
+/// colours then the `action_dim` action values. Pictures decode in parallel.
+pub fn image_action_inputs(
+    batch: &RecordBatch,
+    display: &str,
+    camera: &str,
+    side: usize,
+    action_dim: usize,
+) -> Result<Vec<f32>, FlowDataError> {
+    let bad = |m: String| FlowDataError::Bad(format!("{display}: {m}"));
+    let col = |name: &str| {
+        batch
+            .column_by_name(name)
+            .ok_or_else(|| bad(format!("no column {name:?}")))
+    };
+    let ids = col("episode_id")?
+        .as_any()
+        .downcast_ref::<StringArray>()
+        .ok_or_else(|| bad("column \"episode_id\" is not a string".into()))?;
+    let steps = col("step")?
+        .as_any()
+        .downcast_ref::<UInt32Array>()
+        .ok_or_else(|| bad("column \"step\" is not u32".into()))?;
+    let bytes = col(camera)?
+        .as_any()
+        .downcast_ref::<StructArray>()
+        .and_then(|s| s.column_by_name("bytes"))
+        .and_then(|c| c.as_any().downcast_ref::<BinaryArray>())
+        .ok_or_else(|| bad(format!("column {camera:?} is not an image column")))?;
+    let actions = col("action")?
+        .as_any()
+        .downcast_ref::<FixedSizeListArray>()
+        .filter(|a| a.value_length() as usize == action_dim)
+        .ok_or_else(|| {
+            bad(format!(
+                "column \"action\" is not a list of {action_dim} floats"
+            ))
+        })?;
+    let values = actions
+        .values()
+        .as_any()
+        .downcast_ref::<Float32Array>()
+        .ok_or_else(|| bad("action values are not f32".into()))?;
+    let where_ = |i: usize| {
+        format!(
+            "episode {} step {}",
+            if ids.is_valid(i) { ids.value(i) } else { "?" },
+            if steps.is_valid(i) {
+                steps.value(i)
+            } else {
+                u32::MAX
+            }
+        )
+    };
+    let planes = crate::model::vae::COLOUR_PLANES + action_dim;
+    let rows: Vec<Vec<f32>> = (0..batch.num_rows())
+        .into_par_iter()
+        .map(|i| {
+            if bytes.is_null(i) || actions.is_null(i) {
+                return Err(bad(format!(
+                    "{}: the picture or the action is NULL",
+                    where_(i)
+                )));
+            }
+            let action = &values.values()[(actions.offset() + i) * action_dim..][..action_dim];
+            if let Some(v) = action.iter().find(|v| !v.is_finite()) {
+                return Err(bad(format!(
+                    "{}: action value {v} is not finite",
+                    where_(i)
+                )));
+            }
+            let img = image::load_from_memory(bytes.value(i)).map_err(|e| {
+                bad(format!(
+                    "{}: cannot decode the {camera} picture: {e}",
+                    where_(i)
+                ))
+            })?;
+            let rgb = img
+                .resize_exact(
+                    side as u32,
+                    side as u32,
+                    image::imageops::FilterType::Triangle,
+                )
+                .to_rgb8();
+            let mut out = Vec::with_capacity(side * side * planes);
+            for p in rgb.pixels() {
+                out.extend(p.0.iter().map(|c| *c as f32 / u8::MAX as f32));
+                out.extend_from_slice(action);
+            }
+            Ok(out)
+        })
+        .collect::<Result<_, _>>()?;
+    Ok(rows.concat())
 }
 
 fn parse_flow_path(rel: &str) -> Option<(&str, &str)> {
@@ -309,7 +599,7 @@ pub struct StreamConfig {
     pub batch: usize,
     /// Most training rows held at once.
     pub buffer_rows: usize,
-    pub pool: usize,
+    pub source: InputSource,
     /// Share of episodes held out for validation.
     pub val_fraction: f64,
     /// Most validation rows kept.
@@ -349,6 +639,7 @@ impl TrainData {
         if let Some(f) = files
             .iter()
             .find(|f| (f.height, f.width) != (height, width))
+            .filter(|_| matches!(cfg.source, InputSource::Flow { .. }))
         {
             return Err(FlowDataError::Bad(format!(
                 "{}: flows are {}x{}, but {} has {width}x{height}; train on datasets of one flow size (--dataset)",
@@ -401,7 +692,7 @@ impl TrainData {
         }
         Ok(TrainData {
             root: root.clone(),
-            input_len: 2 * (height / cfg.pool) * (width / cfg.pool),
+            input_len: cfg.source.input_len(&files[0]),
             height,
             width,
             files,
@@ -496,14 +787,8 @@ impl TrainData {
     fn group_inputs(&self, g: &Group) -> Result<Vec<f32>, FlowDataError> {
         let f = &self.files[g.file];
         let mut out = Vec::with_capacity(g.train.len() * self.input_len);
-        for b in f.read(&self.root, Some(vec![g.index]), &["flow"])? {
-            out.extend(field_inputs(
-                &b?,
-                &f.display,
-                f.height,
-                f.width,
-                self.cfg.pool,
-            )?);
+        for b in f.read(&self.root, Some(vec![g.index]), &self.cfg.source.columns())? {
+            out.extend(self.cfg.source.inputs(&b?, f)?);
         }
         if out.len() != g.train.len() * self.input_len {
             return Err(FlowDataError::Bad(format!(
@@ -603,6 +888,73 @@ mod tests {
         }
         let p = pool_fields(&raw, 1, 2, 4, 2);
         assert_eq!(p, vec![0.5, 5.0, 2.5, 5.0]);
+    }
+
+    fn png(w: u32, h: u32, rgb: [u8; 3]) -> Vec<u8> {
+        let img = image::RgbImage::from_pixel(w, h, image::Rgb(rgb));
+        let mut out = std::io::Cursor::new(Vec::new());
+        img.write_to(&mut out, image::ImageFormat::Png)
+            .expect("png");
+        out.into_inner()
+    }
+
+    fn frames_batch(pictures: Vec<Vec<u8>>, actions: Vec<f32>) -> RecordBatch {
+        use arrow::array::{ArrayRef, BinaryArray};
+        use arrow::datatypes::{Field, Fields};
+        use std::sync::Arc;
+        let n = pictures.len();
+        let bytes: ArrayRef = Arc::new(BinaryArray::from_iter_values(pictures));
+        let cam = StructArray::new(
+            Fields::from(vec![Field::new("bytes", DataType::Binary, false)]),
+            vec![bytes],
+            None,
+        );
+        let action = FixedSizeListArray::try_new(
+            Arc::new(Field::new_list_field(DataType::Float32, true)),
+            2,
+            Arc::new(Float32Array::from(actions)),
+            None,
+        )
+        .expect("actions");
+        RecordBatch::try_from_iter(vec![
+            (
+                "episode_id",
+                Arc::new(StringArray::from(vec!["e"; n])) as ArrayRef,
+            ),
+            (
+                "step",
+                Arc::new(UInt32Array::from((0..n as u32).collect::<Vec<_>>())) as ArrayRef,
+            ),
+            ("cam", Arc::new(cam) as ArrayRef),
+            ("action", Arc::new(action) as ArrayRef),
+        ])
+        .expect("batch")
+    }
+
+    #[test]
+    fn image_action_inputs_resize_pictures_and_repeat_the_action_per_pixel() {
+        let b = frames_batch(
+            vec![png(8, 6, [255, 0, 51]), png(3, 3, [0, 255, 0])],
+            vec![0.25, -1.0, 2.0, 3.0],
+        );
+        let x = image_action_inputs(&b, "f.parquet", "cam", 4, 2).expect("inputs");
+        assert_eq!(x.len(), 2 * 4 * 4 * 5);
+        let first = &x[..5];
+        assert_eq!(first, &[1.0, 0.0, 0.2, 0.25, -1.0]);
+        assert!(x[..80].chunks(5).all(|p| p == first));
+        assert!(x[80..].chunks(5).all(|p| p == [0.0, 1.0, 0.0, 2.0, 3.0]));
+        // A picture that does not decode names the file, episode and step.
+        let bad = frames_batch(
+            vec![png(2, 2, [0; 3]), b"not a picture".to_vec()],
+            vec![0.0; 4],
+        );
+        let err = image_action_inputs(&bad, "f.parquet", "cam", 4, 2)
+            .expect_err("bad picture")
+            .to_string();
+        assert!(
+            err.contains("f.parquet") && err.contains("episode e step 1") && err.contains("cam"),
+            "{err}"
+        );
     }
 
     #[test]
