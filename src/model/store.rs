@@ -216,18 +216,17 @@ pub fn resolve_kind(
     Ok(id)
 }
 
-/// The config of model `id`, from its `model.json` (no weights read).
+/// The config of model `id`: from its `model.json` (no weights read), else from the weights'
+/// metadata (models written without a training summary).
 pub fn config_of(root: &Root, id: &str) -> Result<VaeConfig, ModelStoreError> {
     #[derive(Deserialize)]
     struct Info {
         config: VaeConfig,
     }
-    read_info::<Info>(root, id)?
-        .map(|i| i.config)
-        .ok_or_else(|| ModelStoreError::Bad {
-            path: info_path(id),
-            problem: "missing (the model's training summary)".into(),
-        })
+    match read_info::<Info>(root, id)? {
+        Some(i) => Ok(i.config),
+        None => Ok(load(root, id)?.config),
+    }
 }
 
 /// Loads model `id`, checking that its weights still hash to its id.

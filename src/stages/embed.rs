@@ -12,7 +12,7 @@ use arrow::record_batch::RecordBatch;
 use candle_core::{Device, Tensor};
 use sha2::{Digest, Sha256};
 
-use super::vae_data::{flow_files, frame_files, FlowDataError, FlowFile, InputSource};
+use super::vae_data::{flow_files, frame_files, InputFile, InputSource, VaeDataError};
 use crate::job::{
     InputFingerprint, JobError, OutputFile, Stage, UnitContext, UnitFailure, UnitOutcome, UnitSpec,
 };
@@ -45,7 +45,7 @@ pub const META_EMBED: &str = "flowret.embed";
 #[derive(Debug, thiserror::Error)]
 pub enum EmbedError {
     #[error(transparent)]
-    Data(#[from] FlowDataError),
+    Data(#[from] VaeDataError),
     #[error(transparent)]
     Model(#[from] ModelStoreError),
     #[error(transparent)]
@@ -58,7 +58,7 @@ pub struct EmbedStage {
     model_id: String,
     vae: Vae,
     weights: ObjectInfo,
-    files: Vec<FlowFile>,
+    files: Vec<InputFile>,
 }
 
 impl EmbedStage {
@@ -100,7 +100,7 @@ impl EmbedStage {
         &self.model_id
     }
 
-    fn unit_id(&self, f: &FlowFile) -> String {
+    fn unit_id(&self, f: &InputFile) -> String {
         format!("{}/{}/{}", self.model_id, f.dataset, f.unit)
     }
 
@@ -121,7 +121,7 @@ impl EmbedStage {
         ))
     }
 
-    fn embed_file(&self, f: &FlowFile, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
+    fn embed_file(&self, f: &InputFile, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
         let cfg = &self.vae.config;
         if cfg.input.is_flow() && (f.height, f.width) != (cfg.flow_height, cfg.flow_width) {
             return Err(UnitFailure::Failed(format!(

@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use super::vae_data::{
-    flow_files, frame_files, FlowDataError, FlowFile, InputSource, StreamConfig, TrainData,
+    flow_files, frame_files, InputFile, InputSource, StreamConfig, TrainData, VaeDataError,
 };
 use crate::job::{
     InputFingerprint, JobError, OutputFile, Stage, UnitContext, UnitFailure, UnitOutcome, UnitSpec,
@@ -165,7 +165,7 @@ impl Default for TrainVaeOptions {
 #[derive(Debug, thiserror::Error)]
 pub enum TrainVaeError {
     #[error(transparent)]
-    Data(#[from] FlowDataError),
+    Data(#[from] VaeDataError),
     #[error("{0}")]
     Options(String),
 }
@@ -238,7 +238,7 @@ impl InputStats {
 pub struct TrainVaeStage {
     root: Root,
     opts: TrainVaeOptions,
-    files: Vec<FlowFile>,
+    files: Vec<InputFile>,
     shape: DataShape,
     run_id: String,
     progress: bool,

@@ -36,30 +36,28 @@ const STREAM_CHUNK: u64 = 2 << 32;
 /// training seed, so runs with different seeds are compared on the same rows.
 const VALIDATION_ORDER_SEED: u64 = 0x7661_6c69_6461_7465;
 
-/// Errors reading flows for a model.
+/// Errors reading a model's training data (flows, or frames for image-action models).
 #[derive(Debug, thiserror::Error)]
-pub enum FlowDataError {
+pub enum VaeDataError {
     #[error(transparent)]
     Store(#[from] crate::store::StoreError),
     /// A file that is not what the flows table promises; the message names it.
     #[error("{0}")]
     Bad(String),
-    #[error("{root}: no flows for dataset {dataset:?} (run `flowret flow` first); datasets with flows: {available:?}")]
-    NoFlows {
+    #[error("{root}: no {table} for dataset {dataset:?} (run `flowret {stage}` first); datasets with {table}: {available:?}")]
+    NoDataset {
         root: String,
+        table: &'static str,
+        stage: &'static str,
         dataset: String,
         available: Vec<String>,
     },
-    #[error("{root}: no flows table (run `flowret flow` first)")]
-    Empty { root: String },
-    #[error("{root}: no frames for dataset {dataset:?} (run `flowret ingest` first); datasets with frames: {available:?}")]
-    NoFrames {
+    #[error("{root}: no {table} table (run `flowret {stage}` first)")]
+    Empty {
         root: String,
-        dataset: String,
-        available: Vec<String>,
+        table: &'static str,
+        stage: &'static str,
     },
-    #[error("{root}: no frames table (run `flowret ingest` first)")]
-    NoFramesTable { root: String },
 }
 
 /// Where a model's inputs come from, and how a row becomes one.
@@ -92,7 +90,7 @@ impl InputSource {
     }
 
     /// Values of one input built from `file`'s rows.
-    fn input_len(&self, file: &FlowFile) -> usize {
+    fn input_len(&self, file: &InputFile) -> usize {
         match self {
             InputSource::Flow { pool } => 2 * (file.height / pool) * (file.width / pool),
             InputSource::ImageAction {
@@ -102,7 +100,7 @@ impl InputSource {
     }
 
     /// Every row of `batches` (read from `file` with [`InputSource::columns`]) as inputs.
-    pub fn inputs(&self, batch: &RecordBatch, file: &FlowFile) -> Result<Vec<f32>, FlowDataError> {
+    pub fn inputs(&self, batch: &RecordBatch, file: &InputFile) -> Result<Vec<f32>, VaeDataError> {
         match self {
             InputSource::Flow { pool } => {
                 field_inputs(batch, &file.display, file.height, file.width, *pool)
@@ -129,7 +127,7 @@ impl InputSource {
 /// One file of the flows table (or of the frames table, for image-action models), with what
 /// its footer says.
 #[derive(Debug, Clone)]
-pub struct FlowFile {
+pub struct InputFile {
     pub dataset: String,
     /// The flow unit: the name between `part-` and `.parquet`.
     pub unit: String,
@@ -146,7 +144,7 @@ pub struct FlowFile {
 /// What the frames files of an image-action model hold: the camera and the action width.
 #[derive(Debug, Clone)]
 pub struct FramesInputs {
-    pub files: Vec<FlowFile>,
+    pub files: Vec<InputFile>,
     /// The camera read: the one asked for, else the first file's primary (first image) camera.
     pub camera: String,
     pub action_dim: usize,
@@ -159,43 +157,8 @@ pub fn frame_files(
     root: &Root,
     datasets: &[String],
     camera: Option<&str>,
-) -> Result<FramesInputs, FlowDataError> {
-    let mut files = Vec::new();
-    let mut available = std::collections::BTreeSet::new();
-    for info in root.list(layout::FRAMES)? {
-        let Some((d, u)) = layout::parse_table_part(layout::FRAMES, &info.rel) else {
-            continue;
-        };
-        available.insert(d.to_string());
-        if !datasets.is_empty() && !datasets.iter().any(|x| x == d) {
-            continue;
-        }
-        let display = format!("{}/{}", root.display().trim_end_matches('/'), info.rel);
-        files.push(FlowFile {
-            dataset: d.to_string(),
-            unit: u.to_string(),
-            info: info.clone(),
-            display,
-            height: 0,
-            width: 0,
-            row_groups: vec![],
-        });
-    }
-    if available.is_empty() {
-        return Err(FlowDataError::NoFramesTable {
-            root: root.display().to_string(),
-        });
-    }
-    for d in datasets {
-        if !available.contains(d) {
-            return Err(FlowDataError::NoFrames {
-                root: root.display().to_string(),
-                dataset: d.clone(),
-                available: available.iter().cloned().collect(),
-            });
-        }
-    }
-    files.sort_by(|a, b| (&a.dataset, &a.unit).cmp(&(&b.dataset, &b.unit)));
+) -> Result<FramesInputs, VaeDataError> {
+    let mut files = list_parts(root, layout::FRAMES, "ingest", datasets)?;
     let mut chosen: Option<String> = camera.map(str::to_string);
     let mut action_dim: Option<(usize, String)> = None;
     for f in &mut files {
@@ -215,7 +178,7 @@ pub fn frame_files(
             .collect();
         let cam = chosen.get_or_insert_with(|| cameras.first().unwrap_or(&"").to_string());
         if !cameras.contains(&cam.as_str()) {
-            return Err(FlowDataError::Bad(format!(
+            return Err(VaeDataError::Bad(format!(
                 "{}: no camera column {cam:?}; its cameras are {cameras:?}",
                 f.display
             )));
@@ -225,13 +188,13 @@ pub fn frame_files(
                 *n as usize
             }
             Ok(other) => {
-                return Err(FlowDataError::Bad(format!(
+                return Err(VaeDataError::Bad(format!(
                     "{}: column \"action\" is {other}, not a fixed-size list of f32",
                     f.display
                 )))
             }
             Err(_) => {
-                return Err(FlowDataError::Bad(format!(
+                return Err(VaeDataError::Bad(format!(
                     "{}: no \"action\" column (the dataset's mapping gives it no action)",
                     f.display
                 )))
@@ -239,7 +202,7 @@ pub fn frame_files(
         };
         match &action_dim {
             Some((n, first)) if *n != width => {
-                return Err(FlowDataError::Bad(format!(
+                return Err(VaeDataError::Bad(format!(
                     "{}: actions have {width} dimensions, but {first} has {n}; train on datasets of one action width (--dataset)",
                     f.display
                 )))
@@ -264,8 +227,8 @@ pub fn image_action_inputs(
     camera: &str,
     side: usize,
     action_dim: usize,
-) -> Result<Vec<f32>, FlowDataError> {
-    let bad = |m: String| FlowDataError::Bad(format!("{display}: {m}"));
+) -> Result<Vec<f32>, VaeDataError> {
+    let bad = |m: String| VaeDataError::Bad(format!("{display}: {m}"));
     let col = |name: &str| {
         batch
             .column_by_name(name)
@@ -351,17 +314,13 @@ pub fn image_action_inputs(
     Ok(rows.concat())
 }
 
-fn parse_flow_path(rel: &str) -> Option<(&str, &str)> {
-    layout::parse_table_part(layout::FLOWS, rel)
-}
-
-impl FlowFile {
+impl InputFile {
     /// Opens the file for reading.
     pub fn reader(
         &self,
         root: &Root,
-    ) -> Result<ParquetRecordBatchReaderBuilder<ParquetInput>, FlowDataError> {
-        ParquetInput::reader(root, &self.info.rel, &self.display).map_err(FlowDataError::Bad)
+    ) -> Result<ParquetRecordBatchReaderBuilder<ParquetInput>, VaeDataError> {
+        ParquetInput::reader(root, &self.info.rel, &self.display).map_err(VaeDataError::Bad)
     }
 
     /// Reads `columns` of the given row groups (all when `None`), a batch at a time.
@@ -370,15 +329,15 @@ impl FlowFile {
         root: &Root,
         row_groups: Option<Vec<usize>>,
         columns: &[&str],
-    ) -> Result<impl Iterator<Item = Result<RecordBatch, FlowDataError>>, FlowDataError> {
+    ) -> Result<impl Iterator<Item = Result<RecordBatch, VaeDataError>>, VaeDataError> {
         let builder = self.reader(root)?;
         let schema = builder.schema().clone();
         let mut roots = Vec::new();
         for c in columns {
             roots.push(
-                schema.index_of(c).map_err(|_| {
-                    FlowDataError::Bad(format!("{}: no column {c:?}", self.display))
-                })?,
+                schema
+                    .index_of(c)
+                    .map_err(|_| VaeDataError::Bad(format!("{}: no column {c:?}", self.display)))?,
             );
         }
         let mask = ProjectionMask::roots(builder.parquet_schema(), roots);
@@ -390,18 +349,25 @@ impl FlowFile {
         }
         let reader = builder
             .build()
-            .map_err(|e| FlowDataError::Bad(format!("{}: {e}", self.display)))?;
+            .map_err(|e| VaeDataError::Bad(format!("{}: {e}", self.display)))?;
         let display = self.display.clone();
-        Ok(reader.map(move |b| b.map_err(|e| FlowDataError::Bad(format!("{display}: {e}")))))
+        Ok(reader.map(move |b| b.map_err(|e| VaeDataError::Bad(format!("{display}: {e}")))))
     }
 }
 
-/// Every flows file of the chosen datasets (all when empty), sorted, with their footers read.
-pub fn flow_files(root: &Root, datasets: &[String]) -> Result<Vec<FlowFile>, FlowDataError> {
+/// The files of `<table>/dataset=<name>/` for the chosen datasets (all when empty), sorted by
+/// (dataset, unit), footers not read yet; `stage` is the command that writes the table, for
+/// the message when it is missing.
+fn list_parts(
+    root: &Root,
+    table: &'static str,
+    stage: &'static str,
+    datasets: &[String],
+) -> Result<Vec<InputFile>, VaeDataError> {
     let mut files = Vec::new();
     let mut available = std::collections::BTreeSet::new();
-    for info in root.list(layout::FLOWS)? {
-        let Some((d, u)) = parse_flow_path(&info.rel) else {
+    for info in root.list(table)? {
+        let Some((d, u)) = layout::parse_table_part(table, &info.rel) else {
             continue;
         };
         available.insert(d.to_string());
@@ -409,7 +375,7 @@ pub fn flow_files(root: &Root, datasets: &[String]) -> Result<Vec<FlowFile>, Flo
             continue;
         }
         let display = format!("{}/{}", root.display().trim_end_matches('/'), info.rel);
-        files.push(FlowFile {
+        files.push(InputFile {
             dataset: d.to_string(),
             unit: u.to_string(),
             info: info.clone(),
@@ -420,20 +386,30 @@ pub fn flow_files(root: &Root, datasets: &[String]) -> Result<Vec<FlowFile>, Flo
         });
     }
     if available.is_empty() {
-        return Err(FlowDataError::Empty {
+        return Err(VaeDataError::Empty {
             root: root.display().to_string(),
+            table,
+            stage,
         });
     }
     for d in datasets {
         if !available.contains(d) {
-            return Err(FlowDataError::NoFlows {
+            return Err(VaeDataError::NoDataset {
                 root: root.display().to_string(),
+                table,
+                stage,
                 dataset: d.clone(),
                 available: available.iter().cloned().collect(),
             });
         }
     }
     files.sort_by(|a, b| (&a.dataset, &a.unit).cmp(&(&b.dataset, &b.unit)));
+    Ok(files)
+}
+
+/// Every flows file of the chosen datasets (all when empty), sorted, with their footers read.
+pub fn flow_files(root: &Root, datasets: &[String]) -> Result<Vec<InputFile>, VaeDataError> {
+    let mut files = list_parts(root, layout::FLOWS, "flow", datasets)?;
     for f in &mut files {
         let builder = f.reader(root)?;
         let meta = builder.metadata().clone();
@@ -454,7 +430,7 @@ pub fn flow_files(root: &Root, datasets: &[String]) -> Result<Vec<FlowFile>, Flo
                 ))
             });
         (f.height, f.width) = size.ok_or_else(|| {
-            FlowDataError::Bad(format!(
+            VaeDataError::Bad(format!(
                 "{}: no flow configuration ({} metadata) in the footer",
                 f.display,
                 crate::stages::flow::META_FLOW
@@ -472,8 +448,8 @@ pub fn field_inputs(
     height: usize,
     width: usize,
     pool: usize,
-) -> Result<Vec<f32>, FlowDataError> {
-    let bad = |m: String| FlowDataError::Bad(format!("{display}: {m}"));
+) -> Result<Vec<f32>, VaeDataError> {
+    let bad = |m: String| VaeDataError::Bad(format!("{display}: {m}"));
     let col = batch
         .column_by_name("flow")
         .ok_or_else(|| bad("no column \"flow\"".into()))?;
@@ -609,7 +585,7 @@ pub struct StreamConfig {
 /// The train/validation data of a VAE run.
 pub struct TrainData {
     root: Root,
-    pub files: Vec<FlowFile>,
+    pub files: Vec<InputFile>,
     groups: Vec<Group>,
     cfg: StreamConfig,
     chunks: Vec<Chunk>,
@@ -625,14 +601,16 @@ impl TrainData {
     /// episodes.
     pub fn new(
         root: &Root,
-        files: Vec<FlowFile>,
+        files: Vec<InputFile>,
         cfg: StreamConfig,
-    ) -> Result<Self, FlowDataError> {
+    ) -> Result<Self, VaeDataError> {
         let (height, width) = match files.first() {
             Some(f) => (f.height, f.width),
             None => {
-                return Err(FlowDataError::Empty {
+                return Err(VaeDataError::Empty {
                     root: root.display().to_string(),
+                    table: layout::FLOWS,
+                    stage: "flow",
                 })
             }
         };
@@ -641,7 +619,7 @@ impl TrainData {
             .find(|f| (f.height, f.width) != (height, width))
             .filter(|_| matches!(cfg.source, InputSource::Flow { .. }))
         {
-            return Err(FlowDataError::Bad(format!(
+            return Err(VaeDataError::Bad(format!(
                 "{}: flows are {}x{}, but {} has {width}x{height}; train on datasets of one flow size (--dataset)",
                 f.display, f.width, f.height, files[0].display
             )));
@@ -665,7 +643,7 @@ impl TrainData {
             }
             let total: usize = f.row_groups.iter().sum();
             if flags.len() != total {
-                return Err(FlowDataError::Bad(format!(
+                return Err(VaeDataError::Bad(format!(
                     "{}: {} rows read, the footer lists {total}",
                     f.display,
                     flags.len()
@@ -685,7 +663,7 @@ impl TrainData {
             }
         }
         if groups.iter().all(|g| g.train_rows == 0) {
-            return Err(FlowDataError::Bad(format!(
+            return Err(VaeDataError::Bad(format!(
                 "{}: no training rows (every episode fell in the validation split)",
                 root.display()
             )));
@@ -761,7 +739,7 @@ impl TrainData {
         }
     }
 
-    fn load(&mut self, chunk: usize) -> Result<(), FlowDataError> {
+    fn load(&mut self, chunk: usize) -> Result<(), VaeDataError> {
         if self.loaded.as_ref().is_some_and(|l| l.chunk == chunk) {
             return Ok(());
         }
@@ -784,14 +762,14 @@ impl TrainData {
     }
 
     /// Every row of a row group as model inputs (pooled pixels).
-    fn group_inputs(&self, g: &Group) -> Result<Vec<f32>, FlowDataError> {
+    fn group_inputs(&self, g: &Group) -> Result<Vec<f32>, VaeDataError> {
         let f = &self.files[g.file];
         let mut out = Vec::with_capacity(g.train.len() * self.input_len);
         for b in f.read(&self.root, Some(vec![g.index]), &self.cfg.source.columns())? {
             out.extend(self.cfg.source.inputs(&b?, f)?);
         }
         if out.len() != g.train.len() * self.input_len {
-            return Err(FlowDataError::Bad(format!(
+            return Err(VaeDataError::Bad(format!(
                 "{}: row group {} changed while training read it",
                 f.display, g.index
             )));
@@ -800,14 +778,14 @@ impl TrainData {
     }
 
     /// The training batch of `step` (`batch x input_len` pooled pixels, unscaled).
-    pub fn batch(&mut self, step: u64) -> Result<Vec<f32>, FlowDataError> {
+    pub fn batch(&mut self, step: u64) -> Result<Vec<f32>, VaeDataError> {
         let ci = self.chunk_of(step);
         self.load(ci)?;
         let c = self.chunks[ci];
         let l = self
             .loaded
             .as_ref()
-            .ok_or_else(|| FlowDataError::Bad("internal: chunk not loaded".into()))?;
+            .ok_or_else(|| VaeDataError::Bad("internal: chunk not loaded".into()))?;
         let j = (step - c.first_step) as usize;
         let mut out = Vec::with_capacity(self.cfg.batch * self.input_len);
         for i in 0..self.cfg.batch {
@@ -818,18 +796,18 @@ impl TrainData {
     }
 
     /// The first chunk's training rows, for the input statistics (scale and mean field).
-    pub fn first_chunk_rows(&mut self) -> Result<(usize, &[f32]), FlowDataError> {
+    pub fn first_chunk_rows(&mut self) -> Result<(usize, &[f32]), VaeDataError> {
         let ci = self.chunk_of(0);
         self.load(ci)?;
         let l = self
             .loaded
             .as_ref()
-            .ok_or_else(|| FlowDataError::Bad("internal: chunk not loaded".into()))?;
+            .ok_or_else(|| VaeDataError::Bad("internal: chunk not loaded".into()))?;
         Ok((l.order.len(), &l.rows))
     }
 
     /// Up to `val_rows` validation rows, from row groups in a fixed (seed-independent) order.
-    pub fn validation(&self) -> Result<Vec<f32>, FlowDataError> {
+    pub fn validation(&self) -> Result<Vec<f32>, VaeDataError> {
         let mut out = Vec::new();
         let order = rng::permutation(VALIDATION_ORDER_SEED, 0, self.groups.len());
         let mut n = 0;
@@ -857,16 +835,16 @@ fn string_column<'a>(
     b: &'a RecordBatch,
     name: &str,
     display: &str,
-) -> Result<&'a StringArray, FlowDataError> {
+) -> Result<&'a StringArray, VaeDataError> {
     let c = b
         .column_by_name(name)
-        .ok_or_else(|| FlowDataError::Bad(format!("{display}: no column {name:?}")))?;
+        .ok_or_else(|| VaeDataError::Bad(format!("{display}: no column {name:?}")))?;
     let s = c
         .as_any()
         .downcast_ref::<StringArray>()
-        .ok_or_else(|| FlowDataError::Bad(format!("{display}: column {name:?} is not a string")))?;
+        .ok_or_else(|| VaeDataError::Bad(format!("{display}: column {name:?} is not a string")))?;
     if s.null_count() > 0 {
-        return Err(FlowDataError::Bad(format!(
+        return Err(VaeDataError::Bad(format!(
             "{display}: column {name:?} has NULLs"
         )));
     }
@@ -972,11 +950,11 @@ mod tests {
     #[test]
     fn flow_paths_parse() {
         assert_eq!(
-            parse_flow_path("flows/dataset=a/part-x.parquet"),
+            layout::parse_table_part(layout::FLOWS, "flows/dataset=a/part-x.parquet"),
             Some(("a", "x"))
         );
         assert_eq!(
-            parse_flow_path("flows/dataset=a/.part-x.parquet.staging-1"),
+            layout::parse_table_part(layout::FLOWS, "flows/dataset=a/.part-x.parquet.staging-1"),
             None
         );
     }

@@ -23,6 +23,11 @@ pub const ROW_GROUP_TARGET_BYTES: usize = 64 << 20;
 
 /// Fixed-size lists at least this wide are written without dictionary or statistics.
 pub const WIDE_LIST: usize = 256;
+/// Float vectors at least this wide but narrower than [`WIDE_LIST`] (embeddings) are also
+/// written uncompressed: zstd saves 9% on VAE-style floats but decoding it was a third of a
+/// retrieval's scan (measured on `flowret bench retrieve`: the scan's CPU time fell from
+/// 1.03 s to 0.68 s for 10^6 vectors of 64, the whole run from 3.2 s to 2.9 s).
+pub const VECTOR_LIST: usize = 16;
 
 /// zstd level for numeric and string columns: level 3 is zstd's own default, the usual
 /// speed/ratio balance.
@@ -99,8 +104,8 @@ pub enum WriteError {
     Store(#[from] StoreError),
 }
 
-/// Writer properties for a schema: binary columns (image bytes) uncompressed, without
-/// dictionary or statistics; everything else zstd.
+/// Writer properties for a schema: binary columns (image bytes) and embedding-width float
+/// vectors uncompressed, without dictionary or statistics; everything else zstd.
 pub fn writer_properties(schema: &Schema) -> WriterProperties {
     let mut b = WriterProperties::builder()
         .set_compression(Compression::ZSTD(
@@ -127,6 +132,17 @@ pub fn writer_properties(schema: &Schema) -> WriterProperties {
                     ColumnPath::new(vec![f.name().clone(), "list".into(), item.name().clone()]);
                 b = b
                     .set_column_dictionary_enabled(col.clone(), false)
+                    .set_column_statistics_enabled(col, EnabledStatistics::None);
+            }
+            DataType::FixedSizeList(item, n)
+                if *n as usize >= VECTOR_LIST
+                    && matches!(item.data_type(), DataType::Float32 | DataType::Float16) =>
+            {
+                let col =
+                    ColumnPath::new(vec![f.name().clone(), "list".into(), item.name().clone()]);
+                b = b
+                    .set_column_dictionary_enabled(col.clone(), false)
+                    .set_column_compression(col.clone(), Compression::UNCOMPRESSED)
                     .set_column_statistics_enabled(col, EnabledStatistics::None);
             }
             _ => {}
