@@ -248,3 +248,76 @@ fn bad_requests_name_what_is_wrong() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("feedbeef"), "{err}");
 }
+
+#[test]
+fn the_papers_resnet18_architecture_trains_and_embeds_through_the_same_stages() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("root");
+    add_flow_dataset(&root, tmp.path(), "a", 1, 3, 5);
+    let r = root.to_str().unwrap();
+    // Narrow widths (multiples of the 4 GroupNorm groups) keep the test quick; the layout is
+    // ResNet-18's. 32x32 flows reach a 1x1 bottleneck.
+    let out = run_ok(&[
+        "train-vae",
+        "--root",
+        r,
+        "--json",
+        "--arch",
+        "resnet18",
+        "--channels",
+        "4,4,8,8",
+        "--pool",
+        "1",
+        "--latent",
+        "4",
+        "--batch",
+        "4",
+        "--steps",
+        "6",
+        "--eval-every",
+        "3",
+        "--checkpoint-every",
+        "3",
+        "--val-fraction",
+        "0.3",
+    ]);
+    let t: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let m = &t["model"];
+    assert_eq!(m["config"]["arch"], "resnet18");
+    assert!(m["final_train_loss"].as_f64().unwrap().is_finite(), "{m}");
+    assert!(m["forward_flops_per_sample"].as_u64().unwrap() > 0);
+    let id = m["model_id"].as_str().unwrap();
+    let e = embed(&root, &["--model", id]);
+    let flows: u64 = sql_csv(&root, "SELECT count(*) FROM flows")
+        .lines()
+        .nth(1)
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert_eq!(e["rows_written"], flows);
+    assert_eq!(
+        sql_csv(
+            &root,
+            &format!(
+                "SELECT count(*) FROM embeddings WHERE model = '{id}' AND array_length(z) = 4"
+            )
+        )
+        .lines()
+        .nth(1)
+        .unwrap(),
+        flows.to_string()
+    );
+    // Widths that GroupNorm cannot split are refused before any work.
+    let bad = run(&[
+        "train-vae",
+        "--root",
+        r,
+        "--arch",
+        "resnet18",
+        "--channels",
+        "6,8,8,8",
+        "--pool",
+        "1",
+    ]);
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("GroupNorm"));
+}

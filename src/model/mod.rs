@@ -1,9 +1,11 @@
-//! Learned models on candle: the motion VAE ([`vae`]), its fused convolution ([`conv`]), the
+//! Learned models on candle: the motion VAE ([`vae`]; the authors' ResNet-18 variant in
+//! [`resnet`]), its fused convolution ([`conv`]), the
 //! optimiser ([`adam`]), counter-based random numbers ([`rng`]) and trained models in a root
 //! ([`store`]).
 
 pub mod adam;
 pub mod conv;
+pub mod resnet;
 pub mod rng;
 pub mod store;
 pub mod trainer;

@@ -105,6 +105,19 @@ impl InputKind {
 pub enum Arch {
     /// Four-level conv encoder / upsample+conv decoder, sized for CPUs (the JAX peer's).
     Small,
+    /// The authors' ResNet-18 / GroupNorm encoder and upsampling decoder
+    /// ([`super::resnet`]), for accelerators.
+    Resnet18,
+}
+
+impl Arch {
+    /// The encoder widths used when the config names none.
+    pub fn default_channels(self) -> Vec<usize> {
+        match self {
+            Arch::Small => SMALL_CHANNELS.to_vec(),
+            Arch::Resnet18 => super::resnet::RESNET18_WIDTHS.to_vec(),
+        }
+    }
 }
 
 /// Everything that defines the network and how it reads a flow field. Stored with the weights;
@@ -185,11 +198,23 @@ impl VaeConfig {
             ));
         }
         let (h, w) = self.input_size();
-        let levels = 1 << self.channels.len();
+        let levels = self.downsampling();
         if self.channels.is_empty() || !h.is_multiple_of(levels) || !w.is_multiple_of(levels) {
             return bad(format!(
                 "the model input {w}x{h} (flows {}x{} pooled by {}) must be divisible by {levels} for {} encoder levels",
                 self.flow_width, self.flow_height, self.pool, self.channels.len()
+            ));
+        }
+        if self.arch == Arch::Resnet18
+            && self
+                .channels
+                .iter()
+                .any(|c| *c == 0 || !c.is_multiple_of(super::resnet::GROUPS))
+        {
+            return bad(format!(
+                "resnet18 widths {:?} must be multiples of its {} GroupNorm groups",
+                self.channels,
+                super::resnet::GROUPS
             ));
         }
         if let VaeInput::ImageAction {
@@ -220,6 +245,15 @@ impl VaeConfig {
         Ok(())
     }
 
+    /// Side reduction from the model input to the bottleneck: one stride-2 layer per width for
+    /// `small`; the stem, the max-pool and every stage after the first for `resnet18`.
+    pub fn downsampling(&self) -> usize {
+        match self.arch {
+            Arch::Small => 1 << self.channels.len(),
+            Arch::Resnet18 => 1 << (self.channels.len() + 1),
+        }
+    }
+
     fn bottleneck(&self) -> (usize, usize, usize) {
         let (h, w) = self.input_size();
         let f = 1 << self.channels.len();
@@ -239,6 +273,9 @@ impl VaeConfig {
 
     /// (encoder, decoder) FLOPs of one sample.
     fn flops(&self) -> (u64, u64) {
+        if self.arch == Arch::Resnet18 {
+            return super::resnet::flops(self);
+        }
         let (mut h, mut w) = self.input_size();
         let mut f = 0u64;
         let mut cin = self.in_channels();
@@ -269,30 +306,63 @@ impl VaeConfig {
     }
 }
 
-/// One parameter's name, shape and initial standard deviation.
-struct ParamSpec {
-    name: String,
-    dims: Vec<usize>,
-    /// 0 for biases (zeros).
-    init_std: f32,
+/// How a parameter starts.
+#[derive(Debug, Clone, Copy)]
+pub(super) enum Fill {
+    /// Normal with this standard deviation (0: zeros).
+    Normal(f32),
+    /// Ones (normalisation scales).
+    Ones,
+}
+
+/// One parameter's name, shape and initial values.
+pub(super) struct ParamSpec {
+    pub name: String,
+    pub dims: Vec<usize>,
+    pub fill: Fill,
+}
+
+impl ParamSpec {
+    pub(super) fn normal(name: String, dims: Vec<usize>, std: f32) -> Self {
+        ParamSpec {
+            name,
+            dims,
+            fill: Fill::Normal(std),
+        }
+    }
+
+    pub(super) fn zeros(name: String, dims: Vec<usize>) -> Self {
+        Self::normal(name, dims, 0.0)
+    }
+
+    pub(super) fn ones(name: String, dims: Vec<usize>) -> Self {
+        ParamSpec {
+            name,
+            dims,
+            fill: Fill::Ones,
+        }
+    }
 }
 
 fn specs(cfg: &VaeConfig) -> Vec<ParamSpec> {
+    match cfg.arch {
+        Arch::Small => small_specs(cfg),
+        Arch::Resnet18 => super::resnet::specs(cfg),
+    }
+}
+
+fn small_specs(cfg: &VaeConfig) -> Vec<ParamSpec> {
     let mut out = Vec::new();
     let mut layer = |name: String, dims: Vec<usize>, fan_in: usize, relu: bool| {
         // He initialisation before a ReLU, LeCun otherwise (the variance-preserving choices).
         let gain = if relu { 2.0 } else { 1.0 };
         let bias = vec![*dims.last().unwrap_or(&1)];
-        out.push(ParamSpec {
-            name: format!("{name}.w"),
+        out.push(ParamSpec::normal(
+            format!("{name}.w"),
             dims,
-            init_std: (gain / fan_in as f32).sqrt(),
-        });
-        out.push(ParamSpec {
-            name: format!("{name}.b"),
-            dims: bias,
-            init_std: 0.0,
-        });
+            (gain / fan_in as f32).sqrt(),
+        ));
+        out.push(ParamSpec::zeros(format!("{name}.b"), bias));
     };
     let mut cin = cfg.in_channels();
     for (i, &c) in cfg.channels.iter().enumerate() {
@@ -339,9 +409,12 @@ impl Vae {
         let mut params = BTreeMap::new();
         for (stream, s) in specs(&config).into_iter().enumerate() {
             let n: usize = s.dims.iter().product();
-            let values: Vec<f32> = (0..n)
-                .map(|i| s.init_std * rng::normal(seed, stream as u64, i as u64))
-                .collect();
+            let values: Vec<f32> = match s.fill {
+                Fill::Normal(std) => (0..n)
+                    .map(|i| std * rng::normal(seed, stream as u64, i as u64))
+                    .collect(),
+                Fill::Ones => vec![1.0; n],
+            };
             let t = Tensor::from_vec(values, s.dims.as_slice(), &Device::Cpu)?;
             params.insert(s.name, Var::from_tensor(&t)?);
         }
@@ -377,13 +450,13 @@ impl Vae {
         self.params.values().map(|v| v.elem_count()).sum()
     }
 
-    fn p(&self, name: &str) -> Result<&Var, ModelError> {
+    pub(super) fn p(&self, name: &str) -> Result<&Var, ModelError> {
         self.params
             .get(name)
             .ok_or_else(|| ModelError::Config(format!("missing parameter {name}")))
     }
 
-    fn dense(&self, x: &Tensor, name: &str) -> Result<Tensor, ModelError> {
+    pub(super) fn dense(&self, x: &Tensor, name: &str) -> Result<Tensor, ModelError> {
         let w = self.p(&format!("{name}.w"))?;
         let b = self.p(&format!("{name}.b"))?;
         Ok(x.matmul(w)?.broadcast_add(b)?)
@@ -397,6 +470,20 @@ impl Vae {
 
     /// `(mu, log_std)` of inputs `[B, h, w, in_channels]` (already pooled and normalised).
     pub fn encode(&self, x: &Tensor) -> Result<(Tensor, Tensor), ModelError> {
+        let out = match self.config.arch {
+            Arch::Small => self.small_encode(x)?,
+            Arch::Resnet18 => self.resnet_encode(x)?,
+        };
+        let d = self.config.latent;
+        let mu = out.narrow(1, 0, d)?;
+        let log_std = out
+            .narrow(1, d, d)?
+            .clamp(self.config.log_std_min, self.config.log_std_max)?;
+        Ok((mu, log_std))
+    }
+
+    /// The `small` encoder up to its head's output (`mu` then `log_std`, before the clip).
+    fn small_encode(&self, x: &Tensor) -> Result<Tensor, ModelError> {
         let mut h = x.clone();
         let down = Conv3x3 {
             stride: 2,
@@ -407,17 +494,14 @@ impl Vae {
             h = self.conv(&h, &format!("enc{i}"), down)?;
         }
         let b = h.dim(0)?;
-        let out = self.dense(&h.reshape((b, ()))?, "head")?;
-        let d = self.config.latent;
-        let mu = out.narrow(1, 0, d)?;
-        let log_std = out
-            .narrow(1, d, d)?
-            .clamp(self.config.log_std_min, self.config.log_std_max)?;
-        Ok((mu, log_std))
+        self.dense(&h.reshape((b, ()))?, "head")
     }
 
     /// Reconstructions `[B, h, w, in_channels]` (normalised units) of latents `[B, latent]`.
     pub fn decode(&self, z: &Tensor) -> Result<Tensor, ModelError> {
+        if self.config.arch == Arch::Resnet18 {
+            return self.resnet_decode(z);
+        }
         let (bh, bw, bc) = self.config.bottleneck();
         let b = z.dim(0)?;
         let mut h = self.dense(z, "fc")?.reshape((b, bh, bw, bc))?;

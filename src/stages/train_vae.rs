@@ -30,7 +30,6 @@ use crate::model::store::{self as models, MODELS};
 use crate::model::trainer::Trainer;
 use crate::model::vae::{
     Arch, InputKind, Vae, VaeConfig, VaeInput, COLOUR_PLANES, DEFAULT_BETA, LOG_STD_RANGE,
-    SMALL_CHANNELS,
 };
 use crate::model::{rng, ModelError};
 use crate::store::parquet::TableWriter;
@@ -78,7 +77,8 @@ pub struct TrainVaeOptions {
     /// Latent dimension D of the embedding.
     #[arg(long, default_value_t = DEFAULT_LATENT)]
     pub latent: usize,
-    /// Encoder widths, comma-separated (default 32,64,128,256; the decoder mirrors them).
+    /// Encoder widths, comma-separated (default: small 32,64,128,256; resnet18's stage widths
+    /// 64,128,256,512; the decoder mirrors them).
     #[arg(long, value_delimiter = ',')]
     pub channels: Option<Vec<usize>>,
     /// Average-pooling factor from stored flows to the model input (default: down to
@@ -728,7 +728,7 @@ fn model_config(opts: &TrainVaeOptions, shape: &DataShape, stats: &InputStats) -
         channels: opts
             .channels
             .clone()
-            .unwrap_or_else(|| SMALL_CHANNELS.to_vec()),
+            .unwrap_or_else(|| opts.arch.default_channels()),
         log_std_min: LOG_STD_RANGE.0,
         log_std_max: LOG_STD_RANGE.1,
         beta: opts.beta,
