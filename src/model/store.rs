@@ -181,7 +181,7 @@ pub fn resolve_kind(
                 }
                 return match of_kind.as_slice() {
                     [only] => Ok(only.clone()),
-                    _ if kind == InputKind::Flow => Err(ModelStoreError::NoModel {
+                    _ if available.is_empty() => Err(ModelStoreError::NoModel {
                         root: root.display().to_string(),
                     }),
                     _ => Err(ModelStoreError::NoModelOfKind {
