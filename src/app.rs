@@ -275,7 +275,10 @@ pub fn format_train(r: &TrainReport) -> String {
             crate::model::vae::VaeInput::ImageAction {
                 camera, action_dim, ..
             } => (
-                format!("{w}x{h} {camera} pictures and {action_dim} action values"),
+                format!(
+                    "{w}x{h} {} pictures and {action_dim} action values",
+                    camera.as_deref().unwrap_or("primary-camera")
+                ),
                 "",
             ),
         };

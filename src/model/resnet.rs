@@ -372,7 +372,7 @@ mod tests {
         // the stages and the stem dominate, so our count (no classifier) lands just under it.
         let cfg = VaeConfig {
             input: VaeInput::ImageAction {
-                camera: "c".into(),
+                camera: None,
                 action_dim: 0,
                 action_mean: vec![],
                 action_std: vec![],

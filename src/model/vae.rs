@@ -38,12 +38,13 @@ pub enum VaeInput {
     #[default]
     Flow,
     /// Behavior Retrieval's (image, action) pairs from the `frames` table: the RGB picture of
-    /// `camera` resized to the model input, values in `[0, 1]` less 0.5, followed by the action
+    /// `camera` (`None`: each frames file's primary camera, the flow stage's rule, so datasets
+    /// whose cameras are named differently train together) resized to the model input, values in `[0, 1]` less 0.5, followed by the action
     /// broadcast to `action_dim` constant planes, each dimension standardised with the training
     /// data's mean and standard deviation. The decoder reconstructs every plane, so the latent
     /// codes what the scene looks like and what the robot does in it.
     ImageAction {
-        camera: String,
+        camera: Option<String>,
         action_dim: usize,
         action_mean: Vec<f32>,
         action_std: Vec<f32>,
@@ -600,7 +601,7 @@ mod tests {
     fn image_action(action_dim: usize) -> VaeConfig {
         VaeConfig {
             input: VaeInput::ImageAction {
-                camera: "cam".into(),
+                camera: Some("cam".into()),
                 action_dim,
                 action_mean: vec![1.0; action_dim],
                 action_std: vec![2.0; action_dim],
@@ -633,7 +634,7 @@ mod tests {
         let bad = Vae::new(
             VaeConfig {
                 input: VaeInput::ImageAction {
-                    camera: "cam".into(),
+                    camera: None,
                     action_dim: 2,
                     action_mean: vec![0.0; 2],
                     action_std: vec![0.0, 1.0],

@@ -83,7 +83,7 @@ impl EmbedStage {
         let files = match &vae.config.input {
             VaeInput::Flow => flow_files(root, datasets)?,
             VaeInput::ImageAction { camera, .. } => {
-                frame_files(root, datasets, Some(camera))?.files
+                frame_files(root, datasets, camera.as_deref())?.files
             }
         };
         Ok(EmbedStage {
@@ -135,13 +135,13 @@ impl EmbedStage {
             TableWriter::create(&self.root, &rel, &out_schema).map_err(|e| e.to_string())?;
         let source = InputSource::of(cfg);
         // Columns copied from the input: all of them for flows; frames have no flow, so a
-        // frames row's camera is the model's and its flow columns are NULL.
-        let (copied, image_camera): (&[&str], Option<&str>) = match &cfg.input {
-            VaeInput::Flow => (&EMBEDDING_KEYS, None),
-            VaeInput::ImageAction { camera, .. } => (&EMBEDDING_KEYS[..3], Some(camera.as_str())),
+        // frames row's camera is the one the model read there and its flow columns are NULL.
+        let copied: &[&str] = match &cfg.input {
+            VaeInput::Flow => &EMBEDDING_KEYS,
+            VaeInput::ImageAction { .. } => &EMBEDDING_KEYS[..3],
         };
         let mut read: Vec<&str> = copied.to_vec();
-        for c in source.columns() {
+        for c in source.columns(f) {
             if !read.contains(&c) {
                 read.push(c);
             }
@@ -187,7 +187,7 @@ impl EmbedStage {
                             .cloned()
                             .ok_or_else(|| format!("{}: no column {name:?}", f.display))?
                     } else if name == "camera" {
-                        Arc::new(StringArray::from(vec![image_camera.unwrap_or(""); m]))
+                        Arc::new(StringArray::from(vec![f.camera.as_str(); m]))
                     } else {
                         new_null_array(field.data_type(), m)
                     };

@@ -60,7 +60,7 @@ pub struct TrainVaeOptions {
     /// Retrieval's VAE over a camera's pictures and the actions).
     #[arg(long, value_enum, default_value_t = InputKind::Flow)]
     pub input: InputKind,
-    /// Camera of image-action models (default: the primary camera).
+    /// Camera of image-action models (default: each frames file's primary camera).
     #[arg(long)]
     pub camera: Option<String>,
     /// Side image-action pictures are resized to (the model input is side x side).
@@ -208,8 +208,12 @@ struct LogRow {
 enum DataShape {
     /// Flow fields of this (height, width).
     Flow { height: usize, width: usize },
-    /// Pictures of `camera` with actions of `action_dim` values.
-    ImageAction { camera: String, action_dim: usize },
+    /// Pictures of `camera` (`None`: each file's primary camera) with actions of `action_dim`
+    /// values.
+    ImageAction {
+        camera: Option<String>,
+        action_dim: usize,
+    },
 }
 
 /// What training measures on its first chunk before the model exists.
@@ -279,7 +283,7 @@ impl TrainVaeStage {
             InputKind::ImageAction => {
                 let f = frame_files(root, &opts.datasets, opts.camera.as_deref())?;
                 let shape = DataShape::ImageAction {
-                    camera: f.camera,
+                    camera: opts.camera.clone(),
                     action_dim: f.action_dim,
                 };
                 (f.files, shape)

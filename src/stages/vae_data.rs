@@ -65,13 +65,9 @@ pub enum VaeDataError {
 pub enum InputSource {
     /// The `flow` column of the flows table, average-pooled by `pool`.
     Flow { pool: usize },
-    /// The `camera` picture of the frames table resized to `side x side` RGB in `[0, 1]`, with
-    /// the `action` broadcast to `action_dim` further planes (raw values).
-    ImageAction {
-        camera: String,
-        side: usize,
-        action_dim: usize,
-    },
+    /// The picture of each file's camera ([`InputFile::camera`]) resized to `side x side` RGB
+    /// in `[0, 1]`, with the `action` broadcast to `action_dim` further planes (raw values).
+    ImageAction { side: usize, action_dim: usize },
 }
 
 impl InputSource {
@@ -79,10 +75,7 @@ impl InputSource {
     pub fn of(cfg: &VaeConfig) -> Self {
         match &cfg.input {
             VaeInput::Flow => InputSource::Flow { pool: cfg.pool },
-            VaeInput::ImageAction {
-                camera, action_dim, ..
-            } => InputSource::ImageAction {
-                camera: camera.clone(),
+            VaeInput::ImageAction { action_dim, .. } => InputSource::ImageAction {
                 side: cfg.flow_height,
                 action_dim: *action_dim,
             },
@@ -105,20 +98,18 @@ impl InputSource {
             InputSource::Flow { pool } => {
                 field_inputs(batch, &file.display, file.height, file.width, *pool)
             }
-            InputSource::ImageAction {
-                camera,
-                side,
-                action_dim,
-            } => image_action_inputs(batch, &file.display, camera, *side, *action_dim),
+            InputSource::ImageAction { side, action_dim } => {
+                image_action_inputs(batch, &file.display, &file.camera, *side, *action_dim)
+            }
         }
     }
 
-    /// The columns [`InputSource::inputs`] reads.
-    pub fn columns(&self) -> Vec<&str> {
+    /// The columns [`InputSource::inputs`] reads from `file`.
+    pub fn columns<'a>(&self, file: &'a InputFile) -> Vec<&'a str> {
         match self {
             InputSource::Flow { .. } => vec!["flow"],
-            InputSource::ImageAction { camera, .. } => {
-                vec!["episode_id", "step", camera.as_str(), "action"]
+            InputSource::ImageAction { .. } => {
+                vec!["episode_id", "step", file.camera.as_str(), "action"]
             }
         }
     }
@@ -134,6 +125,8 @@ pub struct InputFile {
     pub info: ObjectInfo,
     /// The path as the user sees it, for messages.
     pub display: String,
+    /// The camera an image-action model reads from this frames file (empty for flows files).
+    pub camera: String,
     /// The stored flow fields' size (0 for frames files).
     pub height: usize,
     pub width: usize,
@@ -141,25 +134,23 @@ pub struct InputFile {
     pub row_groups: Vec<usize>,
 }
 
-/// What the frames files of an image-action model hold: the camera and the action width.
+/// What the frames files of an image-action model hold: the files (each with its camera) and
+/// the action width.
 #[derive(Debug, Clone)]
 pub struct FramesInputs {
     pub files: Vec<InputFile>,
-    /// The camera read: the one asked for, else the first file's primary (first image) camera.
-    pub camera: String,
     pub action_dim: usize,
 }
 
 /// Every frames file of the chosen datasets (all when empty), sorted, with their footers read
-/// and checked to hold `camera` (default: the primary camera) and a float `action` vector of
-/// one width.
+/// and checked to hold `camera` (`None`: each file's primary, first image, camera) and a
+/// float `action` vector of one width.
 pub fn frame_files(
     root: &Root,
     datasets: &[String],
     camera: Option<&str>,
 ) -> Result<FramesInputs, VaeDataError> {
     let mut files = list_parts(root, layout::FRAMES, "ingest", datasets)?;
-    let mut chosen: Option<String> = camera.map(str::to_string);
     let mut action_dim: Option<(usize, String)> = None;
     for f in &mut files {
         let builder = f.reader(root)?;
@@ -176,13 +167,21 @@ pub fn frame_files(
             .filter(|x| x.data_type() == &crate::schema::image_type())
             .map(|x| x.name().as_str())
             .collect();
-        let cam = chosen.get_or_insert_with(|| cameras.first().unwrap_or(&"").to_string());
-        if !cameras.contains(&cam.as_str()) {
-            return Err(VaeDataError::Bad(format!(
-                "{}: no camera column {cam:?}; its cameras are {cameras:?}",
-                f.display
-            )));
-        }
+        f.camera = match camera {
+            Some(c) if cameras.contains(&c) => c.to_string(),
+            Some(c) => {
+                return Err(VaeDataError::Bad(format!(
+                    "{}: no camera column {c:?}; its cameras are {cameras:?}",
+                    f.display
+                )))
+            }
+            None => cameras
+                .first()
+                .ok_or_else(|| {
+                    VaeDataError::Bad(format!("{}: no camera (image) column", f.display))
+                })?
+                .to_string(),
+        };
         let width = match schema.field_with_name("action").map(|x| x.data_type()) {
             Ok(DataType::FixedSizeList(item, n)) if item.data_type() == &DataType::Float32 => {
                 *n as usize
@@ -213,7 +212,6 @@ pub fn frame_files(
     }
     Ok(FramesInputs {
         files,
-        camera: chosen.unwrap_or_default(),
         action_dim: action_dim.map_or(0, |(n, _)| n),
     })
 }
@@ -380,6 +378,7 @@ fn list_parts(
             unit: u.to_string(),
             info: info.clone(),
             display,
+            camera: String::new(),
             height: 0,
             width: 0,
             row_groups: vec![],
@@ -765,7 +764,7 @@ impl TrainData {
     fn group_inputs(&self, g: &Group) -> Result<Vec<f32>, VaeDataError> {
         let f = &self.files[g.file];
         let mut out = Vec::with_capacity(g.train.len() * self.input_len);
-        for b in f.read(&self.root, Some(vec![g.index]), &self.cfg.source.columns())? {
+        for b in f.read(&self.root, Some(vec![g.index]), &self.cfg.source.columns(f))? {
             out.extend(self.cfg.source.inputs(&b?, f)?);
         }
         if out.len() != g.train.len() * self.input_len {
@@ -932,6 +931,84 @@ mod tests {
         assert!(
             err.contains("f.parquet") && err.contains("episode e step 1") && err.contains("cam"),
             "{err}"
+        );
+    }
+
+    /// Writes `frames/dataset=<dataset>/part-0.parquet` with one row, a camera column named
+    /// `camera` and an action of `action_dim` values.
+    fn frames_file(root: &std::path::Path, dataset: &str, camera: &str, action_dim: usize) {
+        use arrow::array::{ArrayRef, BinaryArray};
+        use arrow::datatypes::{Field, Schema};
+        use std::sync::Arc;
+        let image = StructArray::new(
+            crate::schema::image_fields(),
+            vec![
+                Arc::new(BinaryArray::from_iter_values([png(2, 2, [9, 9, 9])])) as ArrayRef,
+                Arc::new(StringArray::from(vec!["png"])),
+                Arc::new(UInt32Array::from(vec![2])),
+                Arc::new(UInt32Array::from(vec![2])),
+            ],
+            None,
+        );
+        let item = Arc::new(Field::new_list_field(DataType::Float32, true));
+        let action = FixedSizeListArray::try_new(
+            item.clone(),
+            action_dim as i32,
+            Arc::new(Float32Array::from(vec![0.5; action_dim])),
+            None,
+        )
+        .expect("action");
+        let schema = Arc::new(Schema::new(vec![
+            Field::new("split", DataType::Utf8, false),
+            Field::new("episode_id", DataType::Utf8, false),
+            Field::new("step", DataType::UInt32, false),
+            Field::new(camera, crate::schema::image_type(), false),
+            Field::new("action", action.data_type().clone(), false),
+        ]));
+        let batch = RecordBatch::try_new(
+            schema.clone(),
+            vec![
+                Arc::new(StringArray::from(vec!["train"])),
+                Arc::new(StringArray::from(vec!["e#0"])),
+                Arc::new(UInt32Array::from(vec![0])),
+                Arc::new(image),
+                Arc::new(action),
+            ],
+        )
+        .expect("batch");
+        let path = root.join(layout::table_part(layout::FRAMES, dataset, "0"));
+        std::fs::create_dir_all(path.parent().expect("folder")).expect("mkdir");
+        crate::store::parquet::write_local_file(&path, &schema, &[batch]).expect("write");
+    }
+
+    #[test]
+    fn frames_inputs_take_each_files_primary_camera_and_check_the_action_width() {
+        let tmp = tempfile::tempdir().expect("tmp");
+        frames_file(tmp.path(), "bridge", "image_0", 2);
+        frames_file(tmp.path(), "droid", "exterior_image_1_left", 2);
+        let root = Root::open(tmp.path().to_str().expect("utf-8")).expect("root");
+        let f = frame_files(&root, &[], None).expect("frames");
+        let cams: Vec<&str> = f.files.iter().map(|x| x.camera.as_str()).collect();
+        assert_eq!(cams, ["image_0", "exterior_image_1_left"]);
+        assert_eq!(f.action_dim, 2);
+        let err = frame_files(&root, &[], Some("image_0"))
+            .expect_err("droid has no image_0")
+            .to_string();
+        assert!(
+            err.contains("dataset=droid") && err.contains("exterior_image_1_left"),
+            "{err}"
+        );
+        frames_file(tmp.path(), "other", "image_0", 3);
+        let err = frame_files(&root, &[], None)
+            .expect_err("widths differ")
+            .to_string();
+        assert!(err.contains("3 dimensions"), "{err}");
+        assert_eq!(
+            frame_files(&root, &["bridge".into(), "droid".into()], None)
+                .expect("two datasets")
+                .files
+                .len(),
+            2
         );
     }
 
