@@ -13,7 +13,8 @@
 --   {{k}}                       neighbours per target frame (the knn strategy only)
 --
 -- The last statement's rows are the manifest; `flowret retrieve` checks them against
--- `schemas/manifest.md` and writes `retrievals/<run>/manifest.parquet`.
+-- `schemas/manifest.md` and writes `retrievals/<run>/manifest.parquet`. An extra `n_prior`
+-- column, if present, gives the summary its N (else flowret counts `prior_frames` again).
 
 -- Target frames: the target dataset's embeddings, minus near-static frames.
 CREATE VIEW target_frames AS
@@ -56,17 +57,18 @@ retrieved AS (
 ),
 rows AS (
   SELECT 'retrieved' AS role, dataset, split, episode_id, step, k_effective,
-         m['distance'] AS distance, rank, target_episode_id, target_step
+         m['distance'] AS distance, rank, target_episode_id, target_step, n
   FROM retrieved
   UNION ALL
   SELECT 'target', dataset, split, episode_id, step, k_effective,
-         NULL, NULL, NULL, NULL
+         NULL, NULL, NULL, NULL, NULL
   FROM target_frames
 )
 -- Join back to frames: the episode length (for padding action chunks) and proof the frame exists.
 SELECT {{run}} AS run, {{method}} AS method, x.role, x.dataset, x.split, x.episode_id, x.step,
        x.step + x.k_effective AS window_end, f.episode_len, x.distance, x.rank,
-       x.target_episode_id, x.target_step
+       x.target_episode_id, x.target_step,
+       x.n AS n_prior  -- N, for the summary (not a manifest column)
 FROM rows x
 JOIN frames f
   ON f.dataset = x.dataset AND f.split = x.split AND f.episode_id = x.episode_id

@@ -45,15 +45,16 @@ retrieved AS (
 ),
 rows AS (
   SELECT 'retrieved' AS role, dataset, split, episode_id, step, k_effective,
-         m['distance'] AS distance, rank, target_episode_id, target_step
+         m['distance'] AS distance, rank, target_episode_id, target_step, n
   FROM retrieved
   UNION ALL
-  SELECT 'target', dataset, split, episode_id, step, k_effective, NULL, NULL, NULL, NULL
+  SELECT 'target', dataset, split, episode_id, step, k_effective, NULL, NULL, NULL, NULL, NULL
   FROM target_frames
 )
 SELECT {{run}} AS run, {{method}} AS method, x.role, x.dataset, x.split, x.episode_id, x.step,
        x.step + x.k_effective AS window_end, f.episode_len, x.distance, x.rank,
-       x.target_episode_id, x.target_step
+       x.target_episode_id, x.target_step,
+       x.n AS n_prior  -- N, for the summary (not a manifest column)
 FROM rows x
 JOIN frames f
   ON f.dataset = x.dataset AND f.split = x.split AND f.episode_id = x.episode_id

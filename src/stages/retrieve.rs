@@ -484,7 +484,7 @@ impl RetrieveStage {
     async fn query(
         &self,
         ctx: &datafusion::prelude::SessionContext,
-    ) -> Result<(Vec<RecordBatch>, Option<u64>, u64), String> {
+    ) -> Result<(Vec<RecordBatch>, Option<u64>), String> {
         // The job's thread count bounds the query: as many DataFusion partitions, and the
         // kernel on a pool of that size rather than rayon's global one. (This future is driven
         // by `block_on` on the engine's worker, so the current pool is the job's.)
@@ -533,9 +533,14 @@ impl RetrieveStage {
                 }))
             }
         };
-        let n_prior = count("prior_frames").await?;
-        let n_target = count("target_frames").await?.unwrap_or(0);
-        Ok((result, n_prior, n_target))
+        // N comes with the rows when the SQL reports it (the built-in top-delta files carry
+        // `n_prior`, the count their window already made); otherwise count the candidates
+        // again.
+        let n_prior = match reported_n_prior(&result)? {
+            Some(n) => Some(n),
+            None => count("prior_frames").await?,
+        };
+        Ok((result, n_prior))
     }
 
     /// The last statement's rows as the manifest schema: columns by name, cast to their
@@ -581,7 +586,7 @@ impl RetrieveStage {
         RecordBatch::try_new(schema, cols).map_err(|e| e.to_string())
     }
 
-    fn summarize(&self, m: &RecordBatch, n_prior: Option<u64>, n_target: u64) -> RetrievalSummary {
+    fn summarize(&self, m: &RecordBatch, n_prior: Option<u64>) -> RetrievalSummary {
         // The manifest's own schema (`conform`), so the columns are there.
         let col = |name: &str| m.column_by_name(name).expect("manifest column");
         let role = col("role").as_string::<i32>();
@@ -589,8 +594,11 @@ impl RetrieveStage {
         let distance = col("distance").as_primitive::<arrow::datatypes::Float32Type>();
         let mut per = BTreeMap::new();
         let mut eta: Option<f32> = None;
-        let mut retrieved = 0;
+        let (mut retrieved, mut n_target) = (0, 0);
         for i in 0..m.num_rows() {
+            if role.value(i) == "target" {
+                n_target += 1;
+            }
             if role.value(i) == "retrieved" {
                 retrieved += 1;
                 *per.entry(dataset.value(i).to_string()).or_insert(0) += 1;
@@ -621,6 +629,23 @@ impl RetrieveStage {
             write_seconds: 0.0,
         }
     }
+}
+
+/// The largest value of the result's optional `n_prior` column (`None` when it has none or
+/// only NULLs).
+fn reported_n_prior(batches: &[RecordBatch]) -> Result<Option<u64>, String> {
+    let mut n: Option<u64> = None;
+    for b in batches {
+        let Some(c) = b.column_by_name("n_prior") else {
+            return Ok(None);
+        };
+        let c = arrow::compute::cast(c, &arrow::datatypes::DataType::UInt64)
+            .map_err(|e| format!("column \"n_prior\": {e}"))?;
+        if let Some(m) = arrow::compute::max(c.as_primitive::<arrow::datatypes::UInt64Type>()) {
+            n = Some(n.map_or(m, |x| x.max(m)));
+        }
+    }
+    Ok(n)
 }
 
 /// The manifest's schema with flowret's table metadata.
@@ -654,8 +679,7 @@ impl Stage for RetrieveStage {
     fn run_unit(&self, _unit: &UnitSpec, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
         let t = Instant::now();
         let (session, _warnings) = sql::open_session(&self.root).map_err(|e| e.to_string())?;
-        let (batches, n_prior, n_target) =
-            crate::store::runtime().block_on(self.query(&session))?;
+        let (batches, n_prior) = crate::store::runtime().block_on(self.query(&session))?;
         let manifest = self.conform(&batches)?;
         let query_seconds = t.elapsed().as_secs_f64();
         if ctx.aborted() {
@@ -667,7 +691,7 @@ impl Stage for RetrieveStage {
             TableWriter::create(&self.root, &rel, &manifest.schema()).map_err(|e| e.to_string())?;
         w.write_row_group(&manifest).map_err(|e| e.to_string())?;
         let (rows, bytes) = w.commit().map_err(|e| e.to_string())?;
-        let mut summary = self.summarize(&manifest, n_prior, n_target);
+        let mut summary = self.summarize(&manifest, n_prior);
         summary.query_seconds = query_seconds;
         summary.write_seconds = t.elapsed().as_secs_f64();
         let json = serde_json::to_vec_pretty(&summary).map_err(|e| e.to_string())?;
