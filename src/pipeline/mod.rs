@@ -65,7 +65,7 @@ pub struct Embed {
     /// The input kind of the default model: `flow` (default) or `image-action`.
     #[serde(default)]
     pub input: crate::model::vae::InputKind,
-    /// Datasets (default: every dataset with flows).
+    /// Datasets (default: every dataset with flows, or with frames for image-action models).
     #[serde(default)]
     pub datasets: Vec<String>,
 }
@@ -301,10 +301,12 @@ pub fn run(pipeline: &Pipeline, file: &Path, root: Option<&str>) -> Result<Strin
             .model
             .clone()
             .or_else(|| trained.get(e.input.name()).cloned());
+        // A model named in the file may be of either kind; the default is of `input`'s.
+        let kind = e.model.is_none().then_some(e.input);
         out.push_str(&app::format_run(&app::embed(
             &root,
             model.as_deref(),
-            Some(e.input),
+            kind,
             &e.datasets,
             &job,
         )?));
