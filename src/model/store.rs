@@ -144,31 +144,16 @@ pub fn list_models(root: &Root) -> Result<Vec<String>, ModelStoreError> {
     Ok(ids)
 }
 
-/// The model `id` (of any kind), or the latest trained flow model.
-pub fn resolve(root: &Root, id: Option<&str>) -> Result<String, ModelStoreError> {
-    match id {
-        Some(_) => resolve_kind(root, id, None),
-        None => resolve_kind(root, None, Some(InputKind::Flow)),
-    }
-}
-
 /// The model `id`, checked to be of `kind` when one is given, or the latest trained model of
 /// `kind` (flow when `None`).
-pub fn resolve_kind(
+pub fn resolve(
     root: &Root,
     id: Option<&str>,
     kind: Option<InputKind>,
 ) -> Result<String, ModelStoreError> {
     let available = list_models(root)?;
-    let id = match id {
-        Some(id) if available.iter().any(|a| a == id) => id.to_string(),
-        Some(id) => {
-            return Err(ModelStoreError::Unknown {
-                root: root.display().to_string(),
-                id: id.to_string(),
-                available,
-            })
-        }
+    let (id, wanted) = match id {
+        Some(id) => (id.to_string(), kind),
         None => {
             let kind = kind.unwrap_or_default();
             let path = latest_path(kind);
@@ -199,10 +184,17 @@ pub fn resolve_kind(
                 path: path.clone(),
                 problem: "no model_id".into(),
             })?;
-            return resolve_kind(root, Some(id), Some(kind));
+            (id.to_string(), Some(kind))
         }
     };
-    if let Some(wanted) = kind {
+    if !available.contains(&id) {
+        return Err(ModelStoreError::Unknown {
+            root: root.display().to_string(),
+            id,
+            available,
+        });
+    }
+    if let Some(wanted) = wanted {
         let found = config_of(root, &id)?.input.kind();
         if found != wanted {
             return Err(ModelStoreError::WrongKind {

@@ -186,6 +186,19 @@ impl VaeConfig {
         }
     }
 
+    /// Raw inputs (whole rows of [`VaeConfig::input_len`] values) normalised and shaped as the
+    /// encoder's `[B, h, w, in_channels]` batch.
+    pub fn input_tensor(&self, mut raw: Vec<f32>) -> Result<Tensor, ModelError> {
+        self.normalise(&mut raw);
+        let (h, w) = self.input_size();
+        let rows = raw.len() / self.input_len().max(1);
+        Ok(Tensor::from_vec(
+            raw,
+            (rows, h, w, self.in_channels()),
+            &Device::Cpu,
+        )?)
+    }
+
     /// Checks the shape constraints, naming what is wrong.
     pub fn validate(&self) -> Result<(), ModelError> {
         let bad = |m: String| Err(ModelError::Config(m));

@@ -8,7 +8,7 @@
 use std::collections::HashMap;
 use std::sync::Arc;
 
-use arrow::datatypes::{DataType, Field, Fields};
+use arrow::datatypes::{DataType, Field, Fields, Schema};
 
 /// Version of the frames / episodes schemas this build writes and reads.
 pub const SCHEMA_VERSION: &str = "1.0";
@@ -94,6 +94,28 @@ pub fn image_fields() -> Fields {
 /// Type of an image column.
 pub fn image_type() -> DataType {
     DataType::Struct(image_fields())
+}
+
+/// The camera column a stage reads from a frames file of `schema`: `wanted` if the file has
+/// it, else (when `None`) the file's primary camera, its first image column. The error says
+/// what is missing and lists the file's cameras; the caller prefixes the file.
+pub fn pick_camera(schema: &Schema, wanted: Option<&str>) -> Result<String, String> {
+    let cameras: Vec<&str> = schema
+        .fields()
+        .iter()
+        .filter(|f| f.data_type() == &image_type())
+        .map(|f| f.name().as_str())
+        .collect();
+    match wanted {
+        Some(c) if cameras.contains(&c) => Ok(c.to_string()),
+        Some(c) => Err(format!(
+            "no camera column {c:?}; its cameras are {cameras:?}"
+        )),
+        None => cameras
+            .first()
+            .map(|c| c.to_string())
+            .ok_or_else(|| "no camera (image) column".to_string()),
+    }
 }
 
 /// Width of `ee_pos`.

@@ -9,7 +9,6 @@ use std::sync::Arc;
 use arrow::array::{new_null_array, ArrayRef, FixedSizeListArray, Float32Array, StringArray};
 use arrow::datatypes::{Field, Schema, SchemaRef};
 use arrow::record_batch::RecordBatch;
-use candle_core::{Device, Tensor};
 use sha2::{Digest, Sha256};
 
 use super::vae_data::{flow_files, frame_files, InputFile, InputSource, VaeDataError};
@@ -70,7 +69,7 @@ impl EmbedStage {
         kind: Option<InputKind>,
         datasets: &[String],
     ) -> Result<Self, EmbedError> {
-        let model_id = models::resolve_kind(root, model, kind)?;
+        let model_id = models::resolve(root, model, kind)?;
         let vae = models::load(root, &model_id)?;
         let rel = models::weights_path(&model_id);
         let weights = root
@@ -146,7 +145,6 @@ impl EmbedStage {
                 read.push(c);
             }
         }
-        let (ih, iw) = cfg.input_size();
         let d = cfg.latent;
         let item = Arc::new(Field::new_list_field(
             arrow::datatypes::DataType::Float32,
@@ -163,10 +161,8 @@ impl EmbedStage {
             for start in (0..n).step_by(EMBED_BATCH) {
                 let part = batch.slice(start, EMBED_BATCH.min(n - start));
                 let m = part.num_rows();
-                let mut x = source.inputs(&part, f).map_err(|e| e.to_string())?;
-                cfg.normalise(&mut x);
-                let xt = Tensor::from_vec(x, (m, ih, iw, cfg.in_channels()), &Device::Cpu)
-                    .map_err(|e| e.to_string())?;
+                let x = source.inputs(&part, f).map_err(|e| e.to_string())?;
+                let xt = cfg.input_tensor(x).map_err(|e| e.to_string())?;
                 let (mu, _) = self.vae.encode(&xt).map_err(|e| e.to_string())?;
                 let z: Vec<f32> = mu
                     .flatten_all()
@@ -274,8 +270,8 @@ pub struct GcSummary {
 pub fn gc(root: &Root, keep: &[String], dry_run: bool) -> Result<GcSummary, EmbedError> {
     let kept = if keep.is_empty() {
         // The latest model of each input kind that has one.
-        let mut kept = vec![models::resolve(root, None)?];
-        if let Ok(m) = models::resolve_kind(root, None, Some(InputKind::ImageAction)) {
+        let mut kept = vec![models::resolve(root, None, Some(InputKind::Flow))?];
+        if let Ok(m) = models::resolve(root, None, Some(InputKind::ImageAction)) {
             kept.push(m);
         }
         kept

@@ -206,24 +206,8 @@ impl<E: FlowEstimator> FlowStage<E> {
         let arrow_schema = builder.schema().clone();
         schema::check_version(&display, arrow_schema.metadata())
             .map_err(|e| fail(e.to_string()))?;
-        let cameras: Vec<&str> = arrow_schema
-            .fields()
-            .iter()
-            .filter(|f| f.data_type() == &schema::image_type())
-            .map(|f| f.name().as_str())
-            .collect();
-        let camera = match &self.opts.camera {
-            Some(c) if cameras.contains(&c.as_str()) => c.clone(),
-            Some(c) => {
-                return Err(fail(format!(
-                    "{display}: no camera column {c:?}; its cameras are {cameras:?}"
-                )))
-            }
-            None => cameras
-                .first()
-                .ok_or_else(|| fail(format!("{display}: no camera (image) column")))?
-                .to_string(),
-        };
+        let camera = schema::pick_camera(&arrow_schema, self.opts.camera.as_deref())
+            .map_err(|e| fail(format!("{display}: {e}")))?;
         let wanted = ["split", "episode_id", "step", camera.as_str()];
         let mut roots = Vec::new();
         for name in wanted {

@@ -351,11 +351,7 @@ impl RetrieveStage {
             ));
         }
         let model_id = match opts.method.input_kind() {
-            Some(kind) => Some(models::resolve_kind(
-                root,
-                opts.model.as_deref(),
-                Some(kind),
-            )?),
+            Some(kind) => Some(models::resolve(root, opts.model.as_deref(), Some(kind))?),
             None => None,
         };
         let (template, source) = match (&opts.sql, opts.method, opts.strategy) {

@@ -393,7 +393,6 @@ impl TrainVaeStage {
             }
         };
         let cfg = vae.config.clone();
-        let (ih, iw) = cfg.input_size();
         let mut trainer = Trainer::new(vae, adam).map_err(|e| err(&e))?;
         let bar = progress_bar(self.opts.steps, start, self.progress);
         let started = Instant::now();
@@ -403,10 +402,8 @@ impl TrainVaeStage {
             if ctx.aborted() {
                 return Err(UnitFailure::Aborted);
             }
-            let mut x = data.batch(step).map_err(|e| err(&e))?;
-            cfg.normalise(&mut x);
-            let xt = Tensor::from_vec(x, (b, ih, iw, cfg.in_channels()), &Device::Cpu)
-                .map_err(|e| err(&e))?;
+            let x = data.batch(step).map_err(|e| err(&e))?;
+            let xt = cfg.input_tensor(x).map_err(|e| err(&e))?;
             let base = step * (b * d) as u64;
             let eps: Vec<f32> = (0..(b * d) as u64)
                 .map(|i| rng::normal(self.opts.seed, STREAM_NOISE, base + i))
@@ -742,14 +739,11 @@ fn model_config(opts: &TrainVaeOptions, shape: &DataShape, stats: &InputStats) -
 /// Validation loss from `mu` (no sampling) over `n` rows, in batches of `b`.
 fn validate(vae: &Vae, val: &[f32], n: usize, b: usize, step: u64) -> Result<LogRow, ModelError> {
     let cfg = &vae.config;
-    let (ih, iw) = cfg.input_size();
     let len = cfg.input_len();
     let (mut se, mut kl) = (0.0f64, 0.0f64);
     for start in (0..n).step_by(b) {
         let m = b.min(n - start);
-        let mut x = val[start * len..(start + m) * len].to_vec();
-        cfg.normalise(&mut x);
-        let xt = Tensor::from_vec(x, (m, ih, iw, cfg.in_channels()), &Device::Cpu)?;
+        let xt = cfg.input_tensor(val[start * len..(start + m) * len].to_vec())?;
         let (mu, log_std) = vae.encode(&xt)?;
         let recon = vae.decode(&mu)?;
         se += (recon - &xt)?.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;

@@ -41,7 +41,7 @@ const VALIDATION_ORDER_SEED: u64 = 0x7661_6c69_6461_7465;
 pub enum VaeDataError {
     #[error(transparent)]
     Store(#[from] crate::store::StoreError),
-    /// A file that is not what the flows table promises; the message names it.
+    /// A file that is not what its table promises; the message names it.
     #[error("{0}")]
     Bad(String),
     #[error("{root}: no {table} for dataset {dataset:?} (run `flowret {stage}` first); datasets with {table}: {available:?}")]
@@ -92,7 +92,7 @@ impl InputSource {
         }
     }
 
-    /// Every row of `batches` (read from `file` with [`InputSource::columns`]) as inputs.
+    /// Every row of `batch` (read from `file` with [`InputSource::columns`]) as inputs.
     pub fn inputs(&self, batch: &RecordBatch, file: &InputFile) -> Result<Vec<f32>, VaeDataError> {
         match self {
             InputSource::Flow { pool } => {
@@ -120,7 +120,7 @@ impl InputSource {
 #[derive(Debug, Clone)]
 pub struct InputFile {
     pub dataset: String,
-    /// The flow unit: the name between `part-` and `.parquet`.
+    /// The unit: the name between `part-` and `.parquet`.
     pub unit: String,
     pub info: ObjectInfo,
     /// The path as the user sees it, for messages.
@@ -153,35 +153,10 @@ pub fn frame_files(
     let mut files = list_parts(root, layout::FRAMES, "ingest", datasets)?;
     let mut action_dim: Option<(usize, String)> = None;
     for f in &mut files {
-        let builder = f.reader(root)?;
-        f.row_groups = builder
-            .metadata()
-            .row_groups()
-            .iter()
-            .map(|g| g.num_rows() as usize)
-            .collect();
+        let builder = f.read_footer(root)?;
         let schema = builder.schema();
-        let cameras: Vec<&str> = schema
-            .fields()
-            .iter()
-            .filter(|x| x.data_type() == &crate::schema::image_type())
-            .map(|x| x.name().as_str())
-            .collect();
-        f.camera = match camera {
-            Some(c) if cameras.contains(&c) => c.to_string(),
-            Some(c) => {
-                return Err(VaeDataError::Bad(format!(
-                    "{}: no camera column {c:?}; its cameras are {cameras:?}",
-                    f.display
-                )))
-            }
-            None => cameras
-                .first()
-                .ok_or_else(|| {
-                    VaeDataError::Bad(format!("{}: no camera (image) column", f.display))
-                })?
-                .to_string(),
-        };
+        f.camera = crate::schema::pick_camera(schema, camera)
+            .map_err(|e| VaeDataError::Bad(format!("{}: {e}", f.display)))?;
         let width = match schema.field_with_name("action").map(|x| x.data_type()) {
             Ok(DataType::FixedSizeList(item, n)) if item.data_type() == &DataType::Float32 => {
                 *n as usize
@@ -261,20 +236,18 @@ pub fn image_action_inputs(
         .downcast_ref::<Float32Array>()
         .ok_or_else(|| bad("action values are not f32".into()))?;
     let where_ = |i: usize| {
+        let step = steps.is_valid(i).then(|| steps.value(i).to_string());
         format!(
             "episode {} step {}",
             if ids.is_valid(i) { ids.value(i) } else { "?" },
-            if steps.is_valid(i) {
-                steps.value(i)
-            } else {
-                u32::MAX
-            }
+            step.as_deref().unwrap_or("?")
         )
     };
     let planes = crate::model::vae::COLOUR_PLANES + action_dim;
-    let rows: Vec<Vec<f32>> = (0..batch.num_rows())
-        .into_par_iter()
-        .map(|i| {
+    let mut out = vec![0.0f32; batch.num_rows() * side * side * planes];
+    out.par_chunks_mut(side * side * planes)
+        .enumerate()
+        .try_for_each(|(i, row)| {
             if bytes.is_null(i) || actions.is_null(i) {
                 return Err(bad(format!(
                     "{}: the picture or the action is NULL",
@@ -301,15 +274,16 @@ pub fn image_action_inputs(
                     image::imageops::FilterType::Triangle,
                 )
                 .to_rgb8();
-            let mut out = Vec::with_capacity(side * side * planes);
-            for p in rgb.pixels() {
-                out.extend(p.0.iter().map(|c| *c as f32 / u8::MAX as f32));
-                out.extend_from_slice(action);
+            for (p, px) in rgb.pixels().zip(row.chunks_exact_mut(planes)) {
+                let (colour, act) = px.split_at_mut(crate::model::vae::COLOUR_PLANES);
+                for (v, c) in colour.iter_mut().zip(p.0) {
+                    *v = c as f32 / u8::MAX as f32;
+                }
+                act.copy_from_slice(action);
             }
-            Ok(out)
-        })
-        .collect::<Result<_, _>>()?;
-    Ok(rows.concat())
+            Ok(())
+        })?;
+    Ok(out)
 }
 
 impl InputFile {
@@ -319,6 +293,21 @@ impl InputFile {
         root: &Root,
     ) -> Result<ParquetRecordBatchReaderBuilder<ParquetInput>, VaeDataError> {
         ParquetInput::reader(root, &self.info.rel, &self.display).map_err(VaeDataError::Bad)
+    }
+
+    /// Opens the file and records its row groups' sizes from the footer.
+    fn read_footer(
+        &mut self,
+        root: &Root,
+    ) -> Result<ParquetRecordBatchReaderBuilder<ParquetInput>, VaeDataError> {
+        let builder = self.reader(root)?;
+        self.row_groups = builder
+            .metadata()
+            .row_groups()
+            .iter()
+            .map(|g| g.num_rows() as usize)
+            .collect();
+        Ok(builder)
     }
 
     /// Reads `columns` of the given row groups (all when `None`), a batch at a time.
@@ -410,13 +399,7 @@ fn list_parts(
 pub fn flow_files(root: &Root, datasets: &[String]) -> Result<Vec<InputFile>, VaeDataError> {
     let mut files = list_parts(root, layout::FLOWS, "flow", datasets)?;
     for f in &mut files {
-        let builder = f.reader(root)?;
-        let meta = builder.metadata().clone();
-        f.row_groups = meta
-            .row_groups()
-            .iter()
-            .map(|g| g.num_rows() as usize)
-            .collect();
+        let builder = f.read_footer(root)?;
         let size = builder
             .schema()
             .metadata()
@@ -616,7 +599,6 @@ impl TrainData {
         if let Some(f) = files
             .iter()
             .find(|f| (f.height, f.width) != (height, width))
-            .filter(|_| matches!(cfg.source, InputSource::Flow { .. }))
         {
             return Err(VaeDataError::Bad(format!(
                 "{}: flows are {}x{}, but {} has {width}x{height}; train on datasets of one flow size (--dataset)",
@@ -760,7 +742,7 @@ impl TrainData {
         Ok(())
     }
 
-    /// Every row of a row group as model inputs (pooled pixels).
+    /// Every row of a row group as raw model inputs.
     fn group_inputs(&self, g: &Group) -> Result<Vec<f32>, VaeDataError> {
         let f = &self.files[g.file];
         let mut out = Vec::with_capacity(g.train.len() * self.input_len);
