@@ -740,11 +740,12 @@ mod tests {
             "target",
             "priors",
             "delta_ppm",
+            "threshold_ppm",
             "min_flow",
             "k",
         ];
         let p: BTreeMap<&str, String> = names.iter().map(|n| (*n, "1".to_string())).collect();
-        for sql in [FLOW_SQL, FLOW_KNN_SQL, PROPRIO_SQL, PROPRIO_KNN_SQL] {
+        for sql in [FLOW_SQL, FLOW_KNN_SQL, PROPRIO_SQL, PROPRIO_KNN_SQL, BR_SQL] {
             bind(sql, "built-in", &p).unwrap();
             datafusion::sql::parser::DFParser::parse_sql(&bind(sql, "built-in", &p).unwrap())
                 .unwrap();
