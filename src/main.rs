@@ -247,6 +247,32 @@ enum Command {
 }
 
 /// Options every job stage takes.
+/// The random vectors `bench knn` and `bench retrieve` share: drawn by the FAISS peer
+/// (`--write-parquet`) once per size and seed, then read by both sides.
+#[derive(clap::Args)]
+struct RandomVectorArgs {
+    /// Random data: prior rows.
+    #[arg(long, default_value_t = 1_000_000)]
+    n: usize,
+    /// Random data: target rows.
+    #[arg(long, default_value_t = 2_000)]
+    m: usize,
+    /// Random data: dimension.
+    #[arg(long, default_value_t = 64)]
+    d: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Where random data is written (reused across runs).
+    #[arg(long, default_value = "target/bench/knn")]
+    data: PathBuf,
+    /// The peer script (FAISS), which also draws the random data.
+    #[arg(long, default_value = "../shared/peers/faiss_min_l2.py")]
+    peer: PathBuf,
+    /// Python with faiss-cpu, numpy and pyarrow for the peer.
+    #[arg(long, env = "FLOWRET_PYTHON", default_value = "python3")]
+    python: String,
+}
+
 #[derive(clap::Args)]
 struct JobArgs {
     /// This worker's share, i/n (also from JOB_COMPLETION_INDEX/COUNT or SLURM_ARRAY_TASK_ID/COUNT).
@@ -336,20 +362,8 @@ enum Bench {
         /// The vector column (FixedSizeList<Float32, D>).
         #[arg(long, default_value = "z")]
         column: String,
-        /// Random data: prior rows.
-        #[arg(long, default_value_t = 1_000_000)]
-        n: usize,
-        /// Random data: target rows.
-        #[arg(long, default_value_t = 2_000)]
-        m: usize,
-        /// Random data: dimension.
-        #[arg(long, default_value_t = 64)]
-        d: usize,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Where random data is written (reused across runs).
-        #[arg(long, default_value = "target/bench/knn")]
-        data: PathBuf,
+        #[command(flatten)]
+        random: RandomVectorArgs,
         /// Thread counts, comma-separated.
         #[arg(long, default_value = "1", value_delimiter = ',')]
         threads: Vec<usize>,
@@ -359,12 +373,6 @@ enum Bench {
         /// Writes the distances (and nearest target index) in prior order as Parquet.
         #[arg(long)]
         out: Option<PathBuf>,
-        /// The peer script (FAISS).
-        #[arg(long, default_value = "../shared/peers/faiss_min_l2.py")]
-        peer: PathBuf,
-        /// Python with faiss-cpu, numpy and pyarrow for the peer.
-        #[arg(long, env = "FLOWRET_PYTHON", default_value = "python3")]
-        python: String,
         /// Run flowret alone (needs --prior and --target).
         #[arg(long)]
         no_peer: bool,
@@ -375,17 +383,8 @@ enum Bench {
     /// A whole `flowret retrieve` run (SQL, kernel, ranking, join to frames, manifest) beside the
     /// bare kernel on the same vectors (the knn benchmark's random data, in a synthetic root).
     Retrieve {
-        #[arg(long, default_value_t = 1_000_000)]
-        n: usize,
-        #[arg(long, default_value_t = 2_000)]
-        m: usize,
-        #[arg(long, default_value_t = 64)]
-        d: usize,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Where the random vectors are written (shared with `bench knn`).
-        #[arg(long, default_value = "target/bench/knn")]
-        data: PathBuf,
+        #[command(flatten)]
+        random: RandomVectorArgs,
         /// Folder for the synthetic root.
         #[arg(long, default_value = "target/bench/retrieve")]
         root: PathBuf,
@@ -393,11 +392,6 @@ enum Bench {
         delta: f64,
         #[arg(long, default_value_t = 2)]
         repeat: usize,
-        /// The script that draws the random vectors (the FAISS peer).
-        #[arg(long, default_value = "../shared/peers/faiss_min_l2.py")]
-        peer: PathBuf,
-        #[arg(long, env = "FLOWRET_PYTHON", default_value = "python3")]
-        python: String,
         #[arg(long)]
         json: bool,
     },
@@ -734,28 +728,22 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             prior,
             target,
             column,
-            n,
-            m,
-            d,
-            seed,
-            data,
+            random: r,
             threads,
             repeat,
             out,
-            peer,
-            python,
             no_peer,
             table,
         }) => {
             let o = flowret::bench::knn::KnnBenchOptions {
                 files: prior.zip(target),
-                random: (n, m, d, seed),
-                data_dir: data,
+                random: (r.n, r.m, r.d, r.seed),
+                data_dir: r.data,
                 column,
                 threads,
                 repeat,
                 out,
-                peer: (!no_peer).then_some((python, peer)),
+                peer: (!no_peer).then_some((r.python, r.peer)),
             };
             let rows = flowret::bench::knn::run(&o).map_err(app::AppError::from)?;
             if table {
@@ -767,28 +755,22 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
         }
         Command::Bench(Bench::Retrieve {
-            n,
-            m,
-            d,
-            seed,
-            data,
+            random: r,
             root,
             delta,
             repeat,
-            peer,
-            python,
             json,
         }) => {
             let o = flowret::bench::retrieve::RetrieveBenchOptions {
                 data: flowret::bench::knn::KnnBenchOptions {
                     files: None,
-                    random: (n, m, d, seed),
-                    data_dir: data,
+                    random: (r.n, r.m, r.d, r.seed),
+                    data_dir: r.data,
                     column: "z".into(),
                     threads: vec![],
                     repeat,
                     out: None,
-                    peer: Some((python, peer)),
+                    peer: Some((r.python, r.peer)),
                 },
                 root_dir: root,
                 delta,
