@@ -42,6 +42,23 @@ fn retrieve(root: &Path, extra: &[&str]) -> serde_json::Value {
     serde_json::from_slice(&run_ok(&args).stdout).expect("retrieve --json prints JSON")
 }
 
+/// Runs a `tgt` from `pri` retrieval that must fail; returns its stderr.
+fn retrieve_fails(root: &Path, extra: &[&str]) -> String {
+    let mut args = vec![
+        "retrieve",
+        "--root",
+        root.to_str().unwrap(),
+        "--target",
+        "tgt",
+        "--prior",
+        "pri",
+    ];
+    args.extend_from_slice(extra);
+    let out = run(&args);
+    assert!(!out.status.success(), "{args:?} succeeded");
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
 fn scalar(root: &Path, sql: &str) -> String {
     let csv = sql_csv(root, sql);
     csv.lines().nth(1).unwrap_or("").to_string()
@@ -346,37 +363,12 @@ fn behavior_retrieval_keeps_the_prior_frames_above_the_normalised_score_cut() {
     let tmp = tempfile::tempdir().unwrap();
     let root = root_with_embeddings(tmp.path());
     let r = root.to_str().unwrap();
-    let flow_model = serde_json::from_slice::<serde_json::Value>(
-        &run_ok(&[
-            "retrieve", "--root", r, "--target", "tgt", "--prior", "pri", "--json",
-        ])
-        .stdout,
-    )
-    .unwrap()["summary"]["model_id"]
-        .clone();
+    let flow_model = retrieve(&root, &[])["summary"]["model_id"].clone();
     // Without an image-action model, br says what to train; a cut outside [0, 1] is refused.
-    let none = run(&[
-        "retrieve", "--root", r, "--target", "tgt", "--prior", "pri", "--method", "br",
-    ]);
-    let msg = String::from_utf8_lossy(&none.stderr);
-    assert!(
-        !none.status.success() && msg.contains("train-vae --input image-action"),
-        "{msg}"
-    );
-    let cut = run(&[
-        "retrieve",
-        "--root",
-        r,
-        "--target",
-        "tgt",
-        "--prior",
-        "pri",
-        "--method",
-        "br",
-        "--threshold",
-        "1.5",
-    ]);
-    assert!(String::from_utf8_lossy(&cut.stderr).contains("--threshold 1.5"));
+    let msg = retrieve_fails(&root, &["--method", "br"]);
+    assert!(msg.contains("train-vae --input image-action"), "{msg}");
+    let msg = retrieve_fails(&root, &["--method", "br", "--threshold", "1.5"]);
+    assert!(msg.contains("--threshold 1.5"), "{msg}");
     // Behavior Retrieval's VAE over (picture, action) pairs of the frames table.
     let mut train = vec![
         "train-vae",
@@ -464,12 +456,7 @@ fn behavior_retrieval_keeps_the_prior_frames_above_the_normalised_score_cut() {
     );
     // A flow model is not an image-action model.
     let flow_id = flow_model.as_str().unwrap();
-    let bad = run(&[
-        "retrieve", "--root", r, "--target", "tgt", "--prior", "pri", "--method", "br", "--model",
-        flow_id,
-    ]);
-    assert!(!bad.status.success());
-    let msg = String::from_utf8_lossy(&bad.stderr);
+    let msg = retrieve_fails(&root, &["--method", "br", "--model", flow_id]);
     assert!(
         msg.contains(flow_id) && msg.contains("image-action"),
         "{msg}"
