@@ -27,8 +27,6 @@ pub const DEFAULT_BETA: f64 = 1e-4;
 pub const LOG_STD_RANGE: (f32, f32) = (-4.0, 15.0);
 /// Encoder widths of the `small` architecture (those of the JAX peer).
 pub const SMALL_CHANNELS: [usize; 4] = [32, 64, 128, 256];
-/// Stride-2 layers of the encoder: model inputs must be divisible by `2^4`.
-pub const DOWNSAMPLING: usize = 16;
 
 /// What a model reads, and so how many channels its input planes have.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]

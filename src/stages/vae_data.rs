@@ -574,8 +574,6 @@ pub struct TrainData {
     loaded: Option<Loaded>,
     /// Values of one model input.
     pub input_len: usize,
-    pub height: usize,
-    pub width: usize,
 }
 
 impl TrainData {
@@ -652,8 +650,6 @@ impl TrainData {
         Ok(TrainData {
             root: root.clone(),
             input_len: cfg.source.input_len(&files[0]),
-            height,
-            width,
             files,
             groups,
             cfg,
