@@ -55,6 +55,12 @@ pub enum AppError {
     Retrieve(#[from] crate::stages::retrieve::RetrieveError),
     #[error(transparent)]
     Models(#[from] crate::model::store::ModelStoreError),
+    #[error(transparent)]
+    Report(#[from] crate::report::ReportError),
+    #[error(transparent)]
+    TrainPolicy(#[from] crate::stages::train_policy::TrainPolicyError),
+    #[error(transparent)]
+    EvalPolicy(#[from] crate::stages::eval_policy::EvalError),
     #[error("{0}")]
     Estimator(String),
     #[error("flow-vis: {0}")]
@@ -304,6 +310,94 @@ pub fn format_train(r: &TrainReport) -> String {
     out
 }
 
+/// What `flowret train-policy` did: the samples job, the training job and the policy's
+/// summary (read back from `policy.json`, also when the run was already done).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct PolicyReport {
+    pub samples: RunSummary,
+    pub run: RunSummary,
+    pub run_id: String,
+    pub policy: Option<crate::stages::train_policy::PolicyInfo>,
+}
+
+/// Prepares the manifest's samples and runs (or resumes, or skips) a policy training run.
+pub fn train_policy(
+    root: &str,
+    options: crate::stages::train_policy::TrainPolicyOptions,
+    job: &JobSettings,
+) -> Result<PolicyReport, AppError> {
+    use crate::stages::train_policy::{load_policy, prepare};
+    let root = Root::open(root)?.with_fsync(job.fsync);
+    let name = options.policy_name().to_string();
+    let run_opts = job.run_options()?;
+    let (stage, samples) = prepare(&root, options, &run_opts)?;
+    let run = job::run(&root, &stage, &run_opts)?;
+    let policy = if run.units_failed == 0 {
+        Some(load_policy(&root, &name)?.1)
+    } else {
+        None
+    };
+    Ok(PolicyReport {
+        samples,
+        run,
+        run_id: stage.run_id().to_string(),
+        policy,
+    })
+}
+
+/// Human-readable lines for a policy training report.
+pub fn format_policy(r: &PolicyReport) -> String {
+    let mut out = format_run(&r.samples);
+    out.push_str(&format_run(&r.run));
+    if let Some(p) = &r.policy {
+        out.push_str(&format!(
+            "policy {} ({} parameters, {} MFLOP forward per sample) on manifest {} ({}): {} target + {} retrieved samples, lambda {}, final action-chunk MSE {:.4} (normalised), flow MSE {:.4} (scaled)\nweights: policies/{0}/policy.safetensors, loss log: policy_loss/policy={0}/loss.parquet (SQL table policy_loss), curve: policies/{0}/loss.png\n",
+            p.policy,
+            p.parameters,
+            p.forward_flops_per_sample / 1_000_000,
+            p.manifest,
+            p.method,
+            p.target_samples,
+            p.retrieved_samples,
+            p.options.flow_weight,
+            p.final_bc_mse,
+            p.final_flow_mse
+        ));
+    }
+    out
+}
+
+/// Writes the retrieval report of `runs` (every run when empty); returns the page's path.
+pub fn report(root: &str, runs: &[String]) -> Result<String, AppError> {
+    Ok(crate::report::write_report(&Root::open(root)?, runs)?)
+}
+
+/// Evaluates a trained policy in closed loop.
+pub fn eval_policy(
+    root: &str,
+    options: &crate::stages::eval_policy::EvalOptions,
+) -> Result<crate::stages::eval_policy::EvalReport, AppError> {
+    let root = Root::open(root)?;
+    Ok(crate::stages::eval_policy::evaluate(&root, options)?)
+}
+
+/// Human-readable lines for an evaluation.
+pub fn format_eval(r: &crate::stages::eval_policy::EvalReport) -> String {
+    format!(
+        "eval-policy {} in {}: {} of {} episodes succeeded ({:.0}%, 95% CI {:.0}-{:.0}%), {} ended on the wrong peg; executing {} actions per chunk\nreport: policies/{0}/eval/{1}.json, rollouts: {}\n",
+        r.policy,
+        r.env,
+        r.successes,
+        r.episodes,
+        100.0 * r.success_rate,
+        100.0 * r.ci95.0,
+        100.0 * r.ci95.1,
+        r.wrong_peg,
+        r.execute,
+        r.strips.join(", ")
+    )
+}
+
 /// Embeds flows (or frames) with a model (`None`: the latest trained of `kind`, flow by
 /// default).
 pub fn embed(
@@ -401,100 +495,12 @@ pub fn flow_vis(
     step: u32,
     out: &std::path::Path,
 ) -> Result<(u32, u32), AppError> {
-    use arrow::array::AsArray;
     let root = Root::open(root)?;
     let vis_err = AppError::FlowVis;
     let (ctx, _) = sql::open_session(&root)?;
-    let batches = crate::store::runtime().block_on(sql::query(
-        &ctx,
-        &format!(
-            "SELECT camera, k_effective, width, height, flow FROM flows \
-             WHERE dataset = {} AND episode_id = {} AND step = {step}",
-            sql::literal(dataset),
-            sql::literal(episode_id)
-        ),
-    ))?;
-    let row = batches.iter().find(|b| b.num_rows() > 0).ok_or_else(|| {
-        vis_err(format!(
-            "no flow for dataset {dataset} episode {episode_id} step {step}"
-        ))
-    })?;
-    let camera = row.column(0).as_string::<i32>().value(0).to_string();
-    let gap = row
-        .column(1)
-        .as_primitive::<arrow::datatypes::UInt32Type>()
-        .value(0);
-    let w = row
-        .column(2)
-        .as_primitive::<arrow::datatypes::UInt32Type>()
-        .value(0);
-    let h = row
-        .column(3)
-        .as_primitive::<arrow::datatypes::UInt32Type>()
-        .value(0);
-    // As stored (f16 or f32, fixed-size) or as SQL shows it when datasets' field sizes differ
-    // (a variable-size list): one cast reads them all.
-    let as_f32_list = arrow::datatypes::DataType::List(std::sync::Arc::new(
-        arrow::datatypes::Field::new_list_field(arrow::datatypes::DataType::Float32, true),
-    ));
-    let flow = arrow::compute::cast(row.column(4), &as_f32_list)
-        .map_err(|e| vis_err(format!("the flow column cannot be read as floats: {e}")))?;
-    let uv = flow
-        .as_list::<i32>()
-        .value(0)
-        .as_primitive::<arrow::datatypes::Float32Type>()
-        .values()
-        .to_vec();
-    if uv.len() != 2 * w as usize * h as usize {
-        return Err(vis_err(format!(
-            "episode {episode_id} step {step}: the field holds {} values, not 2 x {w} x {h}",
-            uv.len()
-        )));
-    }
-    let field = crate::flow::FlowField {
-        width: w as usize,
-        height: h as usize,
-        uv,
-    };
-    let pictures = crate::store::runtime().block_on(sql::query(
-        &ctx,
-        &format!(
-            "SELECT step, \"{camera}\" FROM frames WHERE dataset = {} AND episode_id = {} AND step IN ({step}, {}) ORDER BY step",
-            sql::literal(dataset),
-            sql::literal(episode_id),
-            step + gap
-        ),
-    ))?;
-    let mut rgb: Vec<Vec<u8>> = Vec::new();
-    for b in &pictures {
-        let images = b.column(1).as_struct();
-        let bytes = images
-            .column_by_name("bytes")
-            .ok_or_else(|| vis_err(format!("camera {camera} has no bytes")))?
-            .as_binary::<i32>();
-        for i in 0..b.num_rows() {
-            let img = image::load_from_memory(bytes.value(i))
-                .map_err(|e| vis_err(format!("episode {episode_id}: {camera}: {e}")))?
-                .resize_exact(w, h, image::imageops::FilterType::Triangle)
-                .to_rgb8();
-            rgb.push(img.into_raw());
-        }
-    }
-    if gap == 0 {
-        rgb.push(rgb.first().cloned().unwrap_or_default());
-    }
-    if rgb.len() != 2 {
-        return Err(vis_err(format!(
-            "frames of episode {episode_id} steps {step} and {} not found",
-            step + gap
-        )));
-    }
-    let panels = [
-        rgb[0].clone(),
-        rgb[1].clone(),
-        crate::flow::vis::overlay(&rgb[0], &field),
-        crate::flow::vis::colorize(&field),
-    ];
+    let p = crate::report::frame_panels(&ctx, dataset, episode_id, step)?;
+    let (w, h) = (p.width, p.height);
+    let panels = [p.frame, p.next, p.overlay, p.colour];
     let (pw, ph) = (w as usize * panels.len(), h as usize);
     let mut sheet = vec![0u8; pw * ph * 3];
     for (k, p) in panels.iter().enumerate() {
@@ -688,12 +694,20 @@ AND f.episode_id = m.episode_id AND f.step = m.step \
 WHERE m.role = 'retrieved' GROUP BY ROLLUP (m.run, f.\"steps/label_phase\") HAVING m.run IS NOT NULL \
 ORDER BY m.run, phase NULLS LAST";
 
-/// `flowret demo`: runs the demo pipeline (`pipelines/demo.toml`, built in) against `root`,
-/// then shows through SQL what landed, by ground-truth role and task phase. Resumable like
-/// every job: a second run does no work.
-pub fn demo(root: &str) -> Result<String, AppError> {
-    let file = std::path::Path::new("pipelines/demo.toml");
-    let pipeline = crate::pipeline::Pipeline::parse(crate::pipeline::DEMO_PIPELINE, file)?;
+/// `flowret demo`: runs the demo pipeline (`pipelines/demo.toml`, or at the paper's scale
+/// `pipelines/square_like.toml`, both built in) against `root`, then shows through SQL what
+/// landed, by ground-truth role and task phase, prints the methods table and writes the
+/// report. Resumable like every job: a second run does no work.
+pub fn demo(root: &str, scale: Scale) -> Result<String, AppError> {
+    let (file, text) = match scale {
+        Scale::Small => ("pipelines/demo.toml", crate::pipeline::DEMO_PIPELINE),
+        Scale::Full => (
+            "pipelines/square_like.toml",
+            crate::pipeline::SQUARE_PIPELINE,
+        ),
+    };
+    let file = std::path::Path::new(file);
+    let pipeline = crate::pipeline::Pipeline::parse(text, file)?;
     let mut out = crate::pipeline::run(&pipeline, file, Some(root))?;
     // One session for every query below: each would otherwise list the root and read every
     // file's footer again.
@@ -713,7 +727,130 @@ pub fn demo(root: &str) -> Result<String, AppError> {
     }
     out.push('\n');
     out.push_str(&format_status(root, &status(root)?));
+    let results = policy_results(&ctx, &Root::open(root)?, &pipeline.eval_policy)?;
+    if !results.is_empty() {
+        out.push_str("\nClosed-loop success in peg world (the paper's Square Assembly table):\n");
+        out.push_str(&format_results(&results));
+    }
+    let report = crate::report::write_report(&Root::open(root)?, &[])?;
+    out.push_str(&format!("\nreport: {report}\n"));
     Ok(out)
+}
+
+/// One row of the methods table: a policy, what it trained on and how it did.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct PolicyResult {
+    pub policy: String,
+    pub manifest: String,
+    pub method: String,
+    pub target_share: f64,
+    pub flow_weight: f64,
+    pub target_samples: usize,
+    pub retrieved_samples: usize,
+    /// Share of the retrieved samples from useful demos (where frames carry role labels).
+    pub useful_share: Option<f64>,
+    pub eval: crate::stages::eval_policy::EvalReport,
+}
+
+/// The methods table's rows for the evaluations `evals` (those that have run), in order.
+pub fn policy_results(
+    ctx: &datafusion::prelude::SessionContext,
+    root: &Root,
+    evals: &[crate::stages::eval_policy::EvalOptions],
+) -> Result<Vec<PolicyResult>, AppError> {
+    use arrow::array::AsArray;
+    let mut shares = std::collections::HashMap::new();
+    let labelled = crate::store::runtime()
+        .block_on(ctx.table("frames"))
+        .map(|t| {
+            t.schema()
+                .fields()
+                .iter()
+                .any(|f| f.name() == "steps/label_role")
+        })
+        .unwrap_or(false);
+    if labelled {
+        let q = "SELECT m.run, avg(CASE WHEN f.\"steps/label_role\" = 'useful' THEN 1.0 ELSE 0.0 END) AS useful \
+                 FROM manifest m JOIN frames f ON f.dataset = m.dataset AND f.split = m.split \
+                 AND f.episode_id = m.episode_id AND f.step = m.step WHERE m.role = 'retrieved' GROUP BY m.run";
+        for b in crate::store::runtime().block_on(sql::query(ctx, q))? {
+            let runs = arrow::compute::cast(b.column(0), &arrow::datatypes::DataType::Utf8)
+                .map_err(|e| AppError::FlowVis(e.to_string()))?;
+            let runs = runs.as_string::<i32>();
+            let useful = b.column(1).as_primitive::<arrow::datatypes::Float64Type>();
+            for i in 0..b.num_rows() {
+                shares.insert(runs.value(i).to_string(), useful.value(i));
+            }
+        }
+    }
+    let mut out = Vec::new();
+    for e in evals {
+        let Some(eval) = crate::stages::eval_policy::read_report(root, &e.policy, e.env)? else {
+            continue;
+        };
+        let (_, info) = crate::stages::train_policy::load_policy(root, &e.policy)?;
+        let co_trained = info.options.target_share < 1.0;
+        out.push(PolicyResult {
+            policy: e.policy.clone(),
+            useful_share: if co_trained {
+                shares.get(&info.manifest).copied()
+            } else {
+                None
+            },
+            manifest: info.manifest,
+            method: info.method,
+            target_share: info.options.target_share,
+            flow_weight: info.options.flow_weight,
+            target_samples: info.target_samples,
+            retrieved_samples: info.retrieved_samples,
+            eval,
+        });
+    }
+    Ok(out)
+}
+
+/// The methods table as aligned text.
+pub fn format_results(rows: &[PolicyResult]) -> String {
+    let mut out = format!(
+        "{:<18} {:>9} {:>12} {:>7} {:>8} {:>10} {:>13} {:>10}  {}\n",
+        "method",
+        "success",
+        "95% CI",
+        "lambda",
+        "target",
+        "retrieved",
+        "useful share",
+        "wrong peg",
+        "manifest"
+    );
+    for r in rows {
+        let (targets, retrieved) = if r.target_share < 1.0 {
+            (
+                r.target_samples.to_string(),
+                r.retrieved_samples.to_string(),
+            )
+        } else {
+            (r.target_samples.to_string(), "-".to_string())
+        };
+        out.push_str(&format!(
+            "{:<18} {:>8.0}% {:>12} {:>7} {:>8} {:>10} {:>13} {:>10}  {}\n",
+            r.policy,
+            100.0 * r.eval.success_rate,
+            format!("{:.0}-{:.0}%", 100.0 * r.eval.ci95.0, 100.0 * r.eval.ci95.1),
+            r.flow_weight,
+            targets,
+            retrieved,
+            r.useful_share
+                .map_or("-".to_string(), |u| format!("{:.2}", u)),
+            format!("{}/{}", r.eval.wrong_peg, r.eval.episodes),
+            if r.target_share < 1.0 {
+                r.manifest.clone()
+            } else {
+                format!("{} (targets only)", r.manifest)
+            }
+        ));
+    }
+    out
 }
 
 /// Optical-flow estimator options shared by the flow commands and the `flow` stage: a preset,

@@ -89,6 +89,40 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Train a policy on a retrieval manifest (half target, half retrieved samples; action
+    /// chunk + lambda x auxiliary flow loss), checkpointed: a killed run resumes.
+    TrainPolicy {
+        #[arg(long)]
+        root: String,
+        #[command(flatten)]
+        options: flowret::stages::train_policy::TrainPolicyOptions,
+        /// Threads (default: every core).
+        #[arg(long)]
+        threads: Option<usize>,
+        #[arg(long)]
+        fsync: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Roll a trained policy out in a simulator: success rate with a 95% interval, and PNG
+    /// strips of a few rollouts.
+    EvalPolicy {
+        #[arg(long)]
+        root: String,
+        #[command(flatten)]
+        options: flowret::stages::eval_policy::EvalOptions,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Write the HTML retrieval report (matches with their flow, composition per phase,
+    /// distances with eta, loss curves, closed-loop results) under reports/.
+    Report {
+        #[arg(long)]
+        root: String,
+        /// Retrieval runs to report (repeatable; default: every run).
+        #[arg(long = "run")]
+        runs: Vec<String>,
+    },
     /// Embed every flows row with a trained VAE (posterior mean) into the embeddings table.
     Embed {
         #[arg(long)]
@@ -236,10 +270,16 @@ enum Command {
         #[arg(long)]
         root: Option<String>,
     },
-    /// Run the pipeline on the embedded demo data (today: ingest + SQL inspection).
+    /// Run the whole pipeline on generated peg-world data: ingest, flow, VAE, embeddings,
+    /// retrievals, the five policies in closed loop; prints the methods table and writes the
+    /// report.
     Demo {
         #[arg(long, default_value = "target/flowret-demo")]
         root: String,
+        /// small: 10 target / 40 useful / 40 adversarial demos, minutes on 2 cores; full: the
+        /// paper's 10 / 200 / 200 (pipelines/square_like.toml).
+        #[arg(long, value_enum, default_value_t = app::Scale::Small)]
+        scale: app::Scale,
     },
     /// Benchmarks, each beside a peer in the same run.
     #[command(subcommand)]
@@ -516,6 +556,42 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 print!("{}", app::format_train(&report));
             }
         }
+        Command::TrainPolicy {
+            root,
+            options,
+            threads,
+            fsync,
+            json,
+        } => {
+            let settings = app::JobSettings {
+                threads,
+                progress: !json,
+                fsync,
+                on_error: flowret::job::OnError::Fail,
+                ..Default::default()
+            };
+            let report = app::train_policy(&root, options, &settings)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                print!("{}", app::format_policy(&report));
+            }
+        }
+        Command::EvalPolicy {
+            root,
+            options,
+            json,
+        } => {
+            let report = app::eval_policy(&root, &options)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                print!("{}", app::format_eval(&report));
+            }
+        }
+        Command::Report { root, runs } => {
+            println!("{}", app::report(&root, &runs)?);
+        }
         Command::Embed {
             root,
             model,
@@ -678,7 +754,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let p = flowret::pipeline::Pipeline::from_file(&file).map_err(app::AppError::from)?;
             print!("{}", flowret::pipeline::run(&p, &file, root.as_deref())?);
         }
-        Command::Demo { root } => print!("{}", app::demo(&root)?),
+        Command::Demo { root, scale } => print!("{}", app::demo(&root, scale)?),
         Command::Bench(Bench::Ingest {
             data,
             root,

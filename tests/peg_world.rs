@@ -157,6 +157,36 @@ fn demo_runs_and_a_second_run_does_no_work() {
     let kept = br["retrieved"].as_u64().unwrap();
     assert!(kept > 0 && kept < br["n_prior"].as_u64().unwrap(), "{br}");
     assert!(first.contains("| useful_share |"), "{first}");
+    // The five policies trained from their manifests and ran in closed loop; the table and
+    // the report close the demo.
+    let table = first
+        .split("Closed-loop success in peg world")
+        .nth(1)
+        .unwrap_or_else(|| panic!("no methods table:\n{first}"));
+    for method in [
+        "BC ",
+        "BC-Co",
+        "FlowBC",
+        "ProprioRetrieval",
+        "FlowRetrieval",
+    ] {
+        assert!(table.contains(method), "{method} missing:\n{table}");
+        let eval: serde_json::Value = serde_json::from_slice(
+            &std::fs::read(root.join(format!("policies/{}/eval/peg-world.json", method.trim())))
+                .unwrap(),
+        )
+        .unwrap();
+        assert_eq!(eval["episodes"], 50);
+    }
+    let page = first
+        .lines()
+        .find_map(|l| l.strip_prefix("report: "))
+        .expect("the demo prints the report's path");
+    let html = std::fs::read_to_string(page).unwrap();
+    assert!(
+        html.contains("FlowRetrieval") && html.contains("all-prior"),
+        "{html}"
+    );
     let second =
         String::from_utf8(run_ok(&["demo", "--root", root.to_str().unwrap()]).stdout).unwrap();
     assert!(

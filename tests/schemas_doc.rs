@@ -32,6 +32,7 @@ fn documented_columns_match_the_code() {
         "flows",
         "embeddings",
         "vae_loss",
+        "policy_loss",
         "manifest",
     ] {
         assert_eq!(

@@ -109,7 +109,7 @@ fn measure(size: usize, o: &VaeBenchOptions) -> Result<(f64, f64), BenchError> {
         step(1 + i as u64)?;
     }
     let train = (o.steps * b) as f64 / t.elapsed().as_secs_f64();
-    let vae = &trainer.vae;
+    let vae = &trainer.model;
     let encode = || {
         vae.encode(&x)
             .and_then(|(mu, _)| Ok(mu.sum_all()?.to_scalar::<f32>()?))

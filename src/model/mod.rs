@@ -5,6 +5,7 @@
 
 pub mod adam;
 pub mod conv;
+pub mod policy;
 pub mod resnet;
 pub mod rng;
 pub mod store;

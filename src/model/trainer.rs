@@ -1,25 +1,39 @@
-//! One optimisation step of the VAE: loss, gradients (candle's autograd over the fused ops),
+//! One optimisation step of a model: loss, gradients (candle's autograd over the fused ops),
 //! Adam on the f32 master copy of the weights, and the weights written back.
 
-use candle_core::{Device, Tensor};
+use std::collections::BTreeMap;
+
+use candle_core::{Device, Tensor, Var};
 
 use super::adam::Adam;
 use super::vae::{LossParts, Vae};
 use super::ModelError;
 
+/// A model whose trainable parameters are candle `Var`s by name, in a fixed order.
+pub trait Parameterised {
+    /// The parameters, in the order the optimiser's moments follow.
+    fn params(&self) -> &BTreeMap<String, Var>;
+}
+
+impl Parameterised for Vae {
+    fn params(&self) -> &BTreeMap<String, Var> {
+        &self.params
+    }
+}
+
 /// A model with its optimiser.
-pub struct Trainer {
-    pub vae: Vae,
+pub struct Trainer<M> {
+    pub model: M,
     pub adam: Adam,
-    /// The parameters as plain vectors, in `vae.params` order (what Adam updates).
+    /// The parameters as plain vectors, in `model.params()` order (what Adam updates).
     master: Vec<Vec<f32>>,
 }
 
-impl Trainer {
+impl<M: Parameterised> Trainer<M> {
     /// Pairs a model with an optimiser whose moments match its parameters.
-    pub fn new(vae: Vae, adam: Adam) -> Result<Self, ModelError> {
-        let master = vae
-            .params
+    pub fn new(model: M, adam: Adam) -> Result<Self, ModelError> {
+        let master = model
+            .params()
             .values()
             .map(|v| v.flatten_all().and_then(|t| t.to_vec1::<f32>()))
             .collect::<Result<Vec<_>, _>>()?;
@@ -34,17 +48,21 @@ impl Trainer {
                 "optimiser state does not match the model's parameters".into(),
             ));
         }
-        Ok(Trainer { vae, adam, master })
+        Ok(Trainer {
+            model,
+            adam,
+            master,
+        })
     }
 
-    /// One step on inputs `x` (`[B, h, w, 2]`, scaled) with noise `eps` (`[B, latent]`); returns
-    /// the loss parts (before the update) and the learning rate used.
-    pub fn step(&mut self, x: &Tensor, eps: &Tensor) -> Result<(LossParts, f64), ModelError> {
-        let parts = self.vae.loss(x, eps)?;
-        let grads = parts.loss.backward()?;
+    /// Differentiates the scalar `loss` (computed from `self.model`'s parameters) and takes one
+    /// Adam step; parameters the loss does not reach get a zero gradient. Returns the learning
+    /// rate used.
+    pub fn minimise(&mut self, loss: &Tensor) -> Result<f64, ModelError> {
+        let grads = loss.backward()?;
         let g: Vec<Vec<f32>> = self
-            .vae
-            .params
+            .model
+            .params()
             .values()
             .map(|v| match grads.get(v) {
                 Some(g) => g.flatten_all().and_then(|t| t.to_vec1::<f32>()),
@@ -52,9 +70,19 @@ impl Trainer {
             })
             .collect::<Result<_, _>>()?;
         let lr = self.adam.update(&mut self.master, &g);
-        for (v, p) in self.vae.params.values().zip(&self.master) {
+        for (v, p) in self.model.params().values().zip(&self.master) {
             v.set(&Tensor::from_slice(p, v.dims(), &Device::Cpu)?)?;
         }
+        Ok(lr)
+    }
+}
+
+impl Trainer<Vae> {
+    /// One step on inputs `x` (`[B, h, w, planes]`, normalised) with noise `eps`
+    /// (`[B, latent]`); returns the loss parts (before the update) and the learning rate used.
+    pub fn step(&mut self, x: &Tensor, eps: &Tensor) -> Result<(LossParts, f64), ModelError> {
+        let parts = self.model.loss(x, eps)?;
+        let lr = self.minimise(&parts.loss)?;
         Ok((parts, lr))
     }
 }

@@ -399,6 +399,50 @@ fn small_specs(cfg: &VaeConfig) -> Vec<ParamSpec> {
     out
 }
 
+/// Fresh parameters for `specs`; each parameter's values are a function of `seed` and its
+/// position in `specs` alone.
+pub(super) fn init_params(
+    specs: Vec<ParamSpec>,
+    seed: u64,
+) -> Result<BTreeMap<String, Var>, ModelError> {
+    let mut params = BTreeMap::new();
+    for (stream, s) in specs.into_iter().enumerate() {
+        let n: usize = s.dims.iter().product();
+        let values: Vec<f32> = match s.fill {
+            Fill::Normal(std) => (0..n)
+                .map(|i| std * rng::normal(seed, stream as u64, i as u64))
+                .collect(),
+            Fill::Ones => vec![1.0; n],
+        };
+        let t = Tensor::from_vec(values, s.dims.as_slice(), &Device::Cpu)?;
+        params.insert(s.name, Var::from_tensor(&t)?);
+    }
+    Ok(params)
+}
+
+/// The parameters of `specs` from saved tensors: every one present with its shape.
+pub(super) fn load_params(
+    specs: Vec<ParamSpec>,
+    tensors: &HashMap<String, Tensor>,
+) -> Result<BTreeMap<String, Var>, ModelError> {
+    let mut params = BTreeMap::new();
+    for s in specs {
+        let t = tensors
+            .get(&s.name)
+            .ok_or_else(|| ModelError::Config(format!("missing parameter {}", s.name)))?;
+        if t.dims() != s.dims.as_slice() {
+            return Err(ModelError::Config(format!(
+                "parameter {} has shape {:?}, the config needs {:?}",
+                s.name,
+                t.dims(),
+                s.dims
+            )));
+        }
+        params.insert(s.name, Var::from_tensor(&t.to_dtype(DType::F32)?)?);
+    }
+    Ok(params)
+}
+
 /// A VAE with its parameters (candle `Var`s, so gradients flow to them).
 pub struct Vae {
     pub config: VaeConfig,
@@ -418,18 +462,7 @@ impl Vae {
     /// A freshly initialised model; weights are a function of `seed` alone.
     pub fn new(config: VaeConfig, seed: u64) -> Result<Self, ModelError> {
         config.validate()?;
-        let mut params = BTreeMap::new();
-        for (stream, s) in specs(&config).into_iter().enumerate() {
-            let n: usize = s.dims.iter().product();
-            let values: Vec<f32> = match s.fill {
-                Fill::Normal(std) => (0..n)
-                    .map(|i| std * rng::normal(seed, stream as u64, i as u64))
-                    .collect(),
-                Fill::Ones => vec![1.0; n],
-            };
-            let t = Tensor::from_vec(values, s.dims.as_slice(), &Device::Cpu)?;
-            params.insert(s.name, Var::from_tensor(&t)?);
-        }
+        let params = init_params(specs(&config), seed)?;
         Ok(Vae { config, params })
     }
 
@@ -439,21 +472,7 @@ impl Vae {
         tensors: &HashMap<String, Tensor>,
     ) -> Result<Self, ModelError> {
         config.validate()?;
-        let mut params = BTreeMap::new();
-        for s in specs(&config) {
-            let t = tensors
-                .get(&s.name)
-                .ok_or_else(|| ModelError::Config(format!("missing parameter {}", s.name)))?;
-            if t.dims() != s.dims.as_slice() {
-                return Err(ModelError::Config(format!(
-                    "parameter {} has shape {:?}, the config needs {:?}",
-                    s.name,
-                    t.dims(),
-                    s.dims
-                )));
-            }
-            params.insert(s.name, Var::from_tensor(&t.to_dtype(DType::F32)?)?);
-        }
+        let params = load_params(specs(&config), tensors)?;
         Ok(Vae { config, params })
     }
 

@@ -53,6 +53,13 @@ pub struct Pipeline {
     /// relative to this file, `model` defaults to the model this file trained).
     #[serde(default)]
     pub retrieve: Vec<crate::stages::retrieve::RetrieveOptions>,
+    /// Policy trainings, after every retrieval (keys: the `train-policy` options; `manifest`
+    /// names a retrieval run).
+    #[serde(default)]
+    pub train_policy: Vec<crate::stages::train_policy::TrainPolicyOptions>,
+    /// Closed-loop evaluations, after every training (keys: the `eval-policy` options).
+    #[serde(default)]
+    pub eval_policy: Vec<crate::stages::eval_policy::EvalOptions>,
 }
 
 /// An `[[embed]]` table: `flowret embed` with its options.
@@ -326,12 +333,30 @@ pub fn run(pipeline: &Pipeline, file: &Path, root: Option<&str>) -> Result<Strin
         }
         out.push_str(&app::format_retrieve(&app::retrieve(&root, &r, &job)?));
     }
+    for t in &pipeline.train_policy {
+        let train_job = app::JobSettings {
+            on_error: OnError::Fail,
+            ..job.clone()
+        };
+        out.push_str(&app::format_policy(&app::train_policy(
+            &root,
+            t.clone(),
+            &train_job,
+        )?));
+    }
+    for e in &pipeline.eval_policy {
+        out.push_str(&app::format_eval(&app::eval_policy(&root, e)?));
+    }
     Ok(out)
 }
 
 /// The demo pipeline shipped in `pipelines/demo.toml`, built in so `flowret demo` runs from any
 /// folder.
 pub const DEMO_PIPELINE: &str = include_str!("../../pipelines/demo.toml");
+
+/// The paper's Square Assembly composition in peg world (`pipelines/square_like.toml`), built
+/// in for `flowret demo --scale full`.
+pub const SQUARE_PIPELINE: &str = include_str!("../../pipelines/square_like.toml");
 
 #[cfg(test)]
 mod tests {
@@ -343,6 +368,28 @@ mod tests {
         assert_eq!(p.ingest.len(), 2);
         assert_eq!(p.flow.len(), 1);
         assert_eq!(p.generate[0].kind, GeneratorKind::PegWorld);
+    }
+
+    #[test]
+    fn every_shipped_pipeline_parses() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines");
+        let mut n = 0;
+        for e in std::fs::read_dir(&dir).unwrap() {
+            let path = e.unwrap().path();
+            if path.extension().is_some_and(|x| x == "toml") {
+                let p = Pipeline::from_file(&path).unwrap_or_else(|e| panic!("{e}"));
+                assert!(
+                    !p.ingest.is_empty() && !p.train_policy.is_empty(),
+                    "{}",
+                    path.display()
+                );
+                n += 1;
+            }
+        }
+        assert!(n >= 5, "{n} pipelines");
+        let demo = Pipeline::parse(DEMO_PIPELINE, Path::new("demo.toml")).unwrap();
+        assert_eq!(demo.train_policy.len(), 5);
+        assert_eq!(demo.eval_policy.len(), 5);
     }
 
     #[test]

@@ -139,8 +139,38 @@ fn label(v: f64) -> String {
     }
 }
 
-/// The loss curves (log-scale y) with the baseline as a dashed line, as PNG bytes.
+/// What a chart's axis and legend say.
+#[derive(Debug, Clone, Copy)]
+pub struct ChartLabels<'a> {
+    /// The y axis.
+    pub y: &'a str,
+    /// The legend of [`LossSeries::train`], [`LossSeries::validation`] and the baseline.
+    pub first: &'a str,
+    pub second: &'a str,
+    pub baseline: &'a str,
+}
+
+/// A VAE's loss curves (log-scale y) with the mean-field baseline as a dashed line, as PNG
+/// bytes.
 pub fn loss_curve(series: &LossSeries, baseline: Option<f64>) -> Result<Vec<u8>, PlotError> {
+    curves(
+        series,
+        baseline,
+        ChartLabels {
+            y: "MSE PX2 (LOG)",
+            first: "TRAIN",
+            second: "VALIDATION",
+            baseline: "MEAN-FIELD BASELINE",
+        },
+    )
+}
+
+/// Two curves (log-scale y) and an optional dashed reference line, as PNG bytes.
+pub fn curves(
+    series: &LossSeries,
+    baseline: Option<f64>,
+    labels: ChartLabels,
+) -> Result<Vec<u8>, PlotError> {
     let mut img: RgbImage = ImageBuffer::from_pixel(WIDTH, HEIGHT, Rgb([255, 255, 255]));
     let values = series
         .train
@@ -207,7 +237,7 @@ pub fn loss_curve(series: &LossSeries, baseline: Option<f64>) -> Result<Vec<u8>,
         "STEP",
         INK,
     );
-    text(&mut img, 8, 8, "MSE PX2 (LOG)", INK);
+    text(&mut img, 8, 8, labels.y, INK);
 
     for (points, color) in [(&series.train, BLUE), (&series.validation, ORANGE)] {
         for w in points.windows(2) {
@@ -234,10 +264,13 @@ pub fn loss_curve(series: &LossSeries, baseline: Option<f64>) -> Result<Vec<u8>,
     }
     let mut lx = x0 as i64 + 200;
     for (name, color) in [
-        ("TRAIN", BLUE),
-        ("VALIDATION", ORANGE),
-        ("MEAN-FIELD BASELINE", GREY),
+        (labels.first, BLUE),
+        (labels.second, ORANGE),
+        (labels.baseline, GREY),
     ] {
+        if name.is_empty() {
+            continue;
+        }
         line(
             &mut img,
             (lx as f64, 14.0),
@@ -247,6 +280,124 @@ pub fn loss_curve(series: &LossSeries, baseline: Option<f64>) -> Result<Vec<u8>,
         );
         text(&mut img, lx + 26, 9, name, INK);
         lx += 26 + text_width(name) + 24;
+    }
+    let mut out = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut out, image::ImageFormat::Png)?;
+    Ok(out.into_inner())
+}
+
+/// A bar chart: one group of bars per category, one bar (or one stacked segment) per series.
+#[derive(Debug, Clone, Default)]
+pub struct BarChart {
+    pub categories: Vec<String>,
+    /// (legend, one value per category).
+    pub series: Vec<(String, Vec<f64>)>,
+    /// Stack the series instead of placing them side by side.
+    pub stacked: bool,
+    /// A dashed vertical line at this position (in category units, 0 = the first category's
+    /// left edge) with its legend, e.g. a threshold over a histogram's bins.
+    pub marker: Option<(f64, String)>,
+    pub y_label: String,
+}
+
+/// The series' colours, in order (tab10's first four).
+const SERIES: [Rgb<u8>; 4] = [BLUE, ORANGE, Rgb([44, 160, 44]), Rgb([214, 39, 40])];
+
+fn fill(img: &mut RgbImage, x0: f64, y0: f64, x1: f64, y1: f64, c: Rgb<u8>) {
+    let (xa, xb) = (x0.min(x1).round() as i64, x0.max(x1).round() as i64);
+    let (ya, yb) = (y0.min(y1).round() as i64, y0.max(y1).round() as i64);
+    for y in ya..yb {
+        for x in xa..xb {
+            put(img, x, y, c);
+        }
+    }
+}
+
+/// Draws a [`BarChart`] (linear y from 0), as PNG bytes. Category labels are drawn when they
+/// fit under their group.
+pub fn bars(chart: &BarChart) -> Result<Vec<u8>, PlotError> {
+    let mut img: RgbImage = ImageBuffer::from_pixel(WIDTH, HEIGHT, Rgb([255, 255, 255]));
+    let n = chart.categories.len().max(1);
+    let top = (0..n)
+        .map(|i| {
+            let vals = chart
+                .series
+                .iter()
+                .map(|(_, v)| v.get(i).copied().unwrap_or(0.0));
+            if chart.stacked {
+                vals.sum::<f64>()
+            } else {
+                vals.fold(0.0, f64::max)
+            }
+        })
+        .fold(0.0f64, f64::max);
+    let hi = if top > 0.0 { top * 1.1 } else { 1.0 };
+    let (x0, x1) = (LEFT as f64, (WIDTH - RIGHT) as f64);
+    let (y0, y1) = ((HEIGHT - BOTTOM) as f64, TOP as f64 + 20.0);
+    let py = |v: f64| y0 + v / hi * (y1 - y0);
+    let slot = (x1 - x0) / n as f64;
+    for i in 0..=4 {
+        let v = hi * i as f64 / 4.0;
+        let y = py(v);
+        line(&mut img, (x0, y), (x1, y), GRID, 0);
+        let l = label(v);
+        text(
+            &mut img,
+            x0 as i64 - 8 - text_width(&l),
+            y as i64 - 5,
+            &l,
+            INK,
+        );
+    }
+    let k = chart.series.len().max(1);
+    for i in 0..n {
+        let left = x0 + slot * (i as f64 + 0.1);
+        let width = slot * 0.8;
+        let mut base = 0.0;
+        for (j, (_, vals)) in chart.series.iter().enumerate() {
+            let v = vals.get(i).copied().unwrap_or(0.0);
+            let c = SERIES[j % SERIES.len()];
+            if chart.stacked {
+                fill(&mut img, left, py(base), left + width, py(base + v), c);
+                base += v;
+            } else {
+                let w = width / k as f64;
+                let l = left + w * j as f64;
+                fill(&mut img, l, py(0.0), l + w - 1.0, py(v), c);
+            }
+        }
+        if let Some(name) = chart.categories.get(i) {
+            // Callers label sparsely (a histogram every few bins), so a label may overhang.
+            if !name.is_empty() {
+                let cx = (x0 + slot * (i as f64 + 0.5)) as i64;
+                text(
+                    &mut img,
+                    cx - text_width(name) / 2,
+                    y0 as i64 + 8,
+                    name,
+                    INK,
+                );
+            }
+        }
+    }
+    line(&mut img, (x0, y0), (x1, y0), INK, 0);
+    line(&mut img, (x0, y0), (x0, y1 - 20.0), INK, 0);
+    text(&mut img, 8, 8, &chart.y_label, INK);
+    if let Some((at, _)) = &chart.marker {
+        let x = x0 + slot * at;
+        line(&mut img, (x, y0), (x, y1 - 10.0), GREY, 6);
+    }
+    let mut lx = x0 as i64 + 260;
+    let legend = chart
+        .series
+        .iter()
+        .enumerate()
+        .map(|(j, (name, _))| (name.as_str(), SERIES[j % SERIES.len()]))
+        .chain(chart.marker.as_ref().map(|(_, name)| (name.as_str(), GREY)));
+    for (name, color) in legend {
+        fill(&mut img, lx as f64, 10.0, lx as f64 + 16.0, 20.0, color);
+        text(&mut img, lx + 22, 9, name, INK);
+        lx += 22 + text_width(name) + 24;
     }
     let mut out = std::io::Cursor::new(Vec::new());
     img.write_to(&mut out, image::ImageFormat::Png)?;
@@ -272,5 +423,27 @@ mod tests {
         assert_eq!(img.dimensions(), (WIDTH, HEIGHT));
         let count = |c: Rgb<u8>| img.pixels().filter(|p| **p == c).count();
         assert!(count(BLUE) > 500 && count(ORANGE) > 300 && count(GREY) > 200);
+    }
+
+    #[test]
+    fn bars_draw_each_series_in_proportion() {
+        let chart = BarChart {
+            categories: vec!["A".into(), "B".into()],
+            series: vec![
+                ("ONE".into(), vec![1.0, 2.0]),
+                ("TWO".into(), vec![2.0, 0.0]),
+            ],
+            stacked: true,
+            marker: Some((1.0, "CUT".into())),
+            y_label: "FRAMES".into(),
+        };
+        let img = image::load_from_memory(&bars(&chart).expect("png"))
+            .expect("decodes")
+            .to_rgb8();
+        let count = |c: Rgb<u8>| img.pixels().filter(|p| **p == c).count();
+        // Bar area in proportion to each series' total: 3 units against 2.
+        let (one, two) = (count(BLUE) as f64, count(ORANGE) as f64);
+        assert!((one / two - 1.5).abs() < 0.05, "{one} {two}");
+        assert!(count(GREY) > 100);
     }
 }

@@ -193,6 +193,18 @@ pub fn vae_loss_fields() -> Vec<Field> {
     ]
 }
 
+/// The columns of a policy's loss log (`policy_loss/policy=<name>/loss.parquet`): one row per
+/// training step (the SQL table adds the `policy` partition column).
+pub fn policy_loss_fields() -> Vec<Field> {
+    vec![
+        Field::new("step", DataType::UInt64, false),
+        Field::new("lr", DataType::Float64, false),
+        Field::new("loss", DataType::Float32, false),
+        Field::new("bc_mse", DataType::Float32, false),
+        Field::new("flow_mse", DataType::Float32, false),
+    ]
+}
+
 /// The columns of a retrieval manifest (`retrievals/<run>/manifest.parquet`), in order: one
 /// row per transition to train on, target or retrieved.
 pub fn manifest_fields() -> Vec<Field> {
@@ -294,6 +306,7 @@ pub fn documented_columns(table: &str) -> Vec<DocumentedColumn> {
         }
         "episodes" => episode_key_fields().iter().map(doc).collect(),
         "manifest" => manifest_fields().iter().map(doc).collect(),
+        "policy_loss" => policy_loss_fields().iter().map(doc).collect(),
         "flows" => flow_fields(DataType::Float16, 1, 1)
             .iter()
             .map(|f| match f.name().as_str() {

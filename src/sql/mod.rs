@@ -551,6 +551,17 @@ async fn session(
         register_partitioned(
             &ctx,
             root,
+            layout::POLICY_LOSS,
+            layout::POLICY_LOSS,
+            &["policy"],
+            schema::policy_loss_fields(),
+        )
+        .await?,
+    );
+    warnings.extend(
+        register_partitioned(
+            &ctx,
+            root,
             layout::MANIFEST,
             layout::RETRIEVALS,
             &[],

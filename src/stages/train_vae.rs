@@ -428,10 +428,10 @@ impl TrainVaeStage {
             log.push(row);
             let done = step + 1;
             if (done % self.opts.eval_every == 0 || done == self.opts.steps) && n_val > 0 {
-                log.push(validate(&trainer.vae, &val, n_val, b, done - 1).map_err(|e| err(&e))?);
+                log.push(validate(&trainer.model, &val, n_val, b, done - 1).map_err(|e| err(&e))?);
             }
             if done % self.opts.checkpoint_every == 0 && done < self.opts.steps {
-                self.save_checkpoint(&trainer.vae, &trainer.adam, &log)
+                self.save_checkpoint(&trainer.model, &trainer.adam, &log)
                     .map_err(|e| err(&e))?;
             }
             let trained = (done - start) as f64 * b as f64;
@@ -446,7 +446,9 @@ impl TrainVaeStage {
             ));
         }
         bar.finish_and_clear();
-        let Trainer { vae, adam, .. } = trainer;
+        let Trainer {
+            model: vae, adam, ..
+        } = trainer;
 
         let model_id = models::write_weights(&self.root, &vae).map_err(|e| err(&e))?;
         let mut outputs = Vec::new();

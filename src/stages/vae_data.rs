@@ -68,6 +68,9 @@ pub enum InputSource {
     /// The picture of each file's camera ([`InputFile::camera`]) resized to `side x side` RGB
     /// in `[0, 1]`, with the `action` broadcast to `action_dim` further planes (raw values).
     ImageAction { side: usize, action_dim: usize },
+    /// A policy's prepared samples ([`crate::stages::policy_data`]): each row as the
+    /// picture's values in `[0, 1]`, then the flow field, the action chunk and the state.
+    PolicySample(crate::stages::policy_data::SampleLayout),
 }
 
 impl InputSource {
@@ -89,6 +92,7 @@ impl InputSource {
             InputSource::ImageAction {
                 side, action_dim, ..
             } => side * side * (crate::model::vae::COLOUR_PLANES + action_dim),
+            InputSource::PolicySample(layout) => layout.row_len(),
         }
     }
 
@@ -101,6 +105,7 @@ impl InputSource {
             InputSource::ImageAction { side, action_dim } => {
                 image_action_inputs(batch, &file.display, &file.camera, *side, *action_dim)
             }
+            InputSource::PolicySample(layout) => layout.rows(batch, &file.display),
         }
     }
 
@@ -111,6 +116,7 @@ impl InputSource {
             InputSource::ImageAction { .. } => {
                 vec!["episode_id", "step", file.camera.as_str(), "action"]
             }
+            InputSource::PolicySample(layout) => layout.columns(),
         }
     }
 }
@@ -261,19 +267,12 @@ pub fn image_action_inputs(
                     where_(i)
                 )));
             }
-            let img = image::load_from_memory(bytes.value(i)).map_err(|e| {
+            let rgb = decode_picture(bytes.value(i), side).map_err(|e| {
                 bad(format!(
                     "{}: cannot decode the {camera} picture: {e}",
                     where_(i)
                 ))
             })?;
-            let rgb = img
-                .resize_exact(
-                    side as u32,
-                    side as u32,
-                    image::imageops::FilterType::Triangle,
-                )
-                .to_rgb8();
             for (p, px) in rgb.pixels().zip(row.chunks_exact_mut(planes)) {
                 let (colour, act) = px.split_at_mut(crate::model::vae::COLOUR_PLANES);
                 for (v, c) in colour.iter_mut().zip(p.0) {
@@ -286,6 +285,23 @@ pub fn image_action_inputs(
     Ok(out)
 }
 
+/// An encoded picture as `side x side` RGB: decoded, then resized with a bilinear filter.
+/// Every model that reads pictures (Behavior Retrieval's VAE, the policies in training and in
+/// closed-loop evaluation) resizes through [`resize_picture`], so they see the same pixels.
+pub fn decode_picture(bytes: &[u8], side: usize) -> Result<image::RgbImage, image::ImageError> {
+    Ok(resize_picture(image::load_from_memory(bytes)?, side))
+}
+
+/// A picture resized to `side x side` RGB with a bilinear filter.
+pub fn resize_picture(img: image::DynamicImage, side: usize) -> image::RgbImage {
+    img.resize_exact(
+        side as u32,
+        side as u32,
+        image::imageops::FilterType::Triangle,
+    )
+    .to_rgb8()
+}
+
 impl InputFile {
     /// Opens the file for reading.
     pub fn reader(
@@ -296,7 +312,7 @@ impl InputFile {
     }
 
     /// Opens the file and records its row groups' sizes from the footer.
-    fn read_footer(
+    pub(crate) fn read_footer(
         &mut self,
         root: &Root,
     ) -> Result<ParquetRecordBatchReaderBuilder<ParquetInput>, VaeDataError> {

@@ -16,6 +16,13 @@ pub const VAE_LOSS: &str = "vae_loss";
 pub const RETRIEVALS: &str = "retrievals";
 /// Table name of the retrieval manifests (the files under [`RETRIEVALS`]).
 pub const MANIFEST: &str = "manifest";
+/// Folder of the trained policies (`policies/<name>/`: weights, summary, loss curve,
+/// evaluations).
+pub const POLICIES: &str = "policies";
+/// Folder of the policy loss logs (`policy_loss/policy=<name>/loss.parquet`).
+pub const POLICY_LOSS: &str = "policy_loss";
+/// Folder of the retrieval reports (`reports/<run>/index.html` and its figures).
+pub const REPORTS: &str = "reports";
 /// Folder of the job ledgers.
 pub const JOBS: &str = "_jobs";
 /// Staged files start with this, so every Parquet reader skips them (hidden files).
@@ -69,6 +76,11 @@ pub fn embedding_part(model_id: &str, dataset: &str, unit: &str) -> String {
 /// `vae_loss/model=<id>/loss.parquet`.
 pub fn vae_loss_part(model_id: &str) -> String {
     format!("{VAE_LOSS}/model={model_id}/loss.parquet")
+}
+
+/// `policy_loss/policy=<name>/loss.parquet`.
+pub fn policy_loss_part(policy: &str) -> String {
+    format!("{POLICY_LOSS}/policy={policy}/loss.parquet")
 }
 
 /// The ledger record of one unit: `_jobs/<stage>/<unit>.json`.

@@ -1,0 +1,981 @@
+//! `flowret train-policy`: flow-guided co-training (method.md stage 3) from a retrieval
+//! manifest, checkpointed and resumable like `train-vae`.
+//!
+//! Two jobs run in order: `policy-samples` ([`super::policy_data`]) prepares the manifest's
+//! samples once; `train-policy`, one unit per training run, streams them. Each batch draws
+//! `round(target_share * batch)` target samples and the rest from the retrieved samples, from
+//! two seeded streams with bounded buffers, so the composition is exact at every step and
+//! memory does not grow with the dataset. `L = L_BC + lambda * L_flow` (lambda = 0: the
+//! no-flow baselines); `--retrieved-actions false` keeps retrieved samples out of `L_BC`.
+//!
+//! Outputs: `policies/<name>/policy.safetensors` (weights, config in the metadata),
+//! `policies/<name>/policy.json` (what was trained on, the final losses),
+//! `policies/<name>/loss.png`, and the loss log `policy_loss/policy=<name>/loss.parquet`
+//! (SQL table `policy_loss`). A checkpoint (`policies/_runs/<run>/checkpoint.safetensors`:
+//! weights, Adam moments, step, the log so far) every `checkpoint_every` steps lets a killed
+//! run continue; every random draw is a function of (seed, step), so the resumed run
+//! reproduces the uninterrupted one.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+use std::time::Instant;
+
+use arrow::array::{ArrayRef, Float32Array, Float64Array, UInt64Array};
+use arrow::datatypes::Schema;
+use arrow::record_batch::RecordBatch;
+use candle_core::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use super::policy_data::{PolicyDataError, SampleLayout, SampleOptions, SampleRole, SampleStage};
+use super::vae_data::{InputSource, StreamConfig, TrainData};
+use crate::job::{
+    InputFingerprint, JobError, OutputFile, Stage, UnitContext, UnitFailure, UnitOutcome, UnitSpec,
+};
+use crate::model::adam::{Adam, AdamConfig, Moments};
+use crate::model::policy::{
+    standardise, Policy, PolicyBatch, PolicyConfig, DEFAULT_CHANNELS, DEFAULT_CHUNK,
+    DEFAULT_FLOW_SIDE, DEFAULT_HIDDEN, DEFAULT_IMAGE_SIDE,
+};
+use crate::model::store as models;
+use crate::model::trainer::Trainer;
+use crate::model::vae::PIXEL_OFFSET;
+use crate::model::ModelError;
+use crate::store::parquet::TableWriter;
+use crate::store::{layout, Root};
+
+/// Stage name, the ledger folder.
+pub const STAGE: &str = "train-policy";
+/// Bumped when training's result for the same inputs and options changes.
+const TRAIN_VERSION: u32 = 1;
+/// The authors' auxiliary flow loss weight lambda (method.md stage 3).
+pub const DEFAULT_FLOW_WEIGHT: f64 = 0.01;
+/// Default training steps (a CPU-sized run; the authors train far longer on accelerators).
+pub const DEFAULT_STEPS: u64 = 1000;
+/// Default batch (the authors' 256 is for accelerators).
+pub const DEFAULT_BATCH: usize = 64;
+/// The authors' batch composition: half target, half retrieved (method.md stage 3).
+pub const DEFAULT_TARGET_SHARE: f64 = 0.5;
+/// Default steps between checkpoints.
+pub const DEFAULT_EVERY: u64 = 100;
+/// Default memory for buffered samples per stream, MiB.
+pub const DEFAULT_BUFFER_MIB: usize = 256;
+/// Dimensions whose training standard deviation is below this (a gripper that never moves)
+/// are standardised by 1 instead, so they stay finite.
+const MIN_STD: f32 = 1e-6;
+/// Key of the weights' metadata holding the config.
+pub const META_POLICY: &str = "flowret.policy_config";
+/// Key of the checkpoint's metadata holding its state.
+const META_CHECKPOINT: &str = "flowret.policy_checkpoint";
+/// Seed offset of the retrieved stream (the target stream uses the run's seed).
+const RETRIEVED_STREAM_SEED: u64 = 0x7265_7472_6965_7665;
+
+/// What the user asks of a policy training run: the `flowret train-policy` flags and the keys
+/// of `[[train_policy]]` in a pipeline file. Everything here is part of the run's identity.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, clap::Args)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainPolicyOptions {
+    /// The retrieval run whose manifest to train on (`retrievals/<run>/manifest.parquet`).
+    #[arg(long)]
+    pub manifest: String,
+    /// The policy's name, its folder under `policies/` (default: the manifest's run).
+    #[arg(long)]
+    pub name: Option<String>,
+    #[arg(long, default_value_t = DEFAULT_STEPS)]
+    pub steps: u64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long, default_value_t = DEFAULT_BATCH)]
+    pub batch: usize,
+    /// Share of each batch drawn from the target rows, the rest from the retrieved rows
+    /// (1: the target alone, plain BC).
+    #[arg(long, default_value_t = DEFAULT_TARGET_SHARE)]
+    pub target_share: f64,
+    /// lambda, the weight of the auxiliary flow loss (0: no flow decoder loss).
+    #[arg(long, default_value_t = DEFAULT_FLOW_WEIGHT)]
+    pub flow_weight: f64,
+    /// Whether retrieved samples enter the action loss (false: flow loss only, as the paper
+    /// does when the prior's viewpoints differ).
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    pub retrieved_actions: bool,
+    /// Feed the frames' `state` vector to the action head (off by default: pictures only).
+    #[arg(long)]
+    pub use_state: bool,
+    /// Camera (default: each frames file's primary camera).
+    #[arg(long)]
+    pub camera: Option<String>,
+    #[arg(long, default_value_t = DEFAULT_IMAGE_SIDE)]
+    pub image_side: usize,
+    #[arg(long, default_value_t = DEFAULT_FLOW_SIDE)]
+    pub flow_side: usize,
+    /// Actions predicted per observation.
+    #[arg(long, default_value_t = DEFAULT_CHUNK)]
+    pub chunk: usize,
+    /// Encoder widths, comma-separated (one stride-2 layer each).
+    #[arg(long, value_delimiter = ',', default_values_t = DEFAULT_CHANNELS.to_vec())]
+    pub channels: Vec<usize>,
+    #[arg(long, default_value_t = DEFAULT_HIDDEN)]
+    pub hidden: usize,
+    #[arg(long, default_value_t = AdamConfig::default().lr)]
+    pub lr: f64,
+    /// Linear warm-up steps (default: 5% of --steps).
+    #[arg(long)]
+    pub warmup_steps: Option<u64>,
+    /// Decoupled weight decay (AdamW; 0 = Adam).
+    #[arg(long, default_value_t = 0.0)]
+    pub weight_decay: f64,
+    #[arg(long, default_value_t = DEFAULT_EVERY)]
+    pub checkpoint_every: u64,
+    /// Memory for buffered samples of each stream, in MiB.
+    #[arg(long, default_value_t = DEFAULT_BUFFER_MIB)]
+    pub buffer_mib: usize,
+}
+
+impl Default for TrainPolicyOptions {
+    fn default() -> Self {
+        TrainPolicyOptions {
+            manifest: String::new(),
+            name: None,
+            steps: DEFAULT_STEPS,
+            seed: 0,
+            batch: DEFAULT_BATCH,
+            target_share: DEFAULT_TARGET_SHARE,
+            flow_weight: DEFAULT_FLOW_WEIGHT,
+            retrieved_actions: true,
+            use_state: false,
+            camera: None,
+            image_side: DEFAULT_IMAGE_SIDE,
+            flow_side: DEFAULT_FLOW_SIDE,
+            chunk: DEFAULT_CHUNK,
+            channels: DEFAULT_CHANNELS.to_vec(),
+            hidden: DEFAULT_HIDDEN,
+            lr: AdamConfig::default().lr,
+            warmup_steps: None,
+            weight_decay: 0.0,
+            checkpoint_every: DEFAULT_EVERY,
+            buffer_mib: DEFAULT_BUFFER_MIB,
+        }
+    }
+}
+
+impl TrainPolicyOptions {
+    /// The policy's folder name.
+    pub fn policy_name(&self) -> &str {
+        self.name.as_deref().unwrap_or(&self.manifest)
+    }
+
+    /// Samples per batch from the target and from the retrieved rows.
+    fn split_batch(&self) -> (usize, usize) {
+        let t = ((self.batch as f64 * self.target_share).round() as usize).clamp(1, self.batch);
+        (t, self.batch - t)
+    }
+}
+
+/// Errors setting up a policy training run.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainPolicyError {
+    #[error(transparent)]
+    Data(#[from] PolicyDataError),
+    #[error(transparent)]
+    Job(#[from] JobError),
+    #[error("{0}")]
+    Options(String),
+}
+
+/// The training summary stored as `policies/<name>/policy.json`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct PolicyInfo {
+    pub policy: String,
+    pub run_id: String,
+    pub manifest: String,
+    /// The retrieval method of the manifest (`flow`, `proprio`, `br`).
+    pub method: String,
+    pub samples_id: String,
+    pub config: PolicyConfig,
+    pub options: TrainPolicyOptions,
+    pub adam: AdamConfig,
+    pub parameters: usize,
+    pub forward_flops_per_sample: u64,
+    pub target_samples: usize,
+    pub retrieved_samples: usize,
+    /// Means of the last tenth of the training log.
+    pub final_bc_mse: f64,
+    pub final_flow_mse: f64,
+}
+
+/// One row of the loss log.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct LogRow {
+    step: u64,
+    lr: f64,
+    loss: f32,
+    bc: f32,
+    flow: f32,
+}
+
+/// A training run of one policy on one manifest's samples (prepared by [`SampleStage`]).
+pub struct TrainPolicyStage {
+    root: Root,
+    opts: TrainPolicyOptions,
+    samples: SampleStage,
+    layout: SampleLayout,
+    target: Vec<super::vae_data::InputFile>,
+    retrieved: Vec<super::vae_data::InputFile>,
+    run_id: String,
+    progress: bool,
+}
+
+/// Checks the options, prepares (or finds prepared) samples, and returns the training stage
+/// with the samples job's summary.
+pub fn prepare(
+    root: &Root,
+    opts: TrainPolicyOptions,
+    run: &crate::job::RunOptions,
+) -> Result<(TrainPolicyStage, crate::job::RunSummary), TrainPolicyError> {
+    let bad = |m: String| Err(TrainPolicyError::Options(m));
+    if opts.manifest.is_empty() {
+        return bad("--manifest (a retrieval run) is required".into());
+    }
+    if !layout::valid_dataset_name(opts.policy_name()) {
+        return bad(format!(
+            "policy name {:?} must be letters, digits, '-' and '_'",
+            opts.policy_name()
+        ));
+    }
+    if opts.steps == 0 || opts.batch == 0 || opts.checkpoint_every == 0 || opts.chunk == 0 {
+        return bad("--steps, --batch, --checkpoint-every and --chunk must be at least 1".into());
+    }
+    if !(opts.target_share > 0.0 && opts.target_share <= 1.0) {
+        return bad(format!(
+            "--target-share {} must be in (0, 1]",
+            opts.target_share
+        ));
+    }
+    if !(opts.flow_weight.is_finite() && opts.flow_weight >= 0.0) {
+        return bad(format!("--flow-weight {} must be >= 0", opts.flow_weight));
+    }
+    let (_, br) = opts.split_batch();
+    let mut roles = vec![SampleRole::Target];
+    if br > 0 {
+        roles.push(SampleRole::Retrieved);
+    }
+    let sample_opts = SampleOptions {
+        camera: opts.camera.clone(),
+        image_side: opts.image_side,
+        flow_side: opts.flow_side,
+        chunk: opts.chunk,
+        roles,
+    };
+    let samples = SampleStage::new(root, &opts.manifest, sample_opts)?;
+    let counts = &samples.manifest().counts;
+    if counts.get(&SampleRole::Target).copied().unwrap_or(0) == 0 {
+        return bad(format!(
+            "the manifest of {:?} has no target rows",
+            opts.manifest
+        ));
+    }
+    if br > 0 && counts.get(&SampleRole::Retrieved).copied().unwrap_or(0) == 0 {
+        return bad(format!(
+            "the manifest of {:?} has no retrieved rows: train on the target alone with --target-share 1",
+            opts.manifest
+        ));
+    }
+    let layout = samples.layout();
+    // The config's shape constraints, checked before any work.
+    policy_config(&opts, &samples, &Stats::neutral(&layout, opts.use_state))
+        .validate()
+        .map_err(|e| TrainPolicyError::Options(e.to_string()))?;
+    let summary = crate::job::run(root, &samples, run)?;
+    if summary.units_failed > 0 {
+        return bad(format!(
+            "{} of the manifest's frames files could not be prepared (see `flowret status` and _jobs/{}/errors.jsonl)",
+            summary.units_failed,
+            super::policy_data::STAGE
+        ));
+    }
+    let target = samples.prepared(SampleRole::Target)?.files;
+    let retrieved = if br > 0 {
+        samples.prepared(SampleRole::Retrieved)?.files
+    } else {
+        vec![]
+    };
+    if target.is_empty() || (br > 0 && retrieved.is_empty()) {
+        return bad(format!(
+            "no samples were prepared from the manifest of {:?} (do its frames have the camera and flows?)",
+            opts.manifest
+        ));
+    }
+    let mut h = Sha256::new();
+    h.update(serde_json::json!({ "version": TRAIN_VERSION, "options": opts }).to_string());
+    for f in target.iter().chain(&retrieved) {
+        h.update(format!(
+            "{}\u{1f}{}\u{1f}{}\n",
+            f.info.rel, f.info.size, f.info.version
+        ));
+    }
+    let run_id = hex::encode(&h.finalize()[..8]);
+    Ok((
+        TrainPolicyStage {
+            root: root.clone(),
+            opts,
+            samples,
+            layout,
+            target,
+            retrieved,
+            run_id,
+            progress: run.progress,
+        },
+        summary,
+    ))
+}
+
+/// Input statistics measured on the first chunks.
+struct Stats {
+    flow_scale: f32,
+    action_mean: Vec<f32>,
+    action_std: Vec<f32>,
+    state_mean: Vec<f32>,
+    state_std: Vec<f32>,
+}
+
+impl Stats {
+    fn neutral(l: &SampleLayout, use_state: bool) -> Self {
+        let s = if use_state { l.state_dim } else { 0 };
+        Stats {
+            flow_scale: 1.0,
+            action_mean: vec![0.0; l.action_dim],
+            action_std: vec![1.0; l.action_dim],
+            state_mean: vec![0.0; s],
+            state_std: vec![1.0; s],
+        }
+    }
+
+    /// Per-dimension mean and standard deviation of actions and states, and 1 / RMS of the
+    /// flow values, over `rows` (sample rows of `l`).
+    fn measure(l: &SampleLayout, rows: &[&[f32]], use_state: bool) -> Self {
+        let mean_std = |vectors: &mut dyn Iterator<Item = &[f32]>, n: usize| {
+            let (mut sum, mut sq, mut count) = (vec![0.0f64; n], vec![0.0f64; n], 0usize);
+            for v in vectors {
+                for (j, x) in v.iter().enumerate() {
+                    sum[j] += *x as f64;
+                    sq[j] += (*x as f64).powi(2);
+                }
+                count += 1;
+            }
+            let c = count.max(1) as f64;
+            let mean: Vec<f32> = sum.iter().map(|s| (s / c) as f32).collect();
+            let std: Vec<f32> = sq
+                .iter()
+                .zip(&sum)
+                .map(|(q, s)| {
+                    let sd = (q / c - (s / c).powi(2)).max(0.0).sqrt() as f32;
+                    if sd < MIN_STD {
+                        1.0
+                    } else {
+                        sd
+                    }
+                })
+                .collect();
+            (mean, std)
+        };
+        let (p, f, a) = (l.picture_len(), l.flow_len(), l.actions_len());
+        let (action_mean, action_std) = mean_std(
+            &mut rows
+                .iter()
+                .flat_map(|r| r[p + f..p + f + a].chunks_exact(l.action_dim)),
+            l.action_dim,
+        );
+        let (state_mean, state_std) = if use_state && l.state_dim > 0 {
+            mean_std(&mut rows.iter().map(|r| &r[p + f + a..]), l.state_dim)
+        } else {
+            (vec![], vec![])
+        };
+        let (sq, n) = rows.iter().fold((0.0f64, 0usize), |(s, n), r| {
+            (
+                s + r[p..p + f].iter().map(|v| (*v as f64).powi(2)).sum::<f64>(),
+                n + f,
+            )
+        });
+        let rms = (sq / n.max(1) as f64).sqrt();
+        Stats {
+            flow_scale: if rms > 0.0 { (1.0 / rms) as f32 } else { 1.0 },
+            action_mean,
+            action_std,
+            state_mean,
+            state_std,
+        }
+    }
+}
+
+fn policy_config(opts: &TrainPolicyOptions, samples: &SampleStage, stats: &Stats) -> PolicyConfig {
+    let l = samples.layout();
+    let (camera, h, w) = samples.camera();
+    PolicyConfig {
+        camera,
+        camera_height: h,
+        camera_width: w,
+        image_side: l.image_side,
+        channels: opts.channels.clone(),
+        hidden: opts.hidden,
+        chunk: l.chunk,
+        action_dim: l.action_dim,
+        state_dim: stats.state_mean.len(),
+        flow_side: l.flow_side,
+        flow_scale: stats.flow_scale,
+        action_mean: stats.action_mean.clone(),
+        action_std: stats.action_std.clone(),
+        state_mean: stats.state_mean.clone(),
+        state_std: stats.state_std.clone(),
+    }
+}
+
+impl TrainPolicyStage {
+    /// The run's id (its checkpoint folder and ledger unit).
+    pub fn run_id(&self) -> &str {
+        &self.run_id
+    }
+
+    fn checkpoint_path(&self) -> String {
+        format!(
+            "{}/_runs/{}/checkpoint.safetensors",
+            layout::POLICIES,
+            self.run_id
+        )
+    }
+
+    fn stream(
+        &self,
+        files: &[super::vae_data::InputFile],
+        seed: u64,
+        batch: usize,
+    ) -> Result<TrainData, String> {
+        let row_bytes = self.layout.row_len() * 4;
+        let cfg = StreamConfig {
+            seed,
+            batch,
+            buffer_rows: ((self.opts.buffer_mib << 20) / row_bytes).max(batch),
+            source: InputSource::PolicySample(self.layout),
+            val_fraction: 0.0,
+            val_rows: 0,
+        };
+        TrainData::new(&self.root, files.to_vec(), cfg).map_err(|e| e.to_string())
+    }
+
+    /// A normalised batch from raw sample rows of the target and the retrieved streams.
+    fn batch(
+        &self,
+        cfg: &PolicyConfig,
+        target: &[f32],
+        retrieved: &[f32],
+    ) -> Result<PolicyBatch, ModelError> {
+        let l = &self.layout;
+        let (p, f, a) = (l.picture_len(), l.flow_len(), l.actions_len());
+        let n_t = target.len() / l.row_len();
+        let rows: Vec<&[f32]> = target
+            .chunks_exact(l.row_len())
+            .chain(retrieved.chunks_exact(l.row_len()))
+            .collect();
+        let b = rows.len();
+        let (mut px, mut flow, mut act, mut state) = (
+            Vec::with_capacity(b * p),
+            Vec::with_capacity(b * f),
+            Vec::with_capacity(b * a),
+            Vec::new(),
+        );
+        for r in &rows {
+            px.extend(r[..p].iter().map(|v| v - PIXEL_OFFSET));
+            flow.extend(r[p..p + f].iter().map(|v| v * cfg.flow_scale));
+            act.extend(standardise(
+                &r[p + f..p + f + a],
+                &cfg.action_mean,
+                &cfg.action_std,
+            ));
+            if cfg.state_dim > 0 {
+                state.extend(standardise(
+                    &r[p + f + a..],
+                    &cfg.state_mean,
+                    &cfg.state_std,
+                ));
+            }
+        }
+        let w_r = if self.opts.retrieved_actions {
+            1.0
+        } else {
+            0.0
+        };
+        let weight: Vec<f32> = (0..b).map(|i| if i < n_t { 1.0 } else { w_r }).collect();
+        let dev = &Device::Cpu;
+        let s = l.image_side;
+        Ok(PolicyBatch {
+            pictures: Tensor::from_vec(px, (b, s, s, 3), dev)?,
+            state: if cfg.state_dim > 0 {
+                Some(Tensor::from_vec(state, (b, cfg.state_dim), dev)?)
+            } else {
+                None
+            },
+            actions: Tensor::from_vec(act, (b, a), dev)?,
+            action_weight: Tensor::from_vec(weight, b, dev)?,
+            flow: Tensor::from_vec(flow, (b, l.flow_side, l.flow_side, 2), dev)?,
+        })
+    }
+
+    fn train(&self, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
+        let err = |e: &dyn std::fmt::Display| UnitFailure::Failed(e.to_string());
+        let (bt, br) = self.opts.split_batch();
+        let mut target = self.stream(&self.target, self.opts.seed, bt)?;
+        let mut retrieved = if br > 0 {
+            Some(self.stream(&self.retrieved, self.opts.seed ^ RETRIEVED_STREAM_SEED, br)?)
+        } else {
+            None
+        };
+        let len = self.layout.row_len();
+        // Statistics over the first chunk of each stream.
+        let first_t = {
+            let (n, rows) = target.first_chunk_rows().map_err(|e| err(&e))?;
+            rows[..n * len].to_vec()
+        };
+        let first_r = match retrieved.as_mut() {
+            Some(r) => {
+                let (n, rows) = r.first_chunk_rows().map_err(|e| err(&e))?;
+                rows[..n * len].to_vec()
+            }
+            None => vec![],
+        };
+        let rows: Vec<&[f32]> = first_t
+            .chunks_exact(len)
+            .chain(first_r.chunks_exact(len))
+            .collect();
+        let stats = Stats::measure(&self.layout, &rows, self.opts.use_state);
+        drop((first_t, first_r));
+        let fresh = policy_config(&self.opts, &self.samples, &stats);
+
+        let adam_cfg = AdamConfig {
+            lr: self.opts.lr,
+            weight_decay: self.opts.weight_decay,
+            warmup_steps: self
+                .opts
+                .warmup_steps
+                .unwrap_or_else(|| (self.opts.steps / 20).max(1)),
+            total_steps: self.opts.steps,
+            ..AdamConfig::default()
+        };
+        let (policy, adam, mut log, start) = match self.load_checkpoint().map_err(|e| err(&e))? {
+            Some(c) => c,
+            None => {
+                let p = Policy::new(fresh, self.opts.seed).map_err(|e| err(&e))?;
+                let sizes: Vec<usize> = p.params.values().map(|v| v.elem_count()).collect();
+                (p, Adam::new(adam_cfg, &sizes), Vec::new(), 0)
+            }
+        };
+        let cfg = policy.config.clone();
+        let mut trainer = Trainer::new(policy, adam).map_err(|e| err(&e))?;
+        let bar = progress_bar(
+            self.opts.steps,
+            start,
+            self.progress,
+            self.opts.policy_name(),
+        );
+        let started = Instant::now();
+        for step in start..self.opts.steps {
+            if ctx.aborted() {
+                return Err(UnitFailure::Aborted);
+            }
+            let t = target.batch(step).map_err(|e| err(&e))?;
+            let r = match retrieved.as_mut() {
+                Some(s) => s.batch(step).map_err(|e| err(&e))?,
+                None => vec![],
+            };
+            let batch = self.batch(&cfg, &t, &r).map_err(|e| err(&e))?;
+            let parts = trainer
+                .model
+                .loss(&batch, self.opts.flow_weight)
+                .map_err(|e| err(&e))?;
+            let lr = trainer.minimise(&parts.loss).map_err(|e| err(&e))?;
+            let scalar = |t: &Tensor| t.to_scalar::<f32>().map_err(|e| err(&e));
+            let row = LogRow {
+                step,
+                lr,
+                loss: scalar(&parts.loss)?,
+                bc: scalar(&parts.bc)?,
+                flow: scalar(&parts.flow)?,
+            };
+            if !row.loss.is_finite() {
+                return Err(UnitFailure::Failed(format!(
+                    "policy training diverged at step {step}: loss {} (lower --lr)",
+                    row.loss
+                )));
+            }
+            log.push(row);
+            let done = step + 1;
+            if done % self.opts.checkpoint_every == 0 && done < self.opts.steps {
+                self.save_checkpoint(&trainer.model, &trainer.adam, &log)
+                    .map_err(|e| err(&e))?;
+            }
+            bar.set_position(done);
+            bar.set_message(format!(
+                "bc {:.4}  flow {:.4}  {:.0} samples/s",
+                row.bc,
+                row.flow,
+                (done - start) as f64 * self.opts.batch as f64
+                    / started.elapsed().as_secs_f64().max(1e-9)
+            ));
+        }
+        bar.finish_and_clear();
+        let Trainer {
+            model: policy,
+            adam,
+            ..
+        } = trainer;
+        let outputs = self
+            .write_outputs(&policy, &adam, &log)
+            .map_err(|e| err(&e))?;
+        self.root
+            .delete(&self.checkpoint_path())
+            .map_err(|e| err(&e))?;
+        if let Some(dir) = self.root.local_path() {
+            // A local root keeps no empty run folder.
+            let _ = std::fs::remove_dir(dir.join(format!(
+                "{}/_runs/{}",
+                layout::POLICIES,
+                self.run_id
+            )));
+            let _ = std::fs::remove_dir(dir.join(format!("{}/_runs", layout::POLICIES)));
+        }
+        ctx.add_rows(self.opts.steps);
+        Ok(UnitOutcome {
+            outputs,
+            rows: self.opts.steps,
+            quarantined: vec![],
+        })
+    }
+
+    fn write_outputs(
+        &self,
+        policy: &Policy,
+        adam: &Adam,
+        log: &[LogRow],
+    ) -> Result<Vec<OutputFile>, String> {
+        let name = self.opts.policy_name();
+        let e = |x: &dyn std::fmt::Display| x.to_string();
+        let dir = format!("{}/{name}", layout::POLICIES);
+        let config = serde_json::to_string(&policy.config).map_err(|x| e(&x))?;
+        let weights = models::to_safetensors(
+            &policy.tensors(),
+            HashMap::from([(META_POLICY.to_string(), config)]),
+        )
+        .map_err(|x| e(&x))?;
+        let weights_rel = format!("{dir}/policy.safetensors");
+        let mut outputs = vec![OutputFile {
+            path: weights_rel.clone(),
+            rows: 0,
+            bytes: weights.len() as u64,
+        }];
+        self.root.write(&weights_rel, weights).map_err(|x| e(&x))?;
+        let tail = &log[log.len() - (log.len() / 10).max(1)..];
+        let mean = |f: &dyn Fn(&LogRow) -> f32| {
+            tail.iter().map(|r| f(r) as f64).sum::<f64>() / tail.len() as f64
+        };
+        let counts = |files: &[super::vae_data::InputFile]| {
+            files
+                .iter()
+                .map(|f| f.row_groups.iter().sum::<usize>())
+                .sum()
+        };
+        let info = PolicyInfo {
+            policy: name.to_string(),
+            run_id: self.run_id.clone(),
+            manifest: self.opts.manifest.clone(),
+            method: self.samples.manifest().method.clone(),
+            samples_id: self.samples.id().to_string(),
+            parameters: policy.parameter_count(),
+            forward_flops_per_sample: policy.config.forward_flops(),
+            config: policy.config.clone(),
+            options: self.opts.clone(),
+            adam: adam.config.clone(),
+            target_samples: counts(&self.target),
+            retrieved_samples: counts(&self.retrieved),
+            final_bc_mse: mean(&|r| r.bc),
+            final_flow_mse: mean(&|r| r.flow),
+        };
+        let info_rel = format!("{dir}/policy.json");
+        let body = serde_json::to_vec_pretty(&info).map_err(|x| e(&x))?;
+        outputs.push(OutputFile {
+            path: info_rel.clone(),
+            rows: 0,
+            bytes: body.len() as u64,
+        });
+        self.root.write(&info_rel, body.into()).map_err(|x| e(&x))?;
+        let series = crate::report::plot::LossSeries {
+            train: log.iter().map(|r| (r.step as f64, r.bc as f64)).collect(),
+            validation: log.iter().map(|r| (r.step as f64, r.flow as f64)).collect(),
+        };
+        let png = crate::report::plot::curves(
+            &series,
+            None,
+            crate::report::plot::ChartLabels {
+                y: "MSE (LOG)",
+                first: "ACTION CHUNK (NORMALISED)",
+                second: "FLOW (SCALED)",
+                baseline: "",
+            },
+        )
+        .map_err(|x| e(&x))?;
+        let png_rel = format!("{dir}/loss.png");
+        outputs.push(OutputFile {
+            path: png_rel.clone(),
+            rows: 0,
+            bytes: png.len() as u64,
+        });
+        self.root.write(&png_rel, png.into()).map_err(|x| e(&x))?;
+        let loss_rel = layout::policy_loss_part(name);
+        let (rows, bytes) = write_loss_log(&self.root, &loss_rel, log).map_err(|x| e(&x))?;
+        outputs.push(OutputFile {
+            path: loss_rel,
+            rows,
+            bytes,
+        });
+        Ok(outputs)
+    }
+
+    fn save_checkpoint(
+        &self,
+        policy: &Policy,
+        adam: &Adam,
+        log: &[LogRow],
+    ) -> Result<(), ModelError> {
+        let dev = &Device::Cpu;
+        let mut tensors = Vec::new();
+        for ((name, t), mo) in policy.tensors().into_iter().zip(&adam.moments) {
+            let dims = t.dims().to_vec();
+            tensors.push((
+                format!("adam.m.{name}"),
+                Tensor::from_slice(&mo.m, dims.as_slice(), dev)?,
+            ));
+            tensors.push((
+                format!("adam.v.{name}"),
+                Tensor::from_slice(&mo.v, dims.as_slice(), dev)?,
+            ));
+            tensors.push((format!("param.{name}"), t));
+        }
+        let n = log.len();
+        let col = |f: &dyn Fn(&LogRow) -> f32| {
+            Tensor::from_vec(log.iter().map(f).collect::<Vec<f32>>(), n, dev)
+        };
+        tensors.push(("log.loss".into(), col(&|r| r.loss)?));
+        tensors.push(("log.bc".into(), col(&|r| r.bc)?));
+        tensors.push(("log.flow".into(), col(&|r| r.flow)?));
+        tensors.push((
+            "log.lr".into(),
+            Tensor::from_vec(log.iter().map(|r| r.lr).collect::<Vec<f64>>(), n, dev)?,
+        ));
+        let state = serde_json::json!({
+            "run_id": self.run_id,
+            "adam_step": adam.step,
+            "config": policy.config,
+            "adam": adam.config,
+        });
+        let bytes = models::to_safetensors(
+            &tensors,
+            HashMap::from([(META_CHECKPOINT.to_string(), state.to_string())]),
+        )?;
+        self.root
+            .write(&self.checkpoint_path(), bytes)
+            .map_err(|e| ModelError::Config(e.to_string()))
+    }
+
+    /// The last checkpoint's policy, optimiser, log and next step, if any.
+    #[allow(clippy::type_complexity)]
+    fn load_checkpoint(
+        &self,
+    ) -> Result<Option<(Policy, Adam, Vec<LogRow>, u64)>, models::ModelStoreError> {
+        let path = self.checkpoint_path();
+        let Some(bytes) = self.root.read(&path)? else {
+            return Ok(None);
+        };
+        let display = format!("{}/{path}", self.root.display().trim_end_matches('/'));
+        let bad = |p: String| models::ModelStoreError::Bad {
+            path: display.clone(),
+            problem: p,
+        };
+        let (tensors, meta) = models::from_safetensors(&bytes, &display)?;
+        let state: serde_json::Value = meta
+            .get(META_CHECKPOINT)
+            .and_then(|s| serde_json::from_str(s).ok())
+            .ok_or_else(|| bad(format!("no {META_CHECKPOINT} metadata")))?;
+        let config: PolicyConfig =
+            serde_json::from_value(state["config"].clone()).map_err(|e| bad(e.to_string()))?;
+        let adam_cfg: AdamConfig =
+            serde_json::from_value(state["adam"].clone()).map_err(|e| bad(e.to_string()))?;
+        let adam_step = state["adam_step"]
+            .as_u64()
+            .ok_or_else(|| bad("no adam_step".into()))?;
+        let params: HashMap<String, Tensor> = tensors
+            .iter()
+            .filter_map(|(k, t)| Some((k.strip_prefix("param.")?.to_string(), t.clone())))
+            .collect();
+        let policy = Policy::from_tensors(config, &params).map_err(|e| bad(e.to_string()))?;
+        let vec32 = |name: &str| -> Result<Vec<f32>, models::ModelStoreError> {
+            tensors
+                .get(name)
+                .ok_or_else(|| bad(format!("no tensor {name}")))?
+                .flatten_all()
+                .and_then(|t| t.to_vec1::<f32>())
+                .map_err(|e| bad(format!("{name}: {e}")))
+        };
+        let mut moments = Vec::new();
+        for name in policy.params.keys() {
+            moments.push(Moments {
+                m: vec32(&format!("adam.m.{name}"))?,
+                v: vec32(&format!("adam.v.{name}"))?,
+            });
+        }
+        let adam = Adam {
+            config: adam_cfg,
+            moments,
+            step: adam_step,
+        };
+        let (loss, bc, flow) = (vec32("log.loss")?, vec32("log.bc")?, vec32("log.flow")?);
+        let lr = tensors
+            .get("log.lr")
+            .ok_or_else(|| bad("no tensor log.lr".into()))?
+            .to_vec1::<f64>()
+            .map_err(|e| bad(e.to_string()))?;
+        let log = (0..loss.len())
+            .map(|i| LogRow {
+                step: i as u64,
+                lr: lr[i],
+                loss: loss[i],
+                bc: bc[i],
+                flow: flow[i],
+            })
+            .collect();
+        Ok(Some((policy, adam, log, adam_step)))
+    }
+}
+
+/// The columns of the loss log file.
+pub fn loss_schema() -> Arc<Schema> {
+    Arc::new(Schema::new_with_metadata(
+        crate::schema::policy_loss_fields(),
+        crate::schema::table_metadata(layout::POLICY_LOSS),
+    ))
+}
+
+fn write_loss_log(
+    root: &Root,
+    rel: &str,
+    log: &[LogRow],
+) -> Result<(u64, u64), crate::store::parquet::WriteError> {
+    let schema = loss_schema();
+    let cols: Vec<ArrayRef> = vec![
+        Arc::new(UInt64Array::from(
+            log.iter().map(|r| r.step).collect::<Vec<_>>(),
+        )),
+        Arc::new(Float64Array::from(
+            log.iter().map(|r| r.lr).collect::<Vec<_>>(),
+        )),
+        Arc::new(Float32Array::from(
+            log.iter().map(|r| r.loss).collect::<Vec<_>>(),
+        )),
+        Arc::new(Float32Array::from(
+            log.iter().map(|r| r.bc).collect::<Vec<_>>(),
+        )),
+        Arc::new(Float32Array::from(
+            log.iter().map(|r| r.flow).collect::<Vec<_>>(),
+        )),
+    ];
+    let batch = RecordBatch::try_new(schema.clone(), cols).map_err(|e| {
+        crate::store::parquet::WriteError::Parquet {
+            path: rel.to_string(),
+            source: e.into(),
+        }
+    })?;
+    let mut w = TableWriter::create(root, rel, &schema)?;
+    w.write_row_group(&batch)?;
+    w.commit()
+}
+
+fn progress_bar(steps: u64, start: u64, enabled: bool, name: &str) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::with_draw_target(
+        Some(steps),
+        crate::job::progress::draw_target(enabled),
+    );
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(&format!(
+            "train-policy {name} [{{bar:30}}] step {{pos}}/{{len}}  {{msg}}  {{elapsed_precise}} eta {{eta}}"
+        ))
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+        .progress_chars("=> "),
+    );
+    bar.set_position(start);
+    bar
+}
+
+impl Stage for TrainPolicyStage {
+    fn name(&self) -> &str {
+        STAGE
+    }
+
+    fn scope(&self) -> String {
+        self.run_id.clone()
+    }
+
+    fn units(&self) -> Result<Vec<UnitSpec>, JobError> {
+        Ok(vec![UnitSpec {
+            id: self.run_id.clone(),
+            inputs: self
+                .target
+                .iter()
+                .chain(&self.retrieved)
+                .map(|f| InputFingerprint {
+                    path: f.info.rel.clone(),
+                    size: f.info.size,
+                    version: f.info.version.clone(),
+                })
+                .collect(),
+            config_hash: self.run_id.clone(),
+        }])
+    }
+
+    fn run_unit(&self, _unit: &UnitSpec, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
+        self.train(ctx)
+    }
+}
+
+/// Loads `policies/<name>/`: the weights with their config, and the training summary.
+pub fn load_policy(
+    root: &Root,
+    name: &str,
+) -> Result<(Policy, PolicyInfo), models::ModelStoreError> {
+    let dir = format!("{}/{name}", layout::POLICIES);
+    let display = |rel: &str| format!("{}/{rel}", root.display().trim_end_matches('/'));
+    let weights_rel = format!("{dir}/policy.safetensors");
+    let missing = || models::ModelStoreError::Bad {
+        path: display(&weights_rel),
+        problem: format!("no trained policy {name:?} (run `flowret train-policy --name {name}`)"),
+    };
+    let bytes = root.read(&weights_rel)?.ok_or_else(missing)?;
+    let (tensors, meta) = models::from_safetensors(&bytes, &display(&weights_rel))?;
+    let bad = |p: String| models::ModelStoreError::Bad {
+        path: display(&weights_rel),
+        problem: p,
+    };
+    let config: PolicyConfig = meta
+        .get(META_POLICY)
+        .and_then(|s| serde_json::from_str(s).ok())
+        .ok_or_else(|| bad(format!("no {META_POLICY} metadata")))?;
+    let policy = Policy::from_tensors(config, &tensors).map_err(|e| bad(e.to_string()))?;
+    let info_rel = format!("{dir}/policy.json");
+    let info_bytes = root
+        .read(&info_rel)?
+        .ok_or_else(|| models::ModelStoreError::Bad {
+            path: display(&info_rel),
+            problem: "missing".into(),
+        })?;
+    let info: PolicyInfo =
+        serde_json::from_slice(&info_bytes).map_err(|e| models::ModelStoreError::Bad {
+            path: display(&info_rel),
+            problem: e.to_string(),
+        })?;
+    Ok((policy, info))
+}
