@@ -178,9 +178,11 @@ fn demo_runs_and_a_second_run_does_no_work() {
         .unwrap();
         assert_eq!(eval["episodes"], 50);
     }
+    // The demo's last line names the page (eval-policy's lines name their JSON reports).
     let page = first
         .lines()
-        .find_map(|l| l.strip_prefix("report: "))
+        .filter_map(|l| l.strip_prefix("report: "))
+        .next_back()
         .expect("the demo prints the report's path");
     let html = std::fs::read_to_string(page).unwrap();
     assert!(

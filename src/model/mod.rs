@@ -4,6 +4,7 @@
 //! ([`store`]).
 
 pub mod adam;
+pub mod checkpoint;
 pub mod conv;
 pub mod policy;
 pub mod resnet;

@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 
 use super::conv::{forward_flops, Conv3x3};
 use super::trainer::Parameterised;
-use super::vae::{init_params, load_params, ParamSpec, COLOUR_PLANES, PIXEL_OFFSET};
+use super::vae::{init_params, load_params, push_layer, ParamSpec, COLOUR_PLANES, PIXEL_OFFSET};
 use super::ModelError;
 
 /// Encoder widths of the CPU default (one stride-2 layer each: 64 px in, 4x4 bottleneck out).
@@ -175,15 +175,7 @@ impl PolicyConfig {
 fn specs(cfg: &PolicyConfig) -> Vec<ParamSpec> {
     let mut out = Vec::new();
     let mut layer = |name: String, dims: Vec<usize>, fan_in: usize, relu: bool| {
-        // He initialisation before a ReLU, LeCun otherwise (as the VAE).
-        let gain = if relu { 2.0 } else { 1.0 };
-        let bias = vec![*dims.last().unwrap_or(&1)];
-        out.push(ParamSpec::normal(
-            format!("{name}.w"),
-            dims,
-            (gain / fan_in as f32).sqrt(),
-        ));
-        out.push(ParamSpec::zeros(format!("{name}.b"), bias));
+        push_layer(&mut out, name, dims, fan_in, relu)
     };
     let mut cin = COLOUR_PLANES;
     for (i, &c) in cfg.channels.iter().enumerate() {

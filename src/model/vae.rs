@@ -363,18 +363,30 @@ fn specs(cfg: &VaeConfig) -> Vec<ParamSpec> {
     }
 }
 
+/// Appends a layer's weight (`<name>.w`, of `dims`, the last its outputs) and zero bias
+/// (`<name>.b`): He initialisation before a ReLU, LeCun otherwise (the variance-preserving
+/// choices).
+pub(super) fn push_layer(
+    out: &mut Vec<ParamSpec>,
+    name: String,
+    dims: Vec<usize>,
+    fan_in: usize,
+    relu: bool,
+) {
+    let gain = if relu { 2.0 } else { 1.0 };
+    let bias = vec![*dims.last().unwrap_or(&1)];
+    out.push(ParamSpec::normal(
+        format!("{name}.w"),
+        dims,
+        (gain / fan_in as f32).sqrt(),
+    ));
+    out.push(ParamSpec::zeros(format!("{name}.b"), bias));
+}
+
 fn small_specs(cfg: &VaeConfig) -> Vec<ParamSpec> {
     let mut out = Vec::new();
     let mut layer = |name: String, dims: Vec<usize>, fan_in: usize, relu: bool| {
-        // He initialisation before a ReLU, LeCun otherwise (the variance-preserving choices).
-        let gain = if relu { 2.0 } else { 1.0 };
-        let bias = vec![*dims.last().unwrap_or(&1)];
-        out.push(ParamSpec::normal(
-            format!("{name}.w"),
-            dims,
-            (gain / fan_in as f32).sqrt(),
-        ));
-        out.push(ParamSpec::zeros(format!("{name}.b"), bias));
+        push_layer(&mut out, name, dims, fan_in, relu)
     };
     let mut cin = cfg.in_channels();
     for (i, &c) in cfg.channels.iter().enumerate() {

@@ -32,7 +32,7 @@ use super::vae_data::{InputSource, StreamConfig, TrainData};
 use crate::job::{
     InputFingerprint, JobError, OutputFile, Stage, UnitContext, UnitFailure, UnitOutcome, UnitSpec,
 };
-use crate::model::adam::{Adam, AdamConfig, Moments};
+use crate::model::adam::{Adam, AdamConfig};
 use crate::model::policy::{
     standardise, Policy, PolicyBatch, PolicyConfig, DEFAULT_CHANNELS, DEFAULT_CHUNK,
     DEFAULT_FLOW_SIDE, DEFAULT_HIDDEN, DEFAULT_IMAGE_SIDE,
@@ -743,44 +743,35 @@ impl TrainPolicyStage {
         adam: &Adam,
         log: &[LogRow],
     ) -> Result<(), ModelError> {
-        let dev = &Device::Cpu;
-        let mut tensors = Vec::new();
-        for ((name, t), mo) in policy.tensors().into_iter().zip(&adam.moments) {
-            let dims = t.dims().to_vec();
-            tensors.push((
-                format!("adam.m.{name}"),
-                Tensor::from_slice(&mo.m, dims.as_slice(), dev)?,
-            ));
-            tensors.push((
-                format!("adam.v.{name}"),
-                Tensor::from_slice(&mo.v, dims.as_slice(), dev)?,
-            ));
-            tensors.push((format!("param.{name}"), t));
-        }
-        let n = log.len();
-        let col = |f: &dyn Fn(&LogRow) -> f32| {
-            Tensor::from_vec(log.iter().map(f).collect::<Vec<f32>>(), n, dev)
-        };
-        tensors.push(("log.loss".into(), col(&|r| r.loss)?));
-        tensors.push(("log.bc".into(), col(&|r| r.bc)?));
-        tensors.push(("log.flow".into(), col(&|r| r.flow)?));
-        tensors.push((
-            "log.lr".into(),
-            Tensor::from_vec(log.iter().map(|r| r.lr).collect::<Vec<f64>>(), n, dev)?,
-        ));
-        let state = serde_json::json!({
-            "run_id": self.run_id,
-            "adam_step": adam.step,
-            "config": policy.config,
-            "adam": adam.config,
-        });
-        let bytes = models::to_safetensors(
-            &tensors,
-            HashMap::from([(META_CHECKPOINT.to_string(), state.to_string())]),
-        )?;
-        self.root
-            .write(&self.checkpoint_path(), bytes)
-            .map_err(|e| ModelError::Config(e.to_string()))
+        use crate::model::checkpoint::{column, save};
+        let cols = vec![
+            (
+                "loss".to_string(),
+                column(log.iter().map(|r| r.loss).collect())?,
+            ),
+            (
+                "bc".to_string(),
+                column(log.iter().map(|r| r.bc).collect())?,
+            ),
+            (
+                "flow".to_string(),
+                column(log.iter().map(|r| r.flow).collect())?,
+            ),
+            (
+                "lr".to_string(),
+                column(log.iter().map(|r| r.lr).collect())?,
+            ),
+        ];
+        let state = serde_json::json!({ "run_id": self.run_id, "config": policy.config });
+        save(
+            &self.root,
+            &self.checkpoint_path(),
+            META_CHECKPOINT,
+            policy.tensors(),
+            adam,
+            cols,
+            state,
+        )
     }
 
     /// The last checkpoint's policy, optimiser, log and next step, if any.
@@ -788,58 +779,20 @@ impl TrainPolicyStage {
     fn load_checkpoint(
         &self,
     ) -> Result<Option<(Policy, Adam, Vec<LogRow>, u64)>, models::ModelStoreError> {
-        let path = self.checkpoint_path();
-        let Some(bytes) = self.root.read(&path)? else {
+        let Some(c) =
+            crate::model::checkpoint::load(&self.root, &self.checkpoint_path(), META_CHECKPOINT)?
+        else {
             return Ok(None);
         };
-        let display = format!("{}/{path}", self.root.display().trim_end_matches('/'));
-        let bad = |p: String| models::ModelStoreError::Bad {
-            path: display.clone(),
-            problem: p,
-        };
-        let (tensors, meta) = models::from_safetensors(&bytes, &display)?;
-        let state: serde_json::Value = meta
-            .get(META_CHECKPOINT)
-            .and_then(|s| serde_json::from_str(s).ok())
-            .ok_or_else(|| bad(format!("no {META_CHECKPOINT} metadata")))?;
-        let config: PolicyConfig =
-            serde_json::from_value(state["config"].clone()).map_err(|e| bad(e.to_string()))?;
-        let adam_cfg: AdamConfig =
-            serde_json::from_value(state["adam"].clone()).map_err(|e| bad(e.to_string()))?;
-        let adam_step = state["adam_step"]
-            .as_u64()
-            .ok_or_else(|| bad("no adam_step".into()))?;
-        let params: HashMap<String, Tensor> = tensors
-            .iter()
-            .filter_map(|(k, t)| Some((k.strip_prefix("param.")?.to_string(), t.clone())))
-            .collect();
-        let policy = Policy::from_tensors(config, &params).map_err(|e| bad(e.to_string()))?;
-        let vec32 = |name: &str| -> Result<Vec<f32>, models::ModelStoreError> {
-            tensors
-                .get(name)
-                .ok_or_else(|| bad(format!("no tensor {name}")))?
-                .flatten_all()
-                .and_then(|t| t.to_vec1::<f32>())
-                .map_err(|e| bad(format!("{name}: {e}")))
-        };
-        let mut moments = Vec::new();
-        for name in policy.params.keys() {
-            moments.push(Moments {
-                m: vec32(&format!("adam.m.{name}"))?,
-                v: vec32(&format!("adam.v.{name}"))?,
-            });
-        }
-        let adam = Adam {
-            config: adam_cfg,
-            moments,
-            step: adam_step,
-        };
-        let (loss, bc, flow) = (vec32("log.loss")?, vec32("log.bc")?, vec32("log.flow")?);
-        let lr = tensors
-            .get("log.lr")
-            .ok_or_else(|| bad("no tensor log.lr".into()))?
-            .to_vec1::<f64>()
-            .map_err(|e| bad(e.to_string()))?;
+        let config: PolicyConfig = c.state_field("config")?;
+        let policy = Policy::from_tensors(config, &c.params()).map_err(|e| c.bad(e.to_string()))?;
+        let adam = c.adam(policy.params.keys())?;
+        let (loss, bc, flow) = (
+            c.log::<f32>("loss")?,
+            c.log::<f32>("bc")?,
+            c.log::<f32>("flow")?,
+        );
+        let lr = c.log::<f64>("lr")?;
         let log = (0..loss.len())
             .map(|i| LogRow {
                 step: i as u64,
@@ -849,7 +802,8 @@ impl TrainPolicyStage {
                 flow: flow[i],
             })
             .collect();
-        Ok(Some((policy, adam, log, adam_step)))
+        let step = adam.step;
+        Ok(Some((policy, adam, log, step)))
     }
 }
 

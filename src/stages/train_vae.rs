@@ -8,7 +8,6 @@
 //! continue where it stopped. The loss log lands in `vae_loss/model=<id>/loss.parquet`. Every random draw is a function of (seed, step), and the data
 //! stream a function of (seed, footers), so the resumed run reproduces the uninterrupted one.
 
-use std::collections::HashMap;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -25,7 +24,7 @@ use super::vae_data::{
 use crate::job::{
     InputFingerprint, JobError, OutputFile, Stage, UnitContext, UnitFailure, UnitOutcome, UnitSpec,
 };
-use crate::model::adam::{Adam, AdamConfig, Moments};
+use crate::model::adam::{Adam, AdamConfig};
 use crate::model::store::{self as models, MODELS};
 use crate::model::trainer::Trainer;
 use crate::model::vae::{
@@ -573,54 +572,43 @@ impl TrainVaeStage {
     }
 
     fn save_checkpoint(&self, vae: &Vae, adam: &Adam, log: &[LogRow]) -> Result<(), ModelError> {
-        let dev = &Device::Cpu;
-        let mut tensors = Vec::new();
-        for ((name, t), mo) in vae.tensors().into_iter().zip(&adam.moments) {
-            let dims = t.dims().to_vec();
-            tensors.push((
-                format!("adam.m.{name}"),
-                Tensor::from_slice(&mo.m, dims.as_slice(), dev)?,
-            ));
-            tensors.push((
-                format!("adam.v.{name}"),
-                Tensor::from_slice(&mo.v, dims.as_slice(), dev)?,
-            ));
-            tensors.push((format!("param.{name}"), t));
-        }
-        let n = log.len();
-        let col = |f: &dyn Fn(&LogRow) -> f32| {
-            Tensor::from_vec(log.iter().map(f).collect::<Vec<f32>>(), n, dev)
-        };
-        tensors.push(("log.loss".into(), col(&|r| r.loss)?));
-        tensors.push(("log.mse".into(), col(&|r| r.mse)?));
-        tensors.push(("log.kl".into(), col(&|r| r.kl)?));
-        tensors.push((
-            "log.lr".into(),
-            Tensor::from_vec(log.iter().map(|r| r.lr).collect::<Vec<f64>>(), n, dev)?,
-        ));
-        tensors.push((
-            "log.step".into(),
-            Tensor::from_vec(
-                log.iter()
-                    .map(|r| r.step as u32 | if r.validation { 1 << 31 } else { 0 })
-                    .collect::<Vec<u32>>(),
-                n,
-                dev,
-            )?,
-        ));
-        let state = serde_json::json!({
-            "run_id": self.run_id,
-            "adam_step": adam.step,
-            "config": vae.config,
-            "adam": adam.config,
-        });
-        let bytes = models::to_safetensors(
-            &tensors,
-            HashMap::from([(META_CHECKPOINT.to_string(), state.to_string())]),
-        )?;
-        self.root
-            .write(&self.checkpoint_path(), bytes)
-            .map_err(|e| ModelError::Config(e.to_string()))
+        use crate::model::checkpoint::{column, save};
+        let cols = vec![
+            (
+                "loss".to_string(),
+                column(log.iter().map(|r| r.loss).collect())?,
+            ),
+            (
+                "mse".to_string(),
+                column(log.iter().map(|r| r.mse).collect())?,
+            ),
+            (
+                "kl".to_string(),
+                column(log.iter().map(|r| r.kl).collect())?,
+            ),
+            (
+                "lr".to_string(),
+                column(log.iter().map(|r| r.lr).collect())?,
+            ),
+            (
+                "step".to_string(),
+                column(
+                    log.iter()
+                        .map(|r| r.step as u32 | if r.validation { 1 << 31 } else { 0 })
+                        .collect(),
+                )?,
+            ),
+        ];
+        let state = serde_json::json!({ "run_id": self.run_id, "config": vae.config });
+        save(
+            &self.root,
+            &self.checkpoint_path(),
+            META_CHECKPOINT,
+            vae.tensors(),
+            adam,
+            cols,
+            state,
+        )
     }
 
     /// The state of the last checkpoint, if any: model, optimiser, log, next step.
@@ -628,63 +616,20 @@ impl TrainVaeStage {
     fn load_checkpoint(
         &self,
     ) -> Result<Option<(Vae, Adam, Vec<LogRow>, u64)>, models::ModelStoreError> {
-        let path = self.checkpoint_path();
-        let Some(bytes) = self.root.read(&path)? else {
+        let Some(c) =
+            crate::model::checkpoint::load(&self.root, &self.checkpoint_path(), META_CHECKPOINT)?
+        else {
             return Ok(None);
         };
-        let display = format!("{}/{path}", self.root.display().trim_end_matches('/'));
-        let bad = |p: String| models::ModelStoreError::Bad {
-            path: display.clone(),
-            problem: p,
-        };
-        let (tensors, meta) = models::from_safetensors(&bytes, &display)?;
-        let state: serde_json::Value = meta
-            .get(META_CHECKPOINT)
-            .and_then(|s| serde_json::from_str(s).ok())
-            .ok_or_else(|| bad(format!("no {META_CHECKPOINT} metadata")))?;
-        let config: VaeConfig =
-            serde_json::from_value(state["config"].clone()).map_err(|e| bad(e.to_string()))?;
-        let adam_cfg: AdamConfig =
-            serde_json::from_value(state["adam"].clone()).map_err(|e| bad(e.to_string()))?;
-        let adam_step = state["adam_step"]
-            .as_u64()
-            .ok_or_else(|| bad("no adam_step".into()))?;
-        let params: HashMap<String, Tensor> = tensors
-            .iter()
-            .filter_map(|(k, t)| Some((k.strip_prefix("param.")?.to_string(), t.clone())))
-            .collect();
-        let vae = Vae::from_tensors(config, &params).map_err(|e| bad(e.to_string()))?;
-        let vec32 = |name: &str| -> Result<Vec<f32>, models::ModelStoreError> {
-            tensors
-                .get(name)
-                .ok_or_else(|| bad(format!("no tensor {name}")))?
-                .flatten_all()
-                .and_then(|t| t.to_vec1::<f32>())
-                .map_err(|e| bad(format!("{name}: {e}")))
-        };
-        let mut moments = Vec::new();
-        for name in vae.params.keys() {
-            moments.push(Moments {
-                m: vec32(&format!("adam.m.{name}"))?,
-                v: vec32(&format!("adam.v.{name}"))?,
-            });
-        }
-        let adam = Adam {
-            config: adam_cfg,
-            moments,
-            step: adam_step,
-        };
-        let (loss, mse, kl) = (vec32("log.loss")?, vec32("log.mse")?, vec32("log.kl")?);
-        let lr = tensors
-            .get("log.lr")
-            .ok_or_else(|| bad("no tensor log.lr".into()))?
-            .to_vec1::<f64>()
-            .map_err(|e| bad(e.to_string()))?;
-        let steps = tensors
-            .get("log.step")
-            .ok_or_else(|| bad("no tensor log.step".into()))?
-            .to_vec1::<u32>()
-            .map_err(|e| bad(e.to_string()))?;
+        let config: VaeConfig = c.state_field("config")?;
+        let vae = Vae::from_tensors(config, &c.params()).map_err(|e| c.bad(e.to_string()))?;
+        let adam = c.adam(vae.params.keys())?;
+        let (loss, mse, kl) = (
+            c.log::<f32>("loss")?,
+            c.log::<f32>("mse")?,
+            c.log::<f32>("kl")?,
+        );
+        let (lr, steps) = (c.log::<f64>("lr")?, c.log::<u32>("step")?);
         let log: Vec<LogRow> = (0..loss.len())
             .map(|i| LogRow {
                 step: (steps[i] & !(1 << 31)) as u64,
@@ -695,7 +640,8 @@ impl TrainVaeStage {
                 kl: kl[i],
             })
             .collect();
-        Ok(Some((vae, adam, log, adam_step)))
+        let step = adam.step;
+        Ok(Some((vae, adam, log, step)))
     }
 }
 
