@@ -360,7 +360,7 @@ pub fn write_report(root: &Root, runs: &[String]) -> Result<String, ReportError>
         ] {
             html.push_str(&format!(
                 "{k}: <b>{}</b> &nbsp; ",
-                esc(&s[k].to_string().trim_matches('"').to_string())
+                esc(s[k].to_string().trim_matches('"'))
             ));
         }
         html.push_str("</p>\n");

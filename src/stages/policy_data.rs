@@ -214,14 +214,23 @@ impl SampleLayout {
     }
 }
 
+/// An episode's key within a dataset: `(split, episode_id)`.
+pub type EpisodeKey = (String, String);
+
+/// A frame's key within a dataset: `(split, episode_id, step)`.
+type FrameKey = (String, String, u32);
+
+/// Per dataset, per episode: the manifest's steps and their role.
+pub type ManifestRows = BTreeMap<String, HashMap<EpisodeKey, Vec<(u32, SampleRole)>>>;
+
 /// The manifest of a retrieval run, reduced to what sampling needs.
 #[derive(Debug, Clone)]
 pub struct Manifest {
     pub run: String,
     pub method: String,
     pub info: ObjectInfo,
-    /// Per dataset, per `(split, episode_id)`: the manifest's steps and their role.
-    pub rows: BTreeMap<String, HashMap<(String, String), Vec<(u32, SampleRole)>>>,
+    /// Per dataset, per episode: the manifest's steps and their role.
+    pub rows: ManifestRows,
     /// Rows per role.
     pub counts: BTreeMap<SampleRole, usize>,
 }
@@ -259,8 +268,7 @@ impl Manifest {
             width: 0,
             row_groups: vec![],
         };
-        let mut rows: BTreeMap<String, HashMap<(String, String), Vec<(u32, SampleRole)>>> =
-            BTreeMap::new();
+        let mut rows = ManifestRows::new();
         let mut counts = BTreeMap::new();
         let mut method = String::new();
         for b in file.read(
@@ -473,9 +481,8 @@ impl SampleStage {
         let l = self.layout;
         let bad = |m: String| PolicyDataError::Bad(format!("{}: {m}", frames.display));
         // Per episode of this file: every step's action; for wanted steps, the picture and state.
-        let mut actions: HashMap<(String, String), Vec<(u32, Vec<f32>)>> = HashMap::new();
-        let mut found: BTreeMap<(String, String, u32), (SampleRole, Vec<u8>, Vec<f32>)> =
-            BTreeMap::new();
+        let mut actions: HashMap<EpisodeKey, Vec<(u32, Vec<f32>)>> = HashMap::new();
+        let mut found: BTreeMap<FrameKey, (SampleRole, Vec<u8>, Vec<f32>)> = BTreeMap::new();
         let mut cols = vec![
             "split",
             "episode_id",
@@ -564,7 +571,7 @@ impl SampleStage {
                 bad("has manifest rows but no flows file (run `flowret flow`)".to_string())
             })?;
         let pool = flows.height / l.flow_side;
-        let mut fields: HashMap<(String, String, u32), Vec<f32>> = HashMap::new();
+        let mut fields: HashMap<FrameKey, Vec<f32>> = HashMap::new();
         for b in flows.read(&self.root, None, &["split", "episode_id", "step", "flow"])? {
             let b = b?;
             let split = str_col(&b, "split", &flows.display)?;
@@ -649,7 +656,7 @@ impl SampleStage {
 
 /// The camera of a frames file with the stored size of its first picture.
 fn picture_size(root: &Root, f: &InputFile) -> Result<(String, usize, usize), PolicyDataError> {
-    for b in f.read(root, Some(vec![0]), &[f.camera.as_str()])? {
+    if let Some(b) = f.read(root, Some(vec![0]), &[f.camera.as_str()])?.next() {
         let b = b?;
         let s = b
             .column(0)
@@ -670,7 +677,6 @@ fn picture_size(root: &Root, f: &InputFile) -> Result<(String, usize, usize), Po
         if let (Some(h), Some(w)) = (dim("height"), dim("width")) {
             return Ok((f.camera.clone(), h, w));
         }
-        break;
     }
     Err(PolicyDataError::Bad(format!(
         "{}: the first {:?} picture has no stored size",
