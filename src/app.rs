@@ -758,31 +758,7 @@ pub fn policy_results(
     root: &Root,
     evals: &[crate::stages::eval_policy::EvalOptions],
 ) -> Result<Vec<PolicyResult>, AppError> {
-    use arrow::array::AsArray;
-    let mut shares = std::collections::HashMap::new();
-    let labelled = crate::store::runtime()
-        .block_on(ctx.table("frames"))
-        .map(|t| {
-            t.schema()
-                .fields()
-                .iter()
-                .any(|f| f.name() == "steps/label_role")
-        })
-        .unwrap_or(false);
-    if labelled {
-        let q = "SELECT m.run, avg(CASE WHEN f.\"steps/label_role\" = 'useful' THEN 1.0 ELSE 0.0 END) AS useful \
-                 FROM manifest m JOIN frames f ON f.dataset = m.dataset AND f.split = m.split \
-                 AND f.episode_id = m.episode_id AND f.step = m.step WHERE m.role = 'retrieved' GROUP BY m.run";
-        for b in crate::store::runtime().block_on(sql::query(ctx, q))? {
-            let runs = arrow::compute::cast(b.column(0), &arrow::datatypes::DataType::Utf8)
-                .map_err(|e| AppError::FlowVis(e.to_string()))?;
-            let runs = runs.as_string::<i32>();
-            let useful = b.column(1).as_primitive::<arrow::datatypes::Float64Type>();
-            for i in 0..b.num_rows() {
-                shares.insert(runs.value(i).to_string(), useful.value(i));
-            }
-        }
-    }
+    let shares = crate::report::useful_share_by_run(ctx)?;
     let mut out = Vec::new();
     for e in evals {
         let Some(eval) = crate::stages::eval_policy::read_report(root, &e.policy, e.env)? else {

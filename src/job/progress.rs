@@ -15,6 +15,23 @@ pub fn draw_target(enabled: bool) -> ProgressDrawTarget {
     }
 }
 
+/// A bar over training steps `0..steps` labelled `label`, starting at `start` (a resumed
+/// run); hidden unless `enabled` and stderr is a terminal. The caller's message goes after
+/// the step count.
+pub fn step_bar(label: &str, steps: u64, start: u64, enabled: bool) -> ProgressBar {
+    let bar = ProgressBar::with_draw_target(Some(steps), draw_target(enabled));
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{prefix} [{bar:30}] step {pos}/{len}  {msg}  {elapsed_precise} eta {eta}",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
+    );
+    bar.set_prefix(label.to_string());
+    bar.set_position(start);
+    bar
+}
+
 /// Units done and rows written for one stage.
 pub struct Progress {
     bar: ProgressBar,

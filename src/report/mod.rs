@@ -179,6 +179,38 @@ pub fn panel_grid(rows: &[Vec<Vec<u8>>], w: u32, h: u32) -> Result<Vec<u8>, Repo
     Ok(out.into_inner())
 }
 
+/// True when the `frames` table has every one of `columns` (e.g. peg world's labels).
+pub fn frames_have(ctx: &SessionContext, columns: &[&str]) -> bool {
+    crate::store::runtime()
+        .block_on(ctx.table("frames"))
+        .map(|t| {
+            let s = t.schema();
+            columns
+                .iter()
+                .all(|c| s.fields().iter().any(|f| f.name() == c))
+        })
+        .unwrap_or(false)
+}
+
+/// Per retrieval run, the share of its retrieved frames labelled `useful` (empty when the
+/// frames carry no role label).
+pub fn useful_share_by_run(
+    ctx: &SessionContext,
+) -> Result<std::collections::HashMap<String, f64>, ReportError> {
+    let mut shares = std::collections::HashMap::new();
+    if !frames_have(ctx, &[ROLE_LABEL]) {
+        return Ok(shares);
+    }
+    let q = format!(
+        "SELECT m.run, avg(CASE WHEN f.\"{ROLE_LABEL}\" = 'useful' THEN 1.0 ELSE 0.0 END) AS useful \
+         FROM manifest m JOIN frames f ON f.dataset = m.dataset AND f.split = m.split \
+         AND f.episode_id = m.episode_id AND f.step = m.step WHERE m.role = 'retrieved' GROUP BY m.run"
+    );
+    let batches = crate::store::runtime().block_on(sql::query(ctx, &q))?;
+    shares.extend(strings(&batches, 0)?.into_iter().zip(numbers(&batches, 1)?));
+    Ok(shares)
+}
+
 /// HTML-escapes text.
 fn esc(s: &str) -> String {
     s.replace('&', "&amp;")
@@ -307,14 +339,7 @@ pub fn write_report(root: &Root, runs: &[String]) -> Result<String, ReportError>
     };
     let dir = format!("{}/{name}", layout::REPORTS);
     let (ctx, _) = sql::open_session(root)?;
-    let labelled = crate::store::runtime()
-        .block_on(ctx.table("frames"))
-        .map(|t| {
-            let s = t.schema();
-            s.fields().iter().any(|f| f.name() == ROLE_LABEL)
-                && s.fields().iter().any(|f| f.name() == PHASE_LABEL)
-        })
-        .unwrap_or(false);
+    let labelled = frames_have(&ctx, &[ROLE_LABEL, PHASE_LABEL]);
     let trained = policies(root)?;
     let mut html = String::from(
         "<!doctype html>\n<html><head><meta charset=\"utf-8\"><title>flowret retrieval report</title>\n\

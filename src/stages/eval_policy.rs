@@ -195,8 +195,12 @@ pub fn evaluate(root: &Root, options: &EvalOptions) -> Result<EvalReport, EvalEr
     let mut strips = Vec::new();
     for (i, (_, frames)) in runs.iter().enumerate().take(strip_count) {
         let rel = format!("{dir}/{}-rollout{i}.png", options.env.name());
-        let png = strip_png(frames, c.camera_width as u32, c.camera_height as u32)
-            .map_err(EvalError::Options)?;
+        let png = crate::report::panel_grid(
+            std::slice::from_ref(frames),
+            c.camera_width as u32,
+            c.camera_height as u32,
+        )
+        .map_err(|e| EvalError::Options(e.to_string()))?;
         root.write(&rel, png.into())?;
         strips.push(rel);
     }
@@ -292,21 +296,6 @@ fn rollout(
         },
         frames,
     ))
-}
-
-/// Frames side by side, separated by a white gap, as PNG bytes.
-fn strip_png(frames: &[Vec<u8>], w: u32, h: u32) -> Result<Vec<u8>, String> {
-    const GAP: u32 = 4;
-    let n = frames.len().max(1) as u32;
-    let mut img = image::RgbImage::from_pixel(n * (w + GAP) - GAP, h, image::Rgb([255, 255, 255]));
-    for (i, f) in frames.iter().enumerate() {
-        let frame = image::RgbImage::from_raw(w, h, f.clone()).ok_or("internal: frame size")?;
-        image::imageops::overlay(&mut img, &frame, (i as u32 * (w + GAP)) as i64, 0);
-    }
-    let mut out = std::io::Cursor::new(Vec::new());
-    img.write_to(&mut out, image::ImageFormat::Png)
-        .map_err(|e| e.to_string())?;
-    Ok(out.into_inner())
 }
 
 #[cfg(test)]

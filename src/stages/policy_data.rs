@@ -25,7 +25,7 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use super::vae_data::{
-    decode_picture, field_inputs, flow_files, frame_files, InputFile, VaeDataError,
+    decode_picture, field_inputs, flow_files, frame_files, string_column, InputFile, VaeDataError,
 };
 use crate::job::{
     InputFingerprint, JobError, OutputFile, Stage, UnitContext, UnitFailure, UnitOutcome, UnitSpec,
@@ -175,23 +175,10 @@ impl SampleLayout {
             .column_by_name("pixels")
             .and_then(|c| c.as_any().downcast_ref::<BinaryArray>())
             .ok_or_else(|| bad("no binary \"pixels\" column".into()))?;
-        let list = |name: &str, n: usize| -> Result<&[f32], VaeDataError> {
-            let l = batch
-                .column_by_name(name)
-                .and_then(|c| c.as_any().downcast_ref::<FixedSizeListArray>())
-                .filter(|l| l.value_length() as usize == n)
-                .ok_or_else(|| bad(format!("no {name:?} column of {n} floats")))?;
-            let v = l
-                .values()
-                .as_any()
-                .downcast_ref::<Float32Array>()
-                .ok_or_else(|| bad(format!("{name:?} values are not f32")))?;
-            Ok(&v.values()[l.offset() * n..][..l.len() * n])
-        };
-        let flow = list("flow", self.flow_len())?;
-        let actions = list("actions", self.actions_len())?;
+        let flow = floats(batch, "flow", self.flow_len(), display)?;
+        let actions = floats(batch, "actions", self.actions_len(), display)?;
         let state = if self.state_dim > 0 {
-            list("state", self.state_dim)?
+            floats(batch, "state", self.state_dim, display)?
         } else {
             &[]
         };
@@ -257,17 +244,8 @@ impl Manifest {
                 available,
             });
         };
-        let display = format!("{}/{rel}", root.display().trim_end_matches('/'));
-        let file = InputFile {
-            dataset: String::new(),
-            unit: run.to_string(),
-            info: info.clone(),
-            display: display.clone(),
-            camera: String::new(),
-            height: 0,
-            width: 0,
-            row_groups: vec![],
-        };
+        let file = InputFile::listed(root, info.clone(), "", run);
+        let display = file.display.clone();
         let mut rows = ManifestRows::new();
         let mut counts = BTreeMap::new();
         let mut method = String::new();
@@ -452,17 +430,8 @@ impl SampleStage {
             if !layout::is_table_file(name) {
                 continue;
             }
-            let display = format!("{}/{}", self.root.display().trim_end_matches('/'), info.rel);
-            let mut f = InputFile {
-                dataset: String::new(),
-                unit: info.rel.clone(),
-                info,
-                display,
-                camera: String::new(),
-                height: self.layout.image_side,
-                width: self.layout.image_side,
-                row_groups: vec![],
-            };
+            let unit = info.rel.clone();
+            let mut f = InputFile::listed(&self.root, info, "", &unit);
             f.read_footer(&self.root)?;
             files.push(f);
         }
@@ -495,8 +464,8 @@ impl SampleStage {
         }
         for b in frames.read(&self.root, None, &cols)? {
             let b = b?;
-            let split = str_col(&b, "split", &frames.display)?;
-            let ep = str_col(&b, "episode_id", &frames.display)?;
+            let split = string_column(&b, "split", &frames.display)?;
+            let ep = string_column(&b, "episode_id", &frames.display)?;
             let step = b
                 .column_by_name("step")
                 .and_then(|c| c.as_any().downcast_ref::<UInt32Array>())
@@ -574,8 +543,8 @@ impl SampleStage {
         let mut fields: HashMap<FrameKey, Vec<f32>> = HashMap::new();
         for b in flows.read(&self.root, None, &["split", "episode_id", "step", "flow"])? {
             let b = b?;
-            let split = str_col(&b, "split", &flows.display)?;
-            let ep = str_col(&b, "episode_id", &flows.display)?;
+            let split = string_column(&b, "split", &flows.display)?;
+            let ep = string_column(&b, "episode_id", &flows.display)?;
             let step = b
                 .column_by_name("step")
                 .and_then(|c| c.as_any().downcast_ref::<UInt32Array>())
@@ -775,36 +744,28 @@ impl SampleColumns {
     }
 }
 
-fn str_col<'a>(
-    b: &'a RecordBatch,
-    name: &str,
-    display: &str,
-) -> Result<&'a StringArray, PolicyDataError> {
-    b.column_by_name(name)
-        .and_then(|c| c.as_any().downcast_ref::<StringArray>())
-        .ok_or_else(|| PolicyDataError::Bad(format!("{display}: no string column {name:?}")))
-}
-
+/// The values of a fixed-size list column of `n` floats without NULLs.
 fn floats<'a>(
     b: &'a RecordBatch,
     name: &str,
     n: usize,
     display: &str,
-) -> Result<&'a [f32], PolicyDataError> {
+) -> Result<&'a [f32], VaeDataError> {
+    let bad = |m: String| VaeDataError::Bad(format!("{display}: {m}"));
     let l = b
         .column_by_name(name)
         .and_then(|c| c.as_any().downcast_ref::<FixedSizeListArray>())
         .filter(|l| l.value_length() as usize == n && l.null_count() == 0)
         .ok_or_else(|| {
-            PolicyDataError::Bad(format!(
-                "{display}: column {name:?} is not a list of {n} floats without NULLs"
+            bad(format!(
+                "column {name:?} is not a list of {n} floats without NULLs"
             ))
         })?;
     let v = l
         .values()
         .as_any()
         .downcast_ref::<Float32Array>()
-        .ok_or_else(|| PolicyDataError::Bad(format!("{display}: {name:?} values are not f32")))?;
+        .ok_or_else(|| bad(format!("{name:?} values are not f32")))?;
     Ok(&v.values()[l.offset() * n..][..l.len() * n])
 }
 

@@ -25,7 +25,6 @@ use crate::model::store as models;
 use crate::model::vae::InputKind;
 use crate::schema;
 use crate::sql;
-use crate::store::parquet::TableWriter;
 use crate::store::{layout, Root};
 
 /// Stage name, the ledger folder.
@@ -683,10 +682,8 @@ impl Stage for RetrieveStage {
         }
         let t = Instant::now();
         let rel = manifest_path(&self.run);
-        let mut w =
-            TableWriter::create(&self.root, &rel, &manifest.schema()).map_err(|e| e.to_string())?;
-        w.write_row_group(&manifest).map_err(|e| e.to_string())?;
-        let (rows, bytes) = w.commit().map_err(|e| e.to_string())?;
+        let (rows, bytes) = crate::store::parquet::write_batch(&self.root, &rel, &manifest)
+            .map_err(|e| e.to_string())?;
         let mut summary = self.summarize(&manifest, n_prior);
         summary.query_seconds = query_seconds;
         summary.write_seconds = t.elapsed().as_secs_f64();

@@ -22,7 +22,6 @@ use std::time::Instant;
 
 use arrow::array::{ArrayRef, Float32Array, Float64Array, UInt64Array};
 use arrow::datatypes::Schema;
-use arrow::record_batch::RecordBatch;
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
@@ -40,8 +39,7 @@ use crate::model::policy::{
 use crate::model::store as models;
 use crate::model::trainer::Trainer;
 use crate::model::vae::PIXEL_OFFSET;
-use crate::model::ModelError;
-use crate::store::parquet::TableWriter;
+use crate::model::{mean_std, ModelError};
 use crate::store::{layout, Root};
 
 /// Stage name, the ledger folder.
@@ -60,9 +58,6 @@ pub const DEFAULT_TARGET_SHARE: f64 = 0.5;
 pub const DEFAULT_EVERY: u64 = 100;
 /// Default memory for buffered samples per stream, MiB.
 pub const DEFAULT_BUFFER_MIB: usize = 256;
-/// Dimensions whose training standard deviation is below this (a gripper that never moves)
-/// are standardised by 1 instead, so they stay finite.
-const MIN_STD: f32 = 1e-6;
 /// Key of the weights' metadata holding the config.
 pub const META_POLICY: &str = "flowret.policy_config";
 /// Key of the checkpoint's metadata holding its state.
@@ -353,40 +348,14 @@ impl Stats {
     /// Per-dimension mean and standard deviation of actions and states, and 1 / RMS of the
     /// flow values, over `rows` (sample rows of `l`).
     fn measure(l: &SampleLayout, rows: &[&[f32]], use_state: bool) -> Self {
-        let mean_std = |vectors: &mut dyn Iterator<Item = &[f32]>, n: usize| {
-            let (mut sum, mut sq, mut count) = (vec![0.0f64; n], vec![0.0f64; n], 0usize);
-            for v in vectors {
-                for (j, x) in v.iter().enumerate() {
-                    sum[j] += *x as f64;
-                    sq[j] += (*x as f64).powi(2);
-                }
-                count += 1;
-            }
-            let c = count.max(1) as f64;
-            let mean: Vec<f32> = sum.iter().map(|s| (s / c) as f32).collect();
-            let std: Vec<f32> = sq
-                .iter()
-                .zip(&sum)
-                .map(|(q, s)| {
-                    let sd = (q / c - (s / c).powi(2)).max(0.0).sqrt() as f32;
-                    if sd < MIN_STD {
-                        1.0
-                    } else {
-                        sd
-                    }
-                })
-                .collect();
-            (mean, std)
-        };
         let (p, f, a) = (l.picture_len(), l.flow_len(), l.actions_len());
         let (action_mean, action_std) = mean_std(
-            &mut rows
-                .iter()
+            rows.iter()
                 .flat_map(|r| r[p + f..p + f + a].chunks_exact(l.action_dim)),
             l.action_dim,
         );
         let (state_mean, state_std) = if use_state && l.state_dim > 0 {
-            mean_std(&mut rows.iter().map(|r| &r[p + f + a..]), l.state_dim)
+            mean_std(rows.iter().map(|r| &r[p + f + a..]), l.state_dim)
         } else {
             (vec![], vec![])
         };
@@ -569,11 +538,11 @@ impl TrainPolicyStage {
         };
         let cfg = policy.config.clone();
         let mut trainer = Trainer::new(policy, adam).map_err(|e| err(&e))?;
-        let bar = progress_bar(
+        let bar = crate::job::progress::step_bar(
+            &format!("{STAGE} {}", self.opts.policy_name()),
             self.opts.steps,
             start,
             self.progress,
-            self.opts.policy_name(),
         );
         let started = Instant::now();
         for step in start..self.opts.steps {
@@ -838,31 +807,7 @@ fn write_loss_log(
             log.iter().map(|r| r.flow).collect::<Vec<_>>(),
         )),
     ];
-    let batch = RecordBatch::try_new(schema.clone(), cols).map_err(|e| {
-        crate::store::parquet::WriteError::Parquet {
-            path: rel.to_string(),
-            source: e.into(),
-        }
-    })?;
-    let mut w = TableWriter::create(root, rel, &schema)?;
-    w.write_row_group(&batch)?;
-    w.commit()
-}
-
-fn progress_bar(steps: u64, start: u64, enabled: bool, name: &str) -> indicatif::ProgressBar {
-    let bar = indicatif::ProgressBar::with_draw_target(
-        Some(steps),
-        crate::job::progress::draw_target(enabled),
-    );
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(&format!(
-            "train-policy {name} [{{bar:30}}] step {{pos}}/{{len}}  {{msg}}  {{elapsed_precise}} eta {{eta}}"
-        ))
-        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
-        .progress_chars("=> "),
-    );
-    bar.set_position(start);
-    bar
+    crate::store::parquet::write_columns(root, rel, &schema, cols)
 }
 
 impl Stage for TrainPolicyStage {

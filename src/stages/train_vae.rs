@@ -13,7 +13,6 @@ use std::time::Instant;
 
 use arrow::array::{ArrayRef, Float32Array, Float64Array, StringArray, UInt64Array};
 use arrow::datatypes::Schema;
-use arrow::record_batch::RecordBatch;
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
@@ -31,7 +30,6 @@ use crate::model::vae::{
     Arch, InputKind, Vae, VaeConfig, VaeInput, COLOUR_PLANES, DEFAULT_BETA, LOG_STD_RANGE,
 };
 use crate::model::{rng, ModelError};
-use crate::store::parquet::TableWriter;
 use crate::store::{layout, Root};
 
 /// Stage name, the ledger folder.
@@ -128,9 +126,6 @@ pub const DEFAULT_VAL_FRACTION: f64 = 0.1;
 pub const DEFAULT_VAL_ROWS: usize = 2048;
 /// Default buffer for training rows, MiB.
 pub const DEFAULT_BUFFER_MIB: usize = 512;
-/// Action dimensions whose training standard deviation is below this (a gripper that never
-/// moves) are standardised by 1 instead, so they stay finite.
-const MIN_ACTION_STD: f32 = 1e-6;
 
 impl Default for TrainVaeOptions {
     fn default() -> Self {
@@ -393,7 +388,7 @@ impl TrainVaeStage {
         };
         let cfg = vae.config.clone();
         let mut trainer = Trainer::new(vae, adam).map_err(|e| err(&e))?;
-        let bar = progress_bar(self.opts.steps, start, self.progress);
+        let bar = crate::job::progress::step_bar(STAGE, self.opts.steps, start, self.progress);
         let started = Instant::now();
         let b = self.opts.batch;
         let d = cfg.latent;
@@ -538,30 +533,11 @@ impl TrainVaeStage {
             }
             DataShape::ImageAction { action_dim, .. } => {
                 // The action is repeated at every pixel: the first pixel's copy is enough.
-                let (mut sum, mut sq) = (vec![0.0f64; *action_dim], vec![0.0f64; *action_dim]);
-                for r in rows.chunks_exact(len) {
-                    for (j, v) in r[COLOUR_PLANES..COLOUR_PLANES + action_dim]
-                        .iter()
-                        .enumerate()
-                    {
-                        sum[j] += *v as f64;
-                        sq[j] += (*v as f64).powi(2);
-                    }
-                }
-                let mean: Vec<f32> = sum.iter().map(|s| (s / n) as f32).collect();
-                let std = sq
-                    .iter()
-                    .zip(&sum)
-                    .map(|(q, s)| {
-                        let var = (q / n - (s / n).powi(2)).max(0.0);
-                        let sd = var.sqrt() as f32;
-                        if sd < MIN_ACTION_STD {
-                            1.0
-                        } else {
-                            sd
-                        }
-                    })
-                    .collect();
+                let (mean, std) = crate::model::mean_std(
+                    rows.chunks_exact(len)
+                        .map(|r| &r[COLOUR_PLANES..COLOUR_PLANES + action_dim]),
+                    *action_dim,
+                );
                 InputStats {
                     scale: 1.0,
                     action_mean: mean,
@@ -774,31 +750,7 @@ fn write_loss_log(
             log.iter().map(|r| r.mse / s2).collect::<Vec<_>>(),
         )),
     ];
-    let batch = RecordBatch::try_new(schema.clone(), cols).map_err(|e| {
-        crate::store::parquet::WriteError::Parquet {
-            path: rel.to_string(),
-            source: e.into(),
-        }
-    })?;
-    let mut w = TableWriter::create(root, rel, &schema)?;
-    w.write_row_group(&batch)?;
-    w.commit()
-}
-
-fn progress_bar(steps: u64, start: u64, enabled: bool) -> indicatif::ProgressBar {
-    let bar = indicatif::ProgressBar::with_draw_target(
-        Some(steps),
-        crate::job::progress::draw_target(enabled),
-    );
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "train-vae [{bar:30}] step {pos}/{len}  {msg}  {elapsed_precise} eta {eta}",
-        )
-        .expect("valid template")
-        .progress_chars("=> "),
-    );
-    bar.set_position(start);
-    bar
+    crate::store::parquet::write_columns(root, rel, &schema, cols)
 }
 
 impl Stage for TrainVaeStage {

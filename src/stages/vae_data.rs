@@ -303,6 +303,20 @@ pub fn resize_picture(img: image::DynamicImage, side: usize) -> image::RgbImage 
 }
 
 impl InputFile {
+    /// A file of `root` as its listing gives it: no camera or field size, footer not read yet.
+    pub fn listed(root: &Root, info: ObjectInfo, dataset: &str, unit: &str) -> Self {
+        InputFile {
+            dataset: dataset.to_string(),
+            unit: unit.to_string(),
+            display: format!("{}/{}", root.display().trim_end_matches('/'), info.rel),
+            info,
+            camera: String::new(),
+            height: 0,
+            width: 0,
+            row_groups: vec![],
+        }
+    }
+
     /// Opens the file for reading.
     pub fn reader(
         &self,
@@ -377,17 +391,7 @@ fn list_parts(
         if !datasets.is_empty() && !datasets.iter().any(|x| x == d) {
             continue;
         }
-        let display = format!("{}/{}", root.display().trim_end_matches('/'), info.rel);
-        files.push(InputFile {
-            dataset: d.to_string(),
-            unit: u.to_string(),
-            info: info.clone(),
-            display,
-            camera: String::new(),
-            height: 0,
-            width: 0,
-            row_groups: vec![],
-        });
+        files.push(InputFile::listed(root, info.clone(), d, u));
     }
     if available.is_empty() {
         return Err(VaeDataError::Empty {
@@ -824,7 +828,7 @@ impl TrainData {
     }
 }
 
-fn string_column<'a>(
+pub(crate) fn string_column<'a>(
     b: &'a RecordBatch,
     name: &str,
     display: &str,

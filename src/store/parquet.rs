@@ -189,9 +189,30 @@ pub fn write_local_file(
             source: ParquetError::ArrowError(e.to_string()),
         })?;
     let root = Root::open(&folder.display().to_string())?;
-    let mut w = TableWriter::create(&root, name, schema)?;
-    w.write_row_group(&batch)?;
+    write_batch(&root, name, &batch)
+}
+
+/// Writes `batch` as a whole file of one row group at `rel` under `root`, visible only once
+/// complete. Returns rows and bytes written.
+pub fn write_batch(root: &Root, rel: &str, batch: &RecordBatch) -> Result<(u64, u64), WriteError> {
+    let mut w = TableWriter::create(root, rel, &batch.schema())?;
+    w.write_row_group(batch)?;
     w.commit()
+}
+
+/// [`write_batch`] of `columns` under `schema`; a column that does not fit the schema is an
+/// error naming `rel`.
+pub fn write_columns(
+    root: &Root,
+    rel: &str,
+    schema: &std::sync::Arc<Schema>,
+    columns: Vec<arrow::array::ArrayRef>,
+) -> Result<(u64, u64), WriteError> {
+    let batch = RecordBatch::try_new(schema.clone(), columns).map_err(|e| WriteError::Parquet {
+        path: rel.to_string(),
+        source: e.into(),
+    })?;
+    write_batch(root, rel, &batch)
 }
 
 /// A Parquet file being written to a staged file; visible only after [`TableWriter::commit`].
