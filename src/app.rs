@@ -764,7 +764,9 @@ pub fn policy_results(
         let Some(eval) = crate::stages::eval_policy::read_report(root, &e.policy, e.env)? else {
             continue;
         };
-        let (_, info) = crate::stages::train_policy::load_policy(root, &e.policy)?;
+        let Some(info) = crate::stages::train_policy::read_info(root, &e.policy)? else {
+            continue;
+        };
         let co_trained = info.options.target_share < 1.0;
         out.push(PolicyResult {
             policy: e.policy.clone(),

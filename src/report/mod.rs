@@ -255,11 +255,11 @@ fn policies(
         else {
             continue;
         };
-        let Some(b) = root.read(&o.rel)? else {
+        let Some(info) = crate::stages::train_policy::read_info(root, name)
+            .map_err(|e| ReportError::Data(e.to_string()))?
+        else {
             continue;
         };
-        let info: crate::stages::train_policy::PolicyInfo = serde_json::from_slice(&b)
-            .map_err(|e| ReportError::Data(format!("{}/{}: {e}", root.display(), o.rel)))?;
         let eval = crate::stages::eval_policy::read_report(
             root,
             name,

@@ -149,8 +149,11 @@ pub fn wilson(k: usize, n: usize, z: f64) -> (f64, f64) {
 /// An evaluation of the same weights with the same options already on disk is returned as it
 /// is (episodes are deterministic), so a re-run pipeline does no work.
 pub fn evaluate(root: &Root, options: &EvalOptions) -> Result<EvalReport, EvalError> {
-    let (policy, info) = crate::stages::train_policy::load_policy(root, &options.policy)?;
-    if let Some(r) = read_report(root, &options.policy, options.env)? {
+    // The reuse check reads the summary only, not the weights.
+    if let (Some(info), Some(r)) = (
+        crate::stages::train_policy::read_info(root, &options.policy)?,
+        read_report(root, &options.policy, options.env)?,
+    ) {
         if r.policy_run == info.run_id
             && (r.episodes, r.seed, r.execute, r.max_steps, r.strips.len())
                 == (
@@ -164,6 +167,7 @@ pub fn evaluate(root: &Root, options: &EvalOptions) -> Result<EvalReport, EvalEr
             return Ok(r);
         }
     }
+    let (policy, info) = crate::stages::train_policy::load_policy(root, &options.policy)?;
     let c = &policy.config;
     if options.episodes == 0 || options.execute == 0 || options.execute > c.chunk {
         return Err(EvalError::Options(format!(

@@ -208,12 +208,33 @@ struct LogRow {
     flow: f32,
 }
 
+/// What training keeps of a samples job: not the manifest's rows, which only preparing them
+/// needs, so training's memory does not grow with the manifest.
+struct Samples {
+    id: String,
+    /// The manifest's retrieval method.
+    method: String,
+    layout: SampleLayout,
+    /// The camera and its stored picture size (height, width).
+    camera: (String, usize, usize),
+}
+
+impl Samples {
+    fn of(stage: &SampleStage) -> Self {
+        Samples {
+            id: stage.id().to_string(),
+            method: stage.manifest().method.clone(),
+            layout: stage.layout(),
+            camera: stage.camera(),
+        }
+    }
+}
+
 /// A training run of one policy on one manifest's samples (prepared by [`SampleStage`]).
 pub struct TrainPolicyStage {
     root: Root,
     opts: TrainPolicyOptions,
-    samples: SampleStage,
-    layout: SampleLayout,
+    samples: Samples,
     target: Vec<super::vae_data::InputFile>,
     retrieved: Vec<super::vae_data::InputFile>,
     run_id: String,
@@ -277,9 +298,13 @@ pub fn prepare(
     }
     let layout = samples.layout();
     // The config's shape constraints, checked before any work.
-    policy_config(&opts, &samples, &Stats::neutral(&layout, opts.use_state))
-        .validate()
-        .map_err(|e| TrainPolicyError::Options(e.to_string()))?;
+    policy_config(
+        &opts,
+        &Samples::of(&samples),
+        &Stats::neutral(&layout, opts.use_state),
+    )
+    .validate()
+    .map_err(|e| TrainPolicyError::Options(e.to_string()))?;
     let summary = crate::job::run(root, &samples, run)?;
     if summary.units_failed > 0 {
         return bad(format!(
@@ -313,8 +338,7 @@ pub fn prepare(
         TrainPolicyStage {
             root: root.clone(),
             opts,
-            samples,
-            layout,
+            samples: Samples::of(&samples),
             target,
             retrieved,
             run_id,
@@ -376,9 +400,9 @@ impl Stats {
     }
 }
 
-fn policy_config(opts: &TrainPolicyOptions, samples: &SampleStage, stats: &Stats) -> PolicyConfig {
-    let l = samples.layout();
-    let (camera, h, w) = samples.camera();
+fn policy_config(opts: &TrainPolicyOptions, samples: &Samples, stats: &Stats) -> PolicyConfig {
+    let l = samples.layout;
+    let (camera, h, w) = samples.camera.clone();
     PolicyConfig {
         camera,
         camera_height: h,
@@ -418,12 +442,12 @@ impl TrainPolicyStage {
         seed: u64,
         batch: usize,
     ) -> Result<TrainData, String> {
-        let row_bytes = self.layout.row_len() * 4;
+        let row_bytes = self.samples.layout.row_len() * 4;
         let cfg = StreamConfig {
             seed,
             batch,
             buffer_rows: ((self.opts.buffer_mib << 20) / row_bytes).max(batch),
-            source: InputSource::PolicySample(self.layout),
+            source: InputSource::PolicySample(self.samples.layout),
             val_fraction: 0.0,
             val_rows: 0,
         };
@@ -437,7 +461,7 @@ impl TrainPolicyStage {
         target: &[f32],
         retrieved: &[f32],
     ) -> Result<PolicyBatch, ModelError> {
-        let l = &self.layout;
+        let l = &self.samples.layout;
         let (p, f, a) = (l.picture_len(), l.flow_len(), l.actions_len());
         let n_t = target.len() / l.row_len();
         let rows: Vec<&[f32]> = target
@@ -497,7 +521,7 @@ impl TrainPolicyStage {
         } else {
             None
         };
-        let len = self.layout.row_len();
+        let len = self.samples.layout.row_len();
         // Statistics over the first chunk of each stream.
         let first_t = {
             let (n, rows) = target.first_chunk_rows().map_err(|e| err(&e))?;
@@ -514,7 +538,7 @@ impl TrainPolicyStage {
             .chunks_exact(len)
             .chain(first_r.chunks_exact(len))
             .collect();
-        let stats = Stats::measure(&self.layout, &rows, self.opts.use_state);
+        let stats = Stats::measure(&self.samples.layout, &rows, self.opts.use_state);
         drop((first_t, first_r));
         let fresh = policy_config(&self.opts, &self.samples, &stats);
 
@@ -654,8 +678,8 @@ impl TrainPolicyStage {
             policy: name.to_string(),
             run_id: self.run_id.clone(),
             manifest: self.opts.manifest.clone(),
-            method: self.samples.manifest().method.clone(),
-            samples_id: self.samples.id().to_string(),
+            method: self.samples.method.clone(),
+            samples_id: self.samples.id.clone(),
             parameters: policy.parameter_count(),
             forward_flops_per_sample: policy.config.forward_flops(),
             config: policy.config.clone(),
@@ -864,17 +888,23 @@ pub fn load_policy(
         .and_then(|s| serde_json::from_str(s).ok())
         .ok_or_else(|| bad(format!("no {META_POLICY} metadata")))?;
     let policy = Policy::from_tensors(config, &tensors).map_err(|e| bad(e.to_string()))?;
-    let info_rel = format!("{dir}/policy.json");
-    let info_bytes = root
-        .read(&info_rel)?
-        .ok_or_else(|| models::ModelStoreError::Bad {
-            path: display(&info_rel),
-            problem: "missing".into(),
-        })?;
-    let info: PolicyInfo =
-        serde_json::from_slice(&info_bytes).map_err(|e| models::ModelStoreError::Bad {
-            path: display(&info_rel),
-            problem: e.to_string(),
-        })?;
+    let info = read_info(root, name)?.ok_or_else(|| models::ModelStoreError::Bad {
+        path: display(&format!("{dir}/policy.json")),
+        problem: "missing".into(),
+    })?;
     Ok((policy, info))
+}
+
+/// The training summary `policies/<name>/policy.json`, if the policy exists (no weights read).
+pub fn read_info(root: &Root, name: &str) -> Result<Option<PolicyInfo>, models::ModelStoreError> {
+    let rel = format!("{}/{name}/policy.json", layout::POLICIES);
+    let Some(bytes) = root.read(&rel)? else {
+        return Ok(None);
+    };
+    serde_json::from_slice(&bytes)
+        .map(Some)
+        .map_err(|e| models::ModelStoreError::Bad {
+            path: format!("{}/{rel}", root.display().trim_end_matches('/')),
+            problem: e.to_string(),
+        })
 }
