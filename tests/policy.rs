@@ -204,6 +204,63 @@ fn policies_train_from_a_manifest_resume_after_kill_and_evaluate_in_closed_loop(
         ],
     );
 
+    // The diffusion head trains, is stored with its config, and acts in closed loop; the MLP
+    // runs' options leave the head out, so their run ids predate the switch.
+    let ddpm = train(
+        &root,
+        &[
+            "--manifest",
+            "pr",
+            "--name",
+            "ddpm",
+            "--steps",
+            "20",
+            "--head",
+            "diffusion",
+        ],
+    );
+    assert_eq!(ddpm["policy"]["config"]["head"], "diffusion", "{ddpm}");
+    assert_eq!(ddpm["policy"]["config"]["diffusion_steps"], 20);
+    assert_eq!(ddpm["policy"]["options"]["head"], "diffusion");
+    assert!(full["policy"]["options"].get("head").is_none(), "{full}");
+    assert_eq!(full["policy"]["config"]["head"], "mlp");
+    assert!(fails(
+        &root,
+        &[
+            "--manifest",
+            "pr",
+            "--head",
+            "diffusion",
+            "--diffusion-steps",
+            "0"
+        ]
+    )
+    .contains("at least one denoising step"));
+    // The accelerator encoder (GroupNorm ResNet-18 on candle's convolutions) trains too, with
+    // ResNet-18's widths whatever --channels says.
+    let resnet = train(
+        &root,
+        &[
+            "--manifest",
+            "pr",
+            "--name",
+            "resnet",
+            "--steps",
+            "3",
+            "--encoder",
+            "resnet18",
+        ],
+    );
+    assert_eq!(
+        resnet["policy"]["config"]["encoder"], "resnet18",
+        "{resnet}"
+    );
+    assert_eq!(
+        resnet["policy"]["config"]["channels"],
+        serde_json::json!([64, 128, 256, 512])
+    );
+    assert!(resnet["policy"]["parameters"].as_u64().unwrap() > 10_000_000);
+
     // Closed loop: every episode accounted for, the interval brackets the rate, strips decode,
     // and a second evaluation of the same weights is the same report.
     let eval = |policy: &str| -> serde_json::Value {
@@ -244,6 +301,10 @@ fn policies_train_from_a_manifest_resume_after_kill_and_evaluate_in_closed_loop(
         assert_eq!(img.height(), 64);
     }
     assert_eq!(eval("straight"), e);
+    let d = eval("ddpm");
+    assert_eq!(d["outcomes"].as_array().unwrap().len(), 4, "{d}");
+    std::fs::remove_file(root.join("policies/ddpm/eval/peg-world.json")).unwrap();
+    assert_eq!(eval("ddpm"), d, "diffusion sampling is seeded");
 
     // The report: every figure it references exists and decodes.
     let out = run_ok(&["report", "--root", r, "--run", "pr"]);

@@ -1,11 +1,14 @@
 //! Learned models on candle: the motion VAE ([`vae`]; the authors' ResNet-18 variant in
-//! [`resnet`]), its fused convolution ([`conv`]), the
+//! [`resnet`]), its fused convolution ([`conv`]), the co-training policy ([`policy`], with the
+//! DDPM of its diffusion head in [`diffusion`]), the
 //! optimiser ([`adam`]), counter-based random numbers ([`rng`]) and trained models in a root
 //! ([`store`]).
 
 pub mod adam;
 pub mod checkpoint;
 pub mod conv;
+pub mod diffusion;
+mod layers;
 pub mod policy;
 pub mod resnet;
 pub mod rng;

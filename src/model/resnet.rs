@@ -15,6 +15,7 @@
 
 use candle_core::{Tensor, D};
 
+use super::layers::Layers;
 use super::vae::{ParamSpec, Vae, VaeConfig};
 use super::ModelError;
 
@@ -41,16 +42,7 @@ pub(super) fn specs(cfg: &VaeConfig) -> Vec<ParamSpec> {
     let planes = cfg.in_channels();
     let widths = &cfg.channels;
     let first = widths[0];
-    conv(&mut out, "enc.stem", first, planes, STEM_KERNEL, false);
-    norm(&mut out, "enc.stem.gn", first);
-    let mut cin = first;
-    for (s, &c) in widths.iter().enumerate() {
-        for b in 0..BLOCKS_PER_STAGE {
-            let strided = s > 0 && b == 0;
-            block(&mut out, &format!("enc.s{s}b{b}"), cin, c, strided);
-            cin = c;
-        }
-    }
+    let cin = trunk_specs(&mut out, "enc", planes, widths);
     dense(&mut out, "enc.embed", cin, EMBED_WIDTH, false);
     dense(&mut out, "enc.mlp0", EMBED_WIDTH, MLP_WIDTHS[0], true);
     dense(&mut out, "enc.mlp1", MLP_WIDTHS[0], MLP_WIDTHS[1], true);
@@ -71,9 +63,45 @@ pub(super) fn specs(cfg: &VaeConfig) -> Vec<ParamSpec> {
     out
 }
 
+/// The stem, its GroupNorm and the stages' basic blocks under `prefix`; returns the trunk's
+/// output width. The policy's `resnet18` encoder is this trunk too.
+pub(super) fn trunk_specs(
+    out: &mut Vec<ParamSpec>,
+    prefix: &str,
+    planes: usize,
+    widths: &[usize],
+) -> usize {
+    let first = widths[0];
+    conv(
+        out,
+        &format!("{prefix}.stem"),
+        first,
+        planes,
+        STEM_KERNEL,
+        false,
+    );
+    norm(out, &format!("{prefix}.stem.gn"), first);
+    let mut cin = first;
+    for (s, &c) in widths.iter().enumerate() {
+        for b in 0..BLOCKS_PER_STAGE {
+            let strided = s > 0 && b == 0;
+            block(out, &format!("{prefix}.s{s}b{b}"), cin, c, strided);
+            cin = c;
+        }
+    }
+    cin
+}
+
 /// A convolution's kernel `[c_out, c_in, k, k]` (He initialisation: a ReLU follows, or a
 /// GroupNorm that a ReLU follows), with a bias only where no GroupNorm follows.
-fn conv(out: &mut Vec<ParamSpec>, name: &str, cout: usize, cin: usize, k: usize, bias: bool) {
+pub(super) fn conv(
+    out: &mut Vec<ParamSpec>,
+    name: &str,
+    cout: usize,
+    cin: usize,
+    k: usize,
+    bias: bool,
+) {
     out.push(ParamSpec::normal(
         format!("{name}.w"),
         vec![cout, cin, k, k],
@@ -114,7 +142,7 @@ fn block(out: &mut Vec<ParamSpec>, name: &str, cin: usize, c: usize, strided: bo
     }
 }
 
-impl Vae {
+impl Layers<'_> {
     fn group_norm(&self, x: &Tensor, name: &str) -> Result<Tensor, ModelError> {
         let (b, c, h, w) = x.dims4()?;
         let xg = x.reshape((b, GROUPS, (c / GROUPS) * h * w))?;
@@ -128,23 +156,6 @@ impl Vae {
         Ok(xn.broadcast_mul(&g)?.broadcast_add(&s)?)
     }
 
-    fn conv2d(
-        &self,
-        x: &Tensor,
-        name: &str,
-        stride: usize,
-        bias: bool,
-    ) -> Result<Tensor, ModelError> {
-        let w = self.p(&format!("{name}.w"))?;
-        let pad = w.dim(3)? / 2;
-        let y = x.conv2d(w, pad, stride, 1, 1)?;
-        if !bias {
-            return Ok(y);
-        }
-        let b = self.p(&format!("{name}.b"))?;
-        Ok(y.broadcast_add(&b.reshape((1, b.dim(0)?, 1, 1))?)?)
-    }
-
     fn block(&self, x: &Tensor, name: &str, stride: usize) -> Result<Tensor, ModelError> {
         let h = self
             .group_norm(
@@ -156,7 +167,7 @@ impl Vae {
             &self.conv2d(&h, &format!("{name}.c2"), 1, false)?,
             &format!("{name}.n2"),
         )?;
-        let shortcut = if self.params.contains_key(&format!("{name}.proj.w")) {
+        let shortcut = if self.has(&format!("{name}.proj.w")) {
             self.group_norm(
                 &self.conv2d(x, &format!("{name}.proj"), stride, false)?,
                 &format!("{name}.projn"),
@@ -167,24 +178,42 @@ impl Vae {
         Ok((h + shortcut)?.relu()?)
     }
 
-    /// `(mu, log_std)` before the clip, of NHWC inputs.
-    pub(super) fn resnet_encode(&self, x: &Tensor) -> Result<Tensor, ModelError> {
-        let x = x.permute((0, 3, 1, 2))?.contiguous()?;
+    /// The trunk of [`trunk_specs`] on NCHW `x`: stem, max-pool, `stages` stages; NCHW out,
+    /// `2^(stages + 1)` times smaller.
+    pub(super) fn trunk(
+        &self,
+        x: &Tensor,
+        prefix: &str,
+        stages: usize,
+    ) -> Result<Tensor, ModelError> {
         let h = self
-            .group_norm(&self.conv2d(&x, "enc.stem", 2, false)?, "enc.stem.gn")?
+            .group_norm(
+                &self.conv2d(x, &format!("{prefix}.stem"), 2, false)?,
+                &format!("{prefix}.stem.gn"),
+            )?
             .relu()?;
         let mut h = max_pool_3x3_stride_2(&h)?;
-        for s in 0..self.config.channels.len() {
+        for s in 0..stages {
             for b in 0..BLOCKS_PER_STAGE {
                 let stride = if s > 0 && b == 0 { 2 } else { 1 };
-                h = self.block(&h, &format!("enc.s{s}b{b}"), stride)?;
+                h = self.block(&h, &format!("{prefix}.s{s}b{b}"), stride)?;
             }
         }
+        Ok(h)
+    }
+}
+
+impl Vae {
+    /// `(mu, log_std)` before the clip, of NHWC inputs.
+    pub(super) fn resnet_encode(&self, x: &Tensor) -> Result<Tensor, ModelError> {
+        let l = Layers(&self.params);
+        let x = x.permute((0, 3, 1, 2))?.contiguous()?;
+        let h = l.trunk(&x, "enc", self.config.channels.len())?;
         let pooled = h.flatten_from(2)?.mean(D::Minus1)?;
-        let e = self.dense(&pooled, "enc.embed")?;
-        let e = self.dense(&e, "enc.mlp0")?.relu()?;
-        let e = self.dense(&e, "enc.mlp1")?.relu()?;
-        self.dense(&e, "head")
+        let e = l.dense(&pooled, "enc.embed")?;
+        let e = l.dense(&e, "enc.mlp0")?.relu()?;
+        let e = l.dense(&e, "enc.mlp1")?.relu()?;
+        l.dense(&e, "head")
     }
 
     /// NHWC reconstructions of latents `[B, latent]`.
@@ -192,10 +221,11 @@ impl Vae {
         let (ih, iw) = self.config.input_size();
         let f = self.config.downsampling();
         let (bh, bw) = (ih / f, iw / f);
+        let l = Layers(&self.params);
         let b = z.dim(0)?;
-        let h = self.dense(z, "dec.mlp0")?.relu()?;
-        let h = self.dense(&h, "dec.mlp1")?.relu()?;
-        let h = self.dense(&h, "dec.fc")?.relu()?;
+        let h = l.dense(z, "dec.mlp0")?.relu()?;
+        let h = l.dense(&h, "dec.mlp1")?.relu()?;
+        let h = l.dense(&h, "dec.fc")?.relu()?;
         let mut h = h
             .reshape((b, DECODER_IN, 1, 1))?
             .upsample_nearest2d(bh, bw)?;
@@ -206,15 +236,15 @@ impl Vae {
                 h = h.upsample_nearest2d(2 * hh, 2 * ww)?;
             }
             for b in 0..BLOCKS_PER_STAGE {
-                h = self.block(&h, &format!("dec.s{s}b{b}"), 1)?;
+                h = l.block(&h, &format!("dec.s{s}b{b}"), 1)?;
             }
         }
         let h = h.upsample_nearest2d(ih / 2, iw / 2)?;
-        let h = self
-            .group_norm(&self.conv2d(&h, "dec.half", 1, false)?, "dec.half.gn")?
+        let h = l
+            .group_norm(&l.conv2d(&h, "dec.half", 1, false)?, "dec.half.gn")?
             .relu()?;
         let h = h.upsample_nearest2d(ih, iw)?;
-        let y = self.conv2d(&h, "dec.out", 1, true)?;
+        let y = l.conv2d(&h, "dec.out", 1, true)?;
         Ok(y.permute((0, 2, 3, 1))?.contiguous()?)
     }
 }
@@ -254,22 +284,8 @@ pub(super) fn flops(cfg: &VaeConfig) -> (u64, u64) {
     };
     let widths = &cfg.channels;
     let first = widths[0];
-    let (mut h, mut w) = (h0 / 2, w0 / 2);
-    let mut enc = conv(h, w, cfg.in_channels(), first, STEM_KERNEL);
-    (h, w) = (h / 2, w / 2);
-    let mut cin = first;
-    for (s, &c) in widths.iter().enumerate() {
-        for b in 0..BLOCKS_PER_STAGE {
-            if s > 0 && b == 0 {
-                (h, w) = (h / 2, w / 2);
-            }
-            enc += conv(h, w, cin, c, 3) + conv(h, w, c, c, 3);
-            if cin != c || (s > 0 && b == 0) {
-                enc += conv(h, w, cin, c, 1);
-            }
-            cin = c;
-        }
-    }
+    let (mut enc, (mut h, mut w)) = trunk_flops(h0, w0, cfg.in_channels(), widths);
+    let cin = *widths.last().unwrap_or(&first);
     let dense = |i: usize, o: usize| 2 * (i * o) as u64;
     enc += dense(cin, EMBED_WIDTH)
         + dense(EMBED_WIDTH, MLP_WIDTHS[0])
@@ -293,6 +309,37 @@ pub(super) fn flops(cfg: &VaeConfig) -> (u64, u64) {
     }
     dec += conv(h0 / 2, w0 / 2, cin, first, 3) + conv(h0, w0, first, cfg.in_channels(), 3);
     (enc, dec)
+}
+
+/// Forward FLOPs of [`trunk_specs`]'s trunk on an `h x w` input of `planes`, and the side
+/// (height, width) it ends at.
+pub(super) fn trunk_flops(
+    h0: usize,
+    w0: usize,
+    planes: usize,
+    widths: &[usize],
+) -> (u64, (usize, usize)) {
+    let conv = |h: usize, w: usize, cin: usize, cout: usize, k: usize| {
+        2 * (h * w * cin * cout * k * k) as u64
+    };
+    let first = widths[0];
+    let (mut h, mut w) = (h0 / 2, w0 / 2);
+    let mut f = conv(h, w, planes, first, STEM_KERNEL);
+    (h, w) = (h / 2, w / 2);
+    let mut cin = first;
+    for (s, &c) in widths.iter().enumerate() {
+        for b in 0..BLOCKS_PER_STAGE {
+            if s > 0 && b == 0 {
+                (h, w) = (h / 2, w / 2);
+            }
+            f += conv(h, w, cin, c, 3) + conv(h, w, c, c, 3);
+            if cin != c || (s > 0 && b == 0) {
+                f += conv(h, w, cin, c, 1);
+            }
+            cin = c;
+        }
+    }
+    (f, (h, w))
 }
 
 #[cfg(test)]

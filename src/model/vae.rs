@@ -18,6 +18,7 @@ use candle_core::{DType, Device, Tensor, Var, D};
 use serde::{Deserialize, Serialize};
 
 use super::conv::{forward_flops, Conv3x3};
+use super::layers::Layers;
 use super::rng;
 use super::ModelError;
 
@@ -493,22 +494,12 @@ impl Vae {
         self.params.values().map(|v| v.elem_count()).sum()
     }
 
-    pub(super) fn p(&self, name: &str) -> Result<&Var, ModelError> {
-        self.params
-            .get(name)
-            .ok_or_else(|| ModelError::Config(format!("missing parameter {name}")))
-    }
-
-    pub(super) fn dense(&self, x: &Tensor, name: &str) -> Result<Tensor, ModelError> {
-        let w = self.p(&format!("{name}.w"))?;
-        let b = self.p(&format!("{name}.b"))?;
-        Ok(x.matmul(w)?.broadcast_add(b)?)
+    fn dense(&self, x: &Tensor, name: &str) -> Result<Tensor, ModelError> {
+        Layers(&self.params).dense(x, name)
     }
 
     fn conv(&self, x: &Tensor, name: &str, op: Conv3x3) -> Result<Tensor, ModelError> {
-        let w = self.p(&format!("{name}.w"))?;
-        let b = self.p(&format!("{name}.b"))?;
-        Ok(op.apply(x, w, b)?)
+        Layers(&self.params).conv3x3(x, name, op)
     }
 
     /// `(mu, log_std)` of inputs `[B, h, w, in_channels]` (already pooled and normalised).

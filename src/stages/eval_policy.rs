@@ -13,6 +13,7 @@ use serde::{Deserialize, Serialize};
 use rayon::prelude::*;
 
 use crate::model::policy::Policy;
+use crate::model::rng;
 use crate::sim::world::{Background, World, ACTION_DIM, MAX_STEPS};
 use crate::store::{layout, Root};
 
@@ -23,6 +24,8 @@ pub const EVAL_SEED_BASE: u64 = 1 << 40;
 const Z95: f64 = 1.959_963_984_540_054;
 /// A strip keeps one frame every this many steps.
 const STRIP_EVERY: usize = 8;
+/// Stream of the diffusion head's sampling seeds (one per episode and step).
+const ACT_NOISE_STREAM: u64 = 0x0061_6374;
 /// Most frames in a strip.
 const STRIP_FRAMES: usize = 12;
 
@@ -273,7 +276,11 @@ fn rollout(
             .collect();
         let states: &[f32] = if c.state_dim > 0 { &state } else { &[] };
         let chunk = policy
-            .act(pictures, states)
+            .act(
+                pictures,
+                states,
+                rng::bits(seed, ACT_NOISE_STREAM, steps as u64),
+            )
             .map_err(|e| EvalError::Options(e.to_string()))?;
         let chunk = chunk.into_iter().next().unwrap_or_default();
         for a in chunk.chunks_exact(ACTION_DIM).take(options.execute) {

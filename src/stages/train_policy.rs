@@ -32,10 +32,13 @@ use crate::job::{
     InputFingerprint, JobError, OutputFile, Stage, UnitContext, UnitFailure, UnitOutcome, UnitSpec,
 };
 use crate::model::adam::{Adam, AdamConfig};
+use crate::model::diffusion::DEFAULT_DIFFUSION_STEPS;
 use crate::model::policy::{
-    standardise, Policy, PolicyBatch, PolicyConfig, DEFAULT_CHANNELS, DEFAULT_CHUNK,
-    DEFAULT_FLOW_SIDE, DEFAULT_HIDDEN, DEFAULT_IMAGE_SIDE,
+    standardise, EncoderKind, HeadKind, Policy, PolicyBatch, PolicyConfig, DEFAULT_CHANNELS,
+    DEFAULT_CHUNK, DEFAULT_FLOW_SIDE, DEFAULT_HIDDEN, DEFAULT_IMAGE_SIDE,
 };
+use crate::model::resnet::RESNET18_WIDTHS;
+use crate::model::rng;
 use crate::model::store as models;
 use crate::model::trainer::Trainer;
 use crate::model::vae::PIXEL_OFFSET;
@@ -64,6 +67,8 @@ pub const META_POLICY: &str = "flowret.policy_config";
 const META_CHECKPOINT: &str = "flowret.policy_checkpoint";
 /// Seed offset of the retrieved stream (the target stream uses the run's seed).
 const RETRIEVED_STREAM_SEED: u64 = 0x7265_7472_6965_7665;
+/// Stream of the per-step seeds of the diffusion head's draws.
+const DIFFUSION_NOISE_STREAM: u64 = 0x6464_706d;
 
 /// What the user asks of a policy training run: the `flowret train-policy` flags and the keys
 /// of `[[train_policy]]` in a pipeline file. Everything here is part of the run's identity.
@@ -106,11 +111,27 @@ pub struct TrainPolicyOptions {
     /// Actions predicted per observation.
     #[arg(long, default_value_t = DEFAULT_CHUNK)]
     pub chunk: usize,
-    /// Encoder widths, comma-separated (one stride-2 layer each).
+    /// The visual encoder: `small` (fused CPU convolutions) or `resnet18` (GroupNorm
+    /// ResNet-18 on candle's convolutions, for accelerators; it has ResNet-18's own widths).
+    // Left out of the run's identity at its default, like `head`.
+    #[arg(long, value_enum, default_value_t = EncoderKind::Small)]
+    #[serde(skip_serializing_if = "is_small")]
+    pub encoder: EncoderKind,
+    /// Widths of the small encoder, comma-separated (one stride-2 layer each).
     #[arg(long, value_delimiter = ',', default_values_t = DEFAULT_CHANNELS.to_vec())]
     pub channels: Vec<usize>,
     #[arg(long, default_value_t = DEFAULT_HIDDEN)]
     pub hidden: usize,
+    /// The action head: `mlp` regression, or `diffusion` (DDPM over the chunk, the authors').
+    // Left out of the run's identity at its default, so runs from before the switch keep their
+    // ids (and their trained policies).
+    #[arg(long, value_enum, default_value_t = HeadKind::Mlp)]
+    #[serde(skip_serializing_if = "is_mlp")]
+    pub head: HeadKind,
+    /// Denoising steps of the diffusion head (training and sampling).
+    #[arg(long, default_value_t = DEFAULT_DIFFUSION_STEPS)]
+    #[serde(skip_serializing_if = "is_default_diffusion_steps")]
+    pub diffusion_steps: usize,
     #[arg(long, default_value_t = AdamConfig::default().lr)]
     pub lr: f64,
     /// Linear warm-up steps (default: 5% of --steps).
@@ -142,8 +163,11 @@ impl Default for TrainPolicyOptions {
             image_side: DEFAULT_IMAGE_SIDE,
             flow_side: DEFAULT_FLOW_SIDE,
             chunk: DEFAULT_CHUNK,
+            encoder: EncoderKind::Small,
             channels: DEFAULT_CHANNELS.to_vec(),
             hidden: DEFAULT_HIDDEN,
+            head: HeadKind::Mlp,
+            diffusion_steps: DEFAULT_DIFFUSION_STEPS,
             lr: AdamConfig::default().lr,
             warmup_steps: None,
             weight_decay: 0.0,
@@ -151,6 +175,18 @@ impl Default for TrainPolicyOptions {
             buffer_mib: DEFAULT_BUFFER_MIB,
         }
     }
+}
+
+fn is_small(encoder: &EncoderKind) -> bool {
+    *encoder == EncoderKind::Small
+}
+
+fn is_mlp(head: &HeadKind) -> bool {
+    *head == HeadKind::Mlp
+}
+
+fn is_default_diffusion_steps(steps: &usize) -> bool {
+    *steps == DEFAULT_DIFFUSION_STEPS
 }
 
 impl TrainPolicyOptions {
@@ -408,10 +444,16 @@ fn policy_config(opts: &TrainPolicyOptions, samples: &Samples, stats: &Stats) ->
         camera_height: h,
         camera_width: w,
         image_side: l.image_side,
-        channels: opts.channels.clone(),
+        encoder: opts.encoder,
+        channels: match opts.encoder {
+            EncoderKind::Small => opts.channels.clone(),
+            EncoderKind::Resnet18 => RESNET18_WIDTHS.to_vec(),
+        },
         hidden: opts.hidden,
         chunk: l.chunk,
         action_dim: l.action_dim,
+        head: opts.head,
+        diffusion_steps: opts.diffusion_steps,
         state_dim: stats.state_mean.len(),
         flow_side: l.flow_side,
         flow_scale: stats.flow_scale,
@@ -509,6 +551,7 @@ impl TrainPolicyStage {
             actions: Tensor::from_vec(act, (b, a), dev)?,
             action_weight: Tensor::from_vec(weight, b, dev)?,
             flow: Tensor::from_vec(flow, (b, l.flow_side, l.flow_side, 2), dev)?,
+            noise_seed: 0,
         })
     }
 
@@ -578,7 +621,10 @@ impl TrainPolicyStage {
                 Some(s) => s.batch(step).map_err(|e| err(&e))?,
                 None => vec![],
             };
-            let batch = self.batch(&cfg, &t, &r).map_err(|e| err(&e))?;
+            let batch = PolicyBatch {
+                noise_seed: rng::bits(self.opts.seed, DIFFUSION_NOISE_STREAM, step),
+                ..self.batch(&cfg, &t, &r).map_err(|e| err(&e))?
+            };
             let parts = trainer
                 .model
                 .loss(&batch, self.opts.flow_weight)
