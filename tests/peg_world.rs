@@ -98,9 +98,20 @@ fn same_seed_same_bytes_other_seed_other_data() {
 }
 
 #[test]
-fn demo_runs_and_a_second_run_does_no_work() {
+fn demo_runs_resumes_after_a_kill_in_policy_training_and_a_second_run_does_no_work() {
     let tmp = tempfile::tempdir().unwrap();
     let root = tmp.path().join("demo");
+    // Killed (SIGKILL) once the first policy (BC) has written a checkpoint, then run again:
+    // the rest of this test reads the resumed run.
+    let demo: Vec<String> = ["demo", "--root", root.to_str().unwrap()]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    let runs = root.join("policies/_runs");
+    kill_once(&demo, std::time::Duration::from_secs(1800), || {
+        has_checkpoint(&runs)
+    });
+    assert!(!root.join("policies/BC/policy.safetensors").exists());
     let first =
         String::from_utf8(run_ok(&["demo", "--root", root.to_str().unwrap()]).stdout).unwrap();
     assert!(first.contains("| peg_prior  | adversarial | 40"), "{first}");
@@ -189,6 +200,41 @@ fn demo_runs_and_a_second_run_does_no_work() {
         html.contains("FlowRetrieval") && html.contains("all-prior"),
         "{html}"
     );
+    // The killed policy resumed to the weights of an uninterrupted run with BC's options
+    // (pipelines/demo.toml), so its row of the table is the uninterrupted run's.
+    let r = root.to_str().unwrap();
+    run_ok(&[
+        "train-policy",
+        "--root",
+        r,
+        "--manifest",
+        "flow-top-delta-peg_target",
+        "--name",
+        "BC-uninterrupted",
+        "--target-share",
+        "1",
+        "--flow-weight",
+        "0",
+        "--steps",
+        "800",
+        "--batch",
+        "32",
+        "--lr",
+        "1e-3",
+        "--checkpoint-every",
+        "100",
+    ]);
+    assert_eq!(
+        std::fs::read(root.join("policies/BC/policy.safetensors")).unwrap(),
+        std::fs::read(root.join("policies/BC-uninterrupted/policy.safetensors")).unwrap(),
+        "the demo killed in BC's training resumed to other weights"
+    );
+    let rate = |policy: &str| -> serde_json::Value {
+        let out = run_ok(&["eval-policy", "--root", r, "--policy", policy, "--json"]);
+        let e: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        e["success_rate"].clone()
+    };
+    assert_eq!(rate("BC"), rate("BC-uninterrupted"));
     let second =
         String::from_utf8(run_ok(&["demo", "--root", root.to_str().unwrap()]).stdout).unwrap();
     assert!(

@@ -136,12 +136,7 @@ fn policies_train_from_a_manifest_resume_after_kill_and_evaluate_in_closed_loop(
     .collect();
     let runs = root.join("policies/_runs");
     kill_once(&args, std::time::Duration::from_secs(120), || {
-        std::fs::read_dir(&runs)
-            .map(|d| {
-                d.flatten()
-                    .any(|e| e.path().join("checkpoint.safetensors").exists())
-            })
-            .unwrap_or(false)
+        has_checkpoint(&runs)
     });
     assert!(!root.join("policies/killed/policy.safetensors").exists());
     let refs: Vec<&str> = args.iter().map(String::as_str).collect();

@@ -49,12 +49,7 @@ fn copy_dir(from: &Path, to: &Path) {
 }
 
 fn checkpoint_exists(root: &Path) -> bool {
-    let runs = root.join("models/_runs");
-    std::fs::read_dir(runs)
-        .into_iter()
-        .flatten()
-        .flatten()
-        .any(|d| d.path().join("checkpoint.safetensors").exists())
+    has_checkpoint(&root.join("models/_runs"))
 }
 
 #[test]

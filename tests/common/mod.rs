@@ -245,6 +245,16 @@ pub fn two_workers(first: &[String], second: &[String]) -> (serde_json::Value, s
     )
 }
 
+/// Whether a training run under `runs` (a `models/_runs` or `policies/_runs` folder) has
+/// written its checkpoint.
+pub fn has_checkpoint(runs: &Path) -> bool {
+    std::fs::read_dir(runs)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .any(|d| d.path().join("checkpoint.safetensors").exists())
+}
+
 /// Starts flowret with `args` and SIGKILLs it once `progressed()` holds (polled every 2 ms),
 /// failing if it makes no progress within `timeout` or finishes before it can be killed.
 pub fn kill_once(args: &[String], timeout: std::time::Duration, progressed: impl Fn() -> bool) {
