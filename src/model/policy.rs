@@ -216,7 +216,7 @@ impl PolicyConfig {
             EncoderKind::Resnet18 => {
                 let (trunk, (side, _)) = trunk_flops(s, s, cin, &self.channels);
                 f += trunk;
-                (s, cin) = (side, self.channels[self.channels.len() - 1]);
+                (s, cin) = (side, self.channels.last().copied().unwrap_or(cin));
             }
         }
         let dense = |a: usize, b: usize| 2 * (a * b) as u64;

@@ -496,12 +496,14 @@ impl TrainPolicyStage {
         TrainData::new(&self.root, files.to_vec(), cfg).map_err(|e| e.to_string())
     }
 
-    /// A normalised batch from raw sample rows of the target and the retrieved streams.
+    /// A normalised batch from raw sample rows of the target and the retrieved streams, its
+    /// diffusion draws keyed by `noise_seed`.
     fn batch(
         &self,
         cfg: &PolicyConfig,
         target: &[f32],
         retrieved: &[f32],
+        noise_seed: u64,
     ) -> Result<PolicyBatch, ModelError> {
         let l = &self.samples.layout;
         let (p, f, a) = (l.picture_len(), l.flow_len(), l.actions_len());
@@ -551,7 +553,7 @@ impl TrainPolicyStage {
             actions: Tensor::from_vec(act, (b, a), dev)?,
             action_weight: Tensor::from_vec(weight, b, dev)?,
             flow: Tensor::from_vec(flow, (b, l.flow_side, l.flow_side, 2), dev)?,
-            noise_seed: 0,
+            noise_seed,
         })
     }
 
@@ -621,10 +623,8 @@ impl TrainPolicyStage {
                 Some(s) => s.batch(step).map_err(|e| err(&e))?,
                 None => vec![],
             };
-            let batch = PolicyBatch {
-                noise_seed: rng::bits(self.opts.seed, DIFFUSION_NOISE_STREAM, step),
-                ..self.batch(&cfg, &t, &r).map_err(|e| err(&e))?
-            };
+            let noise_seed = rng::bits(self.opts.seed, DIFFUSION_NOISE_STREAM, step);
+            let batch = self.batch(&cfg, &t, &r, noise_seed).map_err(|e| err(&e))?;
             let parts = trainer
                 .model
                 .loss(&batch, self.opts.flow_weight)
