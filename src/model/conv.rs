@@ -76,6 +76,19 @@ impl Geometry {
 }
 
 impl Conv3x3 {
+    /// The encoders' step: stride 2 and ReLU, halving each side.
+    pub const DOWN: Conv3x3 = Conv3x3 {
+        stride: 2,
+        upsample: false,
+        relu: true,
+    };
+    /// The decoders' step: nearest 2x upsampling, stride 1 and ReLU, doubling each side.
+    pub const UP: Conv3x3 = Conv3x3 {
+        stride: 1,
+        upsample: true,
+        relu: true,
+    };
+
     /// Output height or width for an input side of `n` (before upsampling).
     pub fn out_side(&self, n: usize) -> usize {
         let n = if self.upsample { 2 * n } else { n };
@@ -733,6 +746,21 @@ impl CustomOp3 for Conv3x3 {
 pub fn forward_flops(op: &Conv3x3, h: usize, w: usize, c: usize, cout: usize) -> u64 {
     let (ho, wo) = (op.out_side(h), op.out_side(w));
     2 * (ho * wo * 9 * c * cout) as u64
+}
+
+/// FLOPs per sample of a stack of `op` layers with output widths `widths` on an
+/// `(h, w, c)` input, and the `(h, w, c)` the stack leaves.
+pub fn stack_flops(
+    op: &Conv3x3,
+    (mut h, mut w, mut c): (usize, usize, usize),
+    widths: impl IntoIterator<Item = usize>,
+) -> (u64, (usize, usize, usize)) {
+    let mut f = 0;
+    for cout in widths {
+        f += forward_flops(op, h, w, c, cout);
+        (h, w, c) = (op.out_side(h), op.out_side(w), cout);
+    }
+    (f, (h, w, c))
 }
 
 #[cfg(test)]

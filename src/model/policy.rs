@@ -18,7 +18,7 @@ use std::collections::{BTreeMap, HashMap};
 use candle_core::{Device, Tensor, Var, D};
 use serde::{Deserialize, Serialize};
 
-use super::conv::{forward_flops, Conv3x3};
+use super::conv::{stack_flops, Conv3x3};
 use super::diffusion::{time_embedding, NoiseSchedule, DEFAULT_DIFFUSION_STEPS, TIME_EMBED_DIM};
 use super::layers::Layers;
 use super::resnet::{conv as resnet_conv, trunk_flops, trunk_specs, GROUPS};
@@ -203,15 +203,10 @@ impl PolicyConfig {
         let (mut s, mut cin) = (self.image_side, COLOUR_PLANES);
         match self.encoder {
             EncoderKind::Small => {
-                let down = Conv3x3 {
-                    stride: 2,
-                    upsample: false,
-                    relu: true,
-                };
-                for &c in &self.channels {
-                    f += forward_flops(&down, s, s, cin, c);
-                    (s, cin) = (down.out_side(s), c);
-                }
+                let (convs, (side, _, c)) =
+                    stack_flops(&Conv3x3::DOWN, (s, s, cin), self.channels.iter().copied());
+                f += convs;
+                (s, cin) = (side, c);
             }
             EncoderKind::Resnet18 => {
                 let (trunk, (side, _)) = trunk_flops(s, s, cin, &self.channels);
@@ -235,16 +230,7 @@ impl PolicyConfig {
                     + dense(self.hidden, self.chunk_len())
             }
         };
-        let up = Conv3x3 {
-            stride: 1,
-            upsample: true,
-            relu: true,
-        };
-        for c in self.decoder_widths() {
-            f += forward_flops(&up, s, s, cin, c);
-            (s, cin) = (up.out_side(s), c);
-        }
-        f
+        f + stack_flops(&Conv3x3::UP, (s, s, cin), self.decoder_widths()).0
     }
 
     /// Width of the diffusion head's conditioning: observation features, state, timestep.
@@ -408,14 +394,9 @@ impl Policy {
             let h = Layers(&self.params).trunk(&x, "enc", self.config.channels.len())?;
             return Ok(h.permute((0, 2, 3, 1))?.contiguous()?);
         }
-        let down = Conv3x3 {
-            stride: 2,
-            upsample: false,
-            relu: true,
-        };
         let mut h = pictures.clone();
         for i in 0..self.config.channels.len() {
-            h = self.conv(&h, &format!("enc{i}"), down)?;
+            h = self.conv(&h, &format!("enc{i}"), Conv3x3::DOWN)?;
         }
         Ok(h)
     }
@@ -490,17 +471,12 @@ impl Policy {
         if self.config.encoder == EncoderKind::Resnet18 {
             return self.decode_flow_nchw(bottleneck);
         }
-        let up = Conv3x3 {
-            stride: 1,
-            upsample: true,
-            relu: true,
-        };
         let n = self.config.decoder_widths().len();
         let mut h = bottleneck.clone();
         for i in 0..n {
             let op = Conv3x3 {
                 relu: i + 1 < n,
-                ..up
+                ..Conv3x3::UP
             };
             h = self.conv(&h, &format!("flow{i}"), op)?;
         }

@@ -17,7 +17,7 @@ use std::collections::{BTreeMap, HashMap};
 use candle_core::{DType, Device, Tensor, Var, D};
 use serde::{Deserialize, Serialize};
 
-use super::conv::{forward_flops, Conv3x3};
+use super::conv::{stack_flops, Conv3x3};
 use super::layers::Layers;
 use super::rng;
 use super::ModelError;
@@ -289,33 +289,17 @@ impl VaeConfig {
         if self.arch == Arch::Resnet18 {
             return super::resnet::flops(self);
         }
-        let (mut h, mut w) = self.input_size();
-        let mut f = 0u64;
-        let mut cin = self.in_channels();
-        let down = Conv3x3 {
-            stride: 2,
-            upsample: false,
-            relu: true,
-        };
-        for &c in &self.channels {
-            f += forward_flops(&down, h, w, cin, c);
-            (h, w, cin) = (down.out_side(h), down.out_side(w), c);
-        }
-        let cells = (h * w * cin) as u64;
-        f += 2 * cells * 2 * self.latent as u64;
-        let enc = f;
-        f = 2 * self.latent as u64 * cells;
-        let up = Conv3x3 {
-            stride: 1,
-            upsample: true,
-            relu: true,
-        };
-        let planes = self.in_channels();
-        for &c in self.channels.iter().rev().skip(1).chain([&planes]) {
-            f += forward_flops(&up, h, w, cin, c);
-            (h, w, cin) = (up.out_side(h), up.out_side(w), c);
-        }
-        (enc, f)
+        let (h, w) = self.input_size();
+        let (convs, bottleneck) = stack_flops(
+            &Conv3x3::DOWN,
+            (h, w, self.in_channels()),
+            self.channels.iter().copied(),
+        );
+        let cells = (bottleneck.0 * bottleneck.1 * bottleneck.2) as u64;
+        let enc = convs + 2 * cells * 2 * self.latent as u64;
+        let widths = self.channels.iter().rev().skip(1).copied();
+        let (convs, _) = stack_flops(&Conv3x3::UP, bottleneck, widths.chain([self.in_channels()]));
+        (enc, 2 * self.latent as u64 * cells + convs)
     }
 }
 
@@ -519,13 +503,8 @@ impl Vae {
     /// The `small` encoder up to its head's output (`mu` then `log_std`, before the clip).
     fn small_encode(&self, x: &Tensor) -> Result<Tensor, ModelError> {
         let mut h = x.clone();
-        let down = Conv3x3 {
-            stride: 2,
-            upsample: false,
-            relu: true,
-        };
         for i in 0..self.config.channels.len() {
-            h = self.conv(&h, &format!("enc{i}"), down)?;
+            h = self.conv(&h, &format!("enc{i}"), Conv3x3::DOWN)?;
         }
         let b = h.dim(0)?;
         self.dense(&h.reshape((b, ()))?, "head")
@@ -539,15 +518,17 @@ impl Vae {
         let (bh, bw, bc) = self.config.bottleneck();
         let b = z.dim(0)?;
         let mut h = self.dense(z, "fc")?.reshape((b, bh, bw, bc))?;
-        let up = Conv3x3 {
-            stride: 1,
-            upsample: true,
-            relu: true,
-        };
         for i in 0..self.config.channels.len() - 1 {
-            h = self.conv(&h, &format!("dec{i}"), up)?;
+            h = self.conv(&h, &format!("dec{i}"), Conv3x3::UP)?;
         }
-        self.conv(&h, "out", Conv3x3 { relu: false, ..up })
+        self.conv(
+            &h,
+            "out",
+            Conv3x3 {
+                relu: false,
+                ..Conv3x3::UP
+            },
+        )
     }
 
     /// The training loss of a batch with reparameterisation noise `eps` (`[B, latent]`).
