@@ -105,16 +105,30 @@ impl Preset {
     }
 }
 
+/// Central differences (one-sided at the borders), per pixel.
 fn gradients(img: &Gray) -> (Vec<f32>, Vec<f32>) {
     let (w, h) = (img.width, img.height);
     let mut gx = vec![0.0; w * h];
     let mut gy = vec![0.0; w * h];
+    // Whole-row slices, the borders apart, so the loops vectorise.
     for y in 0..h {
-        for x in 0..w {
-            let (xl, xr) = (x.saturating_sub(1), (x + 1).min(w - 1));
-            let (yu, yd) = (y.saturating_sub(1), (y + 1).min(h - 1));
-            gx[y * w + x] = (img.data[y * w + xr] - img.data[y * w + xl]) / (xr - xl).max(1) as f32;
-            gy[y * w + x] = (img.data[yd * w + x] - img.data[yu * w + x]) / (yd - yu).max(1) as f32;
+        let row = &img.data[y * w..(y + 1) * w];
+        let gxr = &mut gx[y * w..(y + 1) * w];
+        if w >= 2 {
+            gxr[0] = row[1] - row[0];
+            gxr[w - 1] = row[w - 1] - row[w - 2];
+            for ((g, r), l) in gxr[1..w - 1].iter_mut().zip(&row[2..]).zip(&row[..w - 2]) {
+                *g = (r - l) * 0.5;
+            }
+        }
+        let (yu, yd) = (y.saturating_sub(1), (y + 1).min(h - 1));
+        let scale = 1.0 / (yd - yu).max(1) as f32;
+        let (up, down) = (
+            &img.data[yu * w..(yu + 1) * w],
+            &img.data[yd * w..(yd + 1) * w],
+        );
+        for ((g, d), u) in gy[y * w..(y + 1) * w].iter_mut().zip(down).zip(up) {
+            *g = (d - u) * scale;
         }
     }
     (gx, gy)
@@ -212,22 +226,18 @@ impl<'a> Bordered<'a> {
         [range(x0, u, self.w), range(y0, v, self.h)]
     }
 
-    /// The patch sampled into `out` when every sample lies inside the image.
+    /// Whether every sample of the patch at `(x0, y0)` shifted by `(u, v)` lies inside the
+    /// image (the case [`Bordered::inside`] gives the whole patch, in four comparisons).
     #[inline(always)]
-    fn patch_inside(
-        &self,
-        x0: usize,
-        y0: usize,
-        p: usize,
-        u: f32,
-        v: f32,
-        out: &mut [f32],
-    ) -> bool {
-        self.inside(x0, y0, p, u, v) == [(0, p), (0, p)] && self.patch(x0, y0, p, u, v, out)
+    fn all_inside(&self, x0: usize, y0: usize, p: usize, u: f32, v: f32) -> bool {
+        let (x, y) = (x0 as f32 + u, y0 as f32 + v);
+        let last = (p - 1) as f32;
+        x >= 0.0 && y >= 0.0 && x + last <= (self.w - 1) as f32 && y + last <= (self.h - 1) as f32
     }
 
-    /// Samples the patch at `(x0, y0)` shifted by `(u, v)` into `out`, marking in `valid` the
-    /// samples that land inside the image; returns how many do.
+    /// Samples the patch at `(x0, y0)` shifted by `(u, v)` into `out`; returns how many samples
+    /// land inside the image and whether all do. Only when some fall outside does it mark in
+    /// `valid` which do (a whole patch inside needs no mask).
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
     fn warp(
@@ -239,7 +249,10 @@ impl<'a> Bordered<'a> {
         v: f32,
         out: &mut [f32],
         valid: &mut [bool],
-    ) -> usize {
+    ) -> (usize, bool) {
+        if self.all_inside(x0, y0, p, u, v) && self.patch(x0, y0, p, u, v, out) {
+            return (p * p, true);
+        }
         if self.patch(x0, y0, p, u, v, out) {
             let [(c0, c1), (r0, r1)] = self.inside(x0, y0, p, u, v);
             for (r, row) in valid.chunks_exact_mut(p).take(p).enumerate() {
@@ -248,7 +261,7 @@ impl<'a> Bordered<'a> {
                     *m = in_row && (c0..c1).contains(&c);
                 }
             }
-            return (c1 - c0) * (r1 - r0);
+            return ((c1 - c0) * (r1 - r0), false);
         }
         let (w, h) = (self.w, self.h);
         let mut k = 0;
@@ -261,40 +274,216 @@ impl<'a> Bordered<'a> {
                 k += inside as usize;
             }
         }
-        k
+        (k, false)
     }
 }
 
-/// Mean-normalised SSD per valid sample between a template and a warped patch, or `None`
-/// when too few samples are valid.
+/// Independent partial sums per reduction. Float addition is not associative, so a plain
+/// `sum += ...` loop stays one serial chain (one add per add-latency, ~4 cycles) that the
+/// compiler may not reorder; spelling out 8 lanes (one AVX register of f32) lets it keep 8
+/// chains in one vector register. The per-patch reductions below are most of DIS's time.
+const LANES: usize = 8;
+
+/// `K` sums over `i in 0..n` of `term(i)`, accumulated in [`LANES`] interleaved partial sums.
 #[inline(always)]
-fn match_cost(t: &[f32], warped: &[f32], valid: &[bool], k: usize) -> Option<(f32, f32, f32)> {
+#[allow(clippy::needless_range_loop)] // `l` and `k` index the two axes of `acc` and of `t`
+fn lane_sums<const K: usize>(n: usize, term: impl Fn(usize) -> [f32; K]) -> [f32; K] {
+    let mut acc = [[0.0f32; LANES]; K];
+    let full = n / LANES * LANES;
+    for base in (0..full).step_by(LANES) {
+        for l in 0..LANES {
+            let t = term(base + l);
+            for k in 0..K {
+                acc[k][l] += t[k];
+            }
+        }
+    }
+    let mut out = acc.map(|a| a.iter().sum::<f32>());
+    for i in full..n {
+        let t = term(i);
+        for k in 0..K {
+            out[k] += t[k];
+        }
+    }
+    out
+}
+
+/// A patch of the second image sampled at one displacement: the samples, how many lie inside
+/// the image, and (when not all do) which.
+struct Warped {
+    samples: Vec<f32>,
+    valid: Vec<bool>,
+    inside: usize,
+    full: bool,
+}
+
+impl Warped {
+    fn new(n: usize) -> Self {
+        Warped {
+            samples: vec![0.0; n],
+            valid: vec![false; n],
+            inside: 0,
+            full: false,
+        }
+    }
+
+    /// Samples `bp`'s patch at `(x0, y0)` shifted by `(u, v)`.
+    #[inline(always)]
+    fn sample(&mut self, bp: &Bordered, x0: usize, y0: usize, p: usize, u: f32, v: f32) {
+        (self.inside, self.full) = bp.warp(x0, y0, p, u, v, &mut self.samples, &mut self.valid);
+    }
+
+    /// Whether sample `i` lies inside the image.
+    #[inline(always)]
+    fn is_valid(&self, i: usize) -> bool {
+        self.full || self.valid[i]
+    }
+}
+
+/// Mean-normalised SSD per valid sample between a template and a warped patch, with the
+/// patch's and the template's means over those samples, or `None` when too few are valid.
+#[inline(always)]
+fn match_cost(t: &[f32], warped: &Warped) -> Option<(f32, f32, f32)> {
+    let k = warped.inside;
     if (k as f32) < t.len() as f32 * MIN_INSIDE {
         return None;
     }
-    let (mut mb, mut mt) = (0.0f32, 0.0f32);
-    for i in 0..t.len() {
-        let m = valid[i] as u8 as f32;
-        mb += m * warped[i];
-        mt += m * t[i];
-    }
-    let (mb, mt) = (mb / k as f32, mt / k as f32);
-    let mut e = 0.0;
-    for i in 0..t.len() {
-        let m = valid[i] as u8 as f32;
-        let r = (warped[i] - mb) - (t[i] - mt);
-        e += m * r * r;
-    }
+    let n = t.len();
+    let samples = &warped.samples[..n];
+    let (mb, mt, e) = if warped.full {
+        let [mb, mt] = lane_sums(n, |i| [samples[i], t[i]]);
+        let (mb, mt) = (mb / k as f32, mt / k as f32);
+        let [e] = lane_sums(n, |i| {
+            let r = (samples[i] - mb) - (t[i] - mt);
+            [r * r]
+        });
+        (mb, mt, e)
+    } else {
+        let valid = &warped.valid[..n];
+        let [mb, mt] = lane_sums(n, |i| {
+            let m = valid[i] as u8 as f32;
+            [m * samples[i], m * t[i]]
+        });
+        let (mb, mt) = (mb / k as f32, mt / k as f32);
+        let [e] = lane_sums(n, |i| {
+            let m = valid[i] as u8 as f32;
+            let r = (samples[i] - mb) - (t[i] - mt);
+            [m * r * r]
+        });
+        (mb, mt, e)
+    };
     Some((e / k as f32, mb, mt))
 }
 
-/// Reusable per-patch buffers (one set per level, never per pixel).
+/// One Gauss-Newton evaluation of a warped patch against the template: its mean-normalised SSD
+/// per valid sample and the step's right-hand side (the template gradients times the
+/// residual), or `None` when too few samples are valid.
+#[inline(always)]
+fn gauss_newton_terms(
+    t: &[f32],
+    tgx: &[f32],
+    tgy: &[f32],
+    warped: &Warped,
+) -> Option<(f32, f32, f32)> {
+    let n = t.len();
+    let (samples, tgx, tgy) = (&warped.samples[..n], &tgx[..n], &tgy[..n]);
+    if warped.full {
+        let sums = lane_sums(n, |i| {
+            let d = samples[i] - t[i];
+            [tgx[i] * d, tgy[i] * d, d, d * d]
+        });
+        return Some(whole_patch_terms(sums, n));
+    }
+    let (cost, mb, mt) = match_cost(t, warped)?;
+    let valid = &warped.valid[..n];
+    let [bx, by] = lane_sums(n, |i| {
+        let m = valid[i] as u8 as f32;
+        let r = m * ((samples[i] - mb) - (t[i] - mt));
+        [tgx[i] * r, tgy[i] * r]
+    });
+    Some((cost, bx, by))
+}
+
+/// [`gauss_newton_terms`] of a patch wholly inside the image from its sums of `tgx * d`,
+/// `tgy * d`, `d` and `d * d` over the `n` samples, `d` = warped - template. The template
+/// gradients sum to zero, so both means drop out of the step; the SSD of the mean-normalised
+/// residual is `sum(d^2) - sum(d)^2 / n`.
+#[inline(always)]
+fn whole_patch_terms([bx, by, sd, sdd]: [f32; 4], n: usize) -> (f32, f32, f32) {
+    let nf = n as f32;
+    ((sdd - sd * sd / nf) / nf, bx, by)
+}
+
+impl Bordered<'_> {
+    /// The sums [`whole_patch_terms`] takes, for the 8x8 patch at `(x0, y0)` shifted by
+    /// `(u, v)`, or `None` unless every sample lies inside the image. The bilinear samples feed
+    /// the sums directly instead of going through a buffer (the Gauss-Newton loop's hot path);
+    /// the arithmetic, and its order, are [`Bordered::patch`]'s and [`lane_sums`]'.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn whole_patch_sums(
+        &self,
+        x0: usize,
+        y0: usize,
+        u: f32,
+        v: f32,
+        t: &[f32],
+        tgx: &[f32],
+        tgy: &[f32],
+    ) -> Option<[f32; 4]> {
+        const P: usize = LANES;
+        if !self.all_inside(x0, y0, P, u, v) {
+            return None;
+        }
+        let (fx, fy) = (u.floor(), v.floor());
+        let (ax, ay) = (u - fx, v - fy);
+        // Inside the image, the patch and its right and lower neighbours lie within the
+        // border: x0 + floor(u) >= 0 and x0 + floor(u) + P <= w - 1 + 1.
+        let ix = (x0 as i64 + fx as i64) as usize + self.pad;
+        let iy = (y0 as i64 + fy as i64) as usize + self.pad;
+        let (w00, w10, w01, w11) = (
+            (1.0 - ax) * (1.0 - ay),
+            ax * (1.0 - ay),
+            (1.0 - ax) * ay,
+            ax * ay,
+        );
+        let s = self.stride;
+        let block = &self.data[iy * s + ix..(iy + P) * s + ix + P + 1];
+        let (t, tgx, tgy) = (&t[..P * P], &tgx[..P * P], &tgy[..P * P]);
+        let mut acc = [[0.0f32; LANES]; 4];
+        for r in 0..P {
+            let (top, bottom) = (
+                &block[r * s..r * s + P + 1],
+                &block[(r + 1) * s..(r + 1) * s + P + 1],
+            );
+            let (t, tgx, tgy) = (
+                &t[r * P..(r + 1) * P],
+                &tgx[r * P..(r + 1) * P],
+                &tgy[r * P..(r + 1) * P],
+            );
+            for c in 0..P {
+                let sample =
+                    w00 * top[c] + w10 * top[c + 1] + w01 * bottom[c] + w11 * bottom[c + 1];
+                let d = sample - t[c];
+                acc[0][c] += tgx[c] * d;
+                acc[1][c] += tgy[c] * d;
+                acc[2][c] += d;
+                acc[3][c] += d * d;
+            }
+        }
+        Some(acc.map(|a| a.iter().sum::<f32>()))
+    }
+}
+
+/// Reusable per-patch buffers (one set per level, never per pixel): the template and its
+/// gradients, the patch at the search's start and end, and the Gauss-Newton iterate's.
 struct Scratch {
     t: Vec<f32>,
     tgx: Vec<f32>,
     tgy: Vec<f32>,
-    warped: Vec<f32>,
-    valid: Vec<bool>,
+    start: Warped,
+    end: Warped,
+    step: Warped,
 }
 
 impl Scratch {
@@ -303,18 +492,10 @@ impl Scratch {
             t: vec![0.0; n],
             tgx: vec![0.0; n],
             tgy: vec![0.0; n],
-            warped: vec![0.0; n],
-            valid: vec![false; n],
+            start: Warped::new(n),
+            end: Warped::new(n),
+            step: Warped::new(n),
         }
-    }
-
-    /// Cost of displacement `(u, v)` for the patch whose template is loaded.
-    #[inline(always)]
-    fn cost(&mut self, bp: &Bordered, x0: usize, y0: usize, p: usize, u: f32, v: f32) -> f32 {
-        let k = bp.warp(x0, y0, p, u, v, &mut self.warped, &mut self.valid);
-        match_cost(&self.t, &self.warped, &self.valid, k)
-            .map(|c| c.0)
-            .unwrap_or(f32::INFINITY)
     }
 }
 
@@ -341,8 +522,15 @@ impl Dis {
         let xs = origins(w, p, self.stride);
         let ys = origins(h, p, self.stride);
         let n = (p * p) as f32;
-        let mut patches: Vec<(usize, usize, f32, f32)> = Vec::with_capacity(xs.len() * ys.len());
-        let mut s = Scratch::new(p * p);
+        let pp = p * p;
+        let mut s = Scratch::new(pp);
+        // Densification sums, filled patch by patch as each search ends (patches search from
+        // `init`, not from each other, so the order of the sums is the only coupling).
+        let (mut acc_u, mut acc_v, mut wsum) = (
+            vec![0.0f32; w * h],
+            vec![0.0f32; w * h],
+            vec![0.0f32; w * h],
+        );
         for &y0 in &ys {
             for &x0 in &xs {
                 let c = 2 * ((y0 + p / 2).min(h - 1) * w + (x0 + p / 2).min(w - 1));
@@ -353,96 +541,154 @@ impl Dis {
                     s.tgx[r * p..(r + 1) * p].copy_from_slice(&gx[i..i + p]);
                     s.tgy[r * p..(r + 1) * p].copy_from_slice(&gy[i..i + p]);
                 }
-                let gxm = s.tgx.iter().sum::<f32>() / n;
-                let gym = s.tgy.iter().sum::<f32>() / n;
-                s.tgx.iter_mut().for_each(|g| *g -= gxm);
-                s.tgy.iter_mut().for_each(|g| *g -= gym);
-                let (mut hxx, mut hxy, mut hyy) = (0.0f32, 0.0f32, 0.0f32);
-                for i in 0..p * p {
-                    hxx += s.tgx[i] * s.tgx[i];
-                    hxy += s.tgx[i] * s.tgy[i];
-                    hyy += s.tgy[i] * s.tgy[i];
-                }
+                let (tgx, tgy) = (&mut s.tgx[..pp], &mut s.tgy[..pp]);
+                let [gxm, gym] = lane_sums(pp, |i| [tgx[i], tgy[i]]);
+                let (gxm, gym) = (gxm / n, gym / n);
+                tgx.iter_mut().for_each(|g| *g -= gxm);
+                tgy.iter_mut().for_each(|g| *g -= gym);
+                let [hxx, hxy, hyy] =
+                    lane_sums(pp, |i| [tgx[i] * tgx[i], tgx[i] * tgy[i], tgy[i] * tgy[i]]);
                 let det = hxx * hyy - hxy * hxy;
-                let (mut u, mut v) = (init.uv[c], init.uv[c + 1]);
+                let (u0, v0) = (init.uv[c], init.uv[c + 1]);
+                let (mut u, mut v) = (u0, v0);
+                s.start.sample(&bp, x0, y0, p, u0, v0);
+                // Which buffer holds the samples at the displacement the patch ends with.
+                let mut at_start = true;
                 if det > MIN_DET * n * n {
-                    let best = s.cost(&bp, x0, y0, p, u, v);
-                    let (u0, v0) = (u, v);
-                    for _ in 0..self.iterations {
-                        // The template gradients sum to zero, so both means drop out of the
-                        // step wherever the whole patch is inside `b`.
-                        let (bx, by) = if bp.patch_inside(x0, y0, p, u, v, &mut s.warped) {
-                            let (mut bx, mut by) = (0.0f32, 0.0f32);
-                            for i in 0..p * p {
-                                let r = s.warped[i] - s.t[i];
-                                bx += s.tgx[i] * r;
-                                by += s.tgy[i] * r;
-                            }
-                            (bx, by)
+                    // Gauss-Newton from the coarser level's flow; the patch keeps the visited
+                    // displacement of least mean-normalised SSD, not the last one. The steps are
+                    // not stopped when the SSD rises (OpenCV's DIS stops there): on robot frames
+                    // a small moving object's patches climb out of the background's minimum
+                    // before they find it (peg world's nut: median speed 12% of the true one
+                    // with the stop, 51% without; tests/peg_world.rs).
+                    let (t, tgx, tgy) = (&s.t[..pp], &s.tgx[..pp], &s.tgy[..pp]);
+                    let (mut best, mut best_uv, mut best_step) = (f32::INFINITY, (u0, v0), 0);
+                    let mut unevaluated = false;
+                    for step in 0..self.iterations {
+                        // (An `if`, not `bool::then`: a closure there is not inlined into the
+                        // AVX2 copy of this loop.)
+                        let fused = if P == LANES && step > 0 {
+                            bp.whole_patch_sums(x0, y0, u, v, t, tgx, tgy)
                         } else {
-                            let k = bp.warp(x0, y0, p, u, v, &mut s.warped, &mut s.valid);
-                            let Some((_, mb, mt)) = match_cost(&s.t, &s.warped, &s.valid, k) else {
-                                break;
-                            };
-                            let (mut bx, mut by) = (0.0f32, 0.0f32);
-                            for i in 0..p * p {
-                                let m = s.valid[i] as u8 as f32;
-                                let r = m * ((s.warped[i] - mb) - (s.t[i] - mt));
-                                bx += s.tgx[i] * r;
-                                by += s.tgy[i] * r;
-                            }
-                            (bx, by)
+                            None
                         };
+                        let terms = match fused {
+                            Some(sums) => Some(whole_patch_terms(sums, pp)),
+                            None if step == 0 => gauss_newton_terms(t, tgx, tgy, &s.start),
+                            None => {
+                                s.step.sample(&bp, x0, y0, p, u, v);
+                                gauss_newton_terms(t, tgx, tgy, &s.step)
+                            }
+                        };
+                        let Some((cost, bx, by)) = terms else {
+                            break;
+                        };
+                        if cost < best {
+                            (best, best_uv, best_step) = (cost, (u, v), step);
+                        }
                         let du = (hyy * bx - hxy * by) / det;
                         let dv = (hxx * by - hxy * bx) / det;
                         u -= du;
                         v -= dv;
+                        unevaluated = true;
                         if du * du + dv * dv < CONVERGED_STEP2 {
                             break;
                         }
+                        unevaluated = step + 1 == self.iterations;
                     }
-                    // Keep the starting point when the search made the match worse.
-                    if s.cost(&bp, x0, y0, p, u, v) > best {
-                        u = u0;
-                        v = v0;
+                    // The loop may end on a step it has not scored yet.
+                    let mut at_end = false;
+                    if unevaluated {
+                        s.end.sample(&bp, x0, y0, p, u, v);
+                        at_end =
+                            gauss_newton_terms(t, tgx, tgy, &s.end).is_some_and(|c| c.0 < best);
                     }
+                    if !at_end {
+                        (u, v) = best_uv;
+                        if best_step > 0 {
+                            s.end.sample(&bp, x0, y0, p, u, v);
+                            at_end = true;
+                        }
+                    }
+                    at_start = !at_end;
                 }
-                patches.push((x0, y0, u, v));
-            }
-        }
-        // Densify: each pixel averages the patches covering it, weighted by 1/max(1, |error|);
-        // a patch whose displacement sends the pixel out of `b` says little about it.
-        let mut acc = vec![0.0f32; w * h * 2];
-        let mut wsum = vec![0.0f32; w * h];
-        for &(x0, y0, u, v) in &patches {
-            bp.warp(x0, y0, p, u, v, &mut s.warped, &mut s.valid);
-            for r in 0..p {
-                for q in 0..p {
-                    let i = (y0 + r) * w + x0 + q;
-                    let j = r * p + q;
-                    let wt = if s.valid[j] {
-                        1.0 / (s.warped[j] - a.data[i]).abs().max(1.0)
-                    } else {
-                        OUTSIDE_WEIGHT
-                    };
-                    acc[2 * i] += wt * u;
-                    acc[2 * i + 1] += wt * v;
-                    wsum[i] += wt;
+                // Densify: each pixel averages the patches covering it, weighted by
+                // 1/max(1, |error|); a patch whose displacement sends the pixel out of `b`
+                // says little about it.
+                let warped = if at_start { &s.start } else { &s.end };
+                for r in 0..p {
+                    let i0 = (y0 + r) * w + x0;
+                    let row = i0..i0 + p;
+                    let (au, av, ws) = (
+                        &mut acc_u[row.clone()],
+                        &mut acc_v[row.clone()],
+                        &mut wsum[row.clone()],
+                    );
+                    let (pixels, samples) = (&a.data[row], &warped.samples[r * p..(r + 1) * p]);
+                    for q in 0..p {
+                        let wt = if warped.is_valid(r * p + q) {
+                            1.0 / (samples[q] - pixels[q]).abs().max(1.0)
+                        } else {
+                            OUTSIDE_WEIGHT
+                        };
+                        au[q] += wt * u;
+                        av[q] += wt * v;
+                        ws[q] += wt;
+                    }
                 }
             }
         }
         let mut out = FlowField::zeros(w, h);
-        for i in 0..w * h {
+        for (i, uv) in out.uv.chunks_exact_mut(2).enumerate() {
             if wsum[i] > 0.0 {
-                out.uv[2 * i] = acc[2 * i] / wsum[i];
-                out.uv[2 * i + 1] = acc[2 * i + 1] / wsum[i];
+                uv[0] = acc_u[i] / wsum[i];
+                uv[1] = acc_v[i] / wsum[i];
             }
         }
         out
     }
 
-    #[inline(always)]
-    fn estimate_portable(&self, a: &Gray, b: &Gray) -> FlowField {
+    /// Patch search of one level with the code compiled for `isa`.
+    fn search(&self, isa: Isa, a: &Gray, b: &Gray, init: &FlowField) -> FlowField {
+        match isa {
+            Isa::Baseline => self.level(a, b, init),
+            // SAFETY: `Isa::Avx2` is only chosen where the CPU has AVX2 and FMA.
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => unsafe { self.level_avx2(a, b, init) },
+        }
+    }
+
+    /// Variational refinement of one level with the code compiled for `isa`.
+    fn refine(&self, isa: Isa, a: &Gray, b: &Gray, flow: &mut FlowField) {
+        match isa {
+            Isa::Baseline => self.refinement.refine(a, b, flow),
+            // SAFETY: as in `search`.
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => unsafe { self.refine_avx2(a, b, flow) },
+        }
+    }
+
+    /// [`Dis::level`] compiled for AVX2 + FMA. Each level step is a function of its own
+    /// (rather than one AVX2 copy of the whole estimator): inlined into one large function,
+    /// the hot loops ran up to 20% slower (measured).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    #[inline(never)]
+    fn level_avx2(&self, a: &Gray, b: &Gray, init: &FlowField) -> FlowField {
+        self.level(a, b, init)
+    }
+
+    /// [`Refinement::refine`] compiled for AVX2 + FMA.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    #[inline(never)]
+    fn refine_avx2(&self, a: &Gray, b: &Gray, flow: &mut FlowField) {
+        self.refinement.refine(a, b, flow)
+    }
+
+    /// The whole estimate: both pyramids, then search and refinement coarse to fine, each
+    /// level's steps run by the `isa` copy of their loops.
+    fn estimate_with(&self, isa: Isa, a: &Gray, b: &Gray) -> FlowField {
         let mut pa = vec![a.clone()];
         let mut pb = vec![b.clone()];
         loop {
@@ -461,21 +707,33 @@ impl Dis {
             if flow.width != la.width || flow.height != la.height {
                 flow = flow.resized(la.width, la.height);
             }
-            flow = self.level(la, lb, &flow);
-            self.refinement.refine(la, lb, &mut flow);
+            flow = self.search(isa, la, lb, &flow);
+            self.refine(isa, la, lb, &mut flow);
         }
         if finest > 0 {
             flow = flow.resized(a.width, a.height);
         }
         flow
     }
+}
 
-    /// The same code compiled for AVX2 + FMA, chosen at run time (the shipped build targets
-    /// baseline x86-64, where the inner loops get only SSE2).
+/// Which compiled copy of the inner loops runs: the shipped build targets baseline x86-64,
+/// where they get only SSE2, so an AVX2 + FMA copy is chosen at run time where the CPU has it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Isa {
+    Baseline,
     #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    fn estimate_avx2(&self, a: &Gray, b: &Gray) -> FlowField {
-        self.estimate_portable(a, b)
+    Avx2,
+}
+
+impl Isa {
+    fn detect() -> Isa {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            return Isa::Avx2;
+        }
+        Isa::Baseline
     }
 }
 
@@ -489,13 +747,7 @@ impl FlowEstimator for Dis {
     }
 
     fn estimate(&self, a: &Gray, b: &Gray) -> FlowField {
-        #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: the CPU supports the features the function was compiled for.
-            return unsafe { self.estimate_avx2(a, b) };
-        }
-        self.estimate_portable(a, b)
+        self.estimate_with(Isa::detect(), a, b)
     }
 }
 

@@ -51,7 +51,34 @@ impl FlowField {
         let mut out = FlowField::zeros(w, h);
         let known = |u: f32| u.abs() < flo::UNKNOWN_FLOW;
         // Estimates never hold unknown values; only ground truth pays for the tap checks.
-        let all_known = self.uv.iter().all(|&u| known(u));
+        // A fold, not `all`: no early exit, so it vectorises.
+        let all_known = self.uv.iter().fold(true, |k, &u| k & known(u));
+        if all_known {
+            // Each source row interpolated along x once (a row serves several output rows),
+            // then output rows interpolated along y in one vector pass: the same arithmetic,
+            // in the same order, as the per-sample path below.
+            let rows: Vec<Vec<f32>> = (0..self.height)
+                .map(|y| {
+                    let r = &self.uv[2 * y * self.width..2 * (y + 1) * self.width];
+                    xt.iter()
+                        .flat_map(|&(x0, x1, fx)| {
+                            [0, 1].map(|c| r[2 * x0 + c] + fx * (r[2 * x1 + c] - r[2 * x0 + c]))
+                        })
+                        .collect()
+                })
+                .collect();
+            let scale: Vec<f32> = (0..2 * w)
+                .map(|i| if i % 2 == 0 { sx } else { sy })
+                .collect();
+            for (y, &(y0, y1, fy)) in yt.iter().enumerate() {
+                let (top, bottom) = (&rows[y0][..2 * w], &rows[y1][..2 * w]);
+                let row = &mut out.uv[2 * y * w..2 * (y + 1) * w];
+                for (i, o) in row.iter_mut().enumerate() {
+                    *o = (top[i] + fy * (bottom[i] - top[i])) * scale[i];
+                }
+            }
+            return out;
+        }
         for (y, &(y0, y1, fy)) in yt.iter().enumerate() {
             let (r0, r1) = (
                 &self.uv[2 * y0 * self.width..],
@@ -69,9 +96,6 @@ impl FlowField {
                     let top = taps[0] + fx * (taps[1] - taps[0]);
                     let bottom = taps[2] + fx * (taps[3] - taps[2]);
                     o[c] = (top + fy * (bottom - top)) * if c == 0 { sx } else { sy };
-                }
-                if all_known {
-                    continue;
                 }
                 // Unknown truth stays unknown: any tap that carries weight marks the sample.
                 let tap = |r: &[f32], x: usize, wt: f32| {

@@ -54,10 +54,21 @@ const EPSILON: f32 = 0.001;
 fn gradients(data: &[f32], w: usize, h: usize, gx: &mut [f32], gy: &mut [f32]) {
     for y in 0..h {
         let (yu, yd) = (y.saturating_sub(1), (y + 1).min(h - 1));
-        for x in 0..w {
-            let (xl, xr) = (x.saturating_sub(1), (x + 1).min(w - 1));
-            gx[y * w + x] = data[y * w + xr] - data[y * w + xl];
-            gy[y * w + x] = data[yd * w + x] - data[yu * w + x];
+        let row = &data[y * w..(y + 1) * w];
+        let gxr = &mut gx[y * w..(y + 1) * w];
+        // Whole-row slices, the borders apart, so both loops vectorise.
+        if w >= 2 {
+            gxr[0] = row[1] - row[0];
+            gxr[w - 1] = row[w - 1] - row[w - 2];
+            for ((g, r), l) in gxr[1..w - 1].iter_mut().zip(&row[2..]).zip(&row[..w - 2]) {
+                *g = r - l;
+            }
+        } else {
+            gxr.fill(0.0);
+        }
+        let (up, down) = (&data[yu * w..(yu + 1) * w], &data[yd * w..(yd + 1) * w]);
+        for ((g, d), u) in gy[y * w..(y + 1) * w].iter_mut().zip(down).zip(up) {
+            *g = d - u;
         }
     }
 }
@@ -126,12 +137,14 @@ struct SorRow<'a> {
     a12: &'a [f32],
 }
 
-/// SOR updates of every pixel of a row into `out_u`/`out_v`. A separate function with
-/// exclusive output slices, so the compiler knows they alias no input and vectorises.
+/// One SOR half-sweep over a run of pixels into `out_u`/`out_v`: pixels where `mask` is 1
+/// take their update, the others keep their value, so the output is the whole next field.
+/// A separate function with exclusive output slices, so the compiler knows they alias no
+/// input and vectorises.
 #[inline(always)]
-fn sor_row(out_u: &mut [f32], out_v: &mut [f32], r: &SorRow<'_>, omega: f32) {
+fn sor_row(out_u: &mut [f32], out_v: &mut [f32], r: &SorRow<'_>, mask: &[f32], omega: f32) {
     let n = out_u.len();
-    let out_v = &mut out_v[..n];
+    let (out_v, mask) = (&mut out_v[..n], &mask[..n]);
     let (wr, wl, wd, wu) = (&r.wr[..n], &r.wl[..n], &r.wd[..n], &r.wu[..n]);
     let [cu, cul, cur, cuu, cud] = r.u.map(|s| &s[..n]);
     let [cv, cvl, cvr, cvu, cvd] = r.v.map(|s| &s[..n]);
@@ -147,8 +160,8 @@ fn sor_row(out_u: &mut [f32], out_v: &mut [f32], r: &SorRow<'_>, omega: f32) {
         let sv = wr[x] * cvr[x] + wl[x] * cvl[x] + wd[x] * cvd[x] + wu[x] * cvu[x];
         let nu = cu[x] + omega * ((k1[x] + su - m12[x] * cv[x]) * i1[x] - cu[x]);
         let nv = cv[x] + omega * ((k2[x] + sv - m12[x] * nu) * i2[x] - cv[x]);
-        out_u[x] = nu;
-        out_v[x] = nv;
+        out_u[x] = cu[x] + mask[x] * (nu - cu[x]);
+        out_v[x] = cv[x] + mask[x] * (nv - cv[x]);
     }
 }
 
@@ -157,16 +170,6 @@ fn sor_row(out_u: &mut [f32], out_v: &mut [f32], r: &SorRow<'_>, omega: f32) {
 fn shifted(start: usize, end: usize, p: &Padded, d: isize) -> &[f32] {
     let (a, b) = ((start as isize + d) as usize, (end as isize + d) as usize);
     &p.data[a..b]
-}
-
-/// `dst` takes `src` where `mask` is 1 and keeps its value where it is 0.
-#[inline(always)]
-fn blend(dst: &mut [f32], src: &[f32], mask: &[f32]) {
-    let n = dst.len();
-    let (src, mask) = (&src[..n], &mask[..n]);
-    for j in 0..n {
-        dst[j] += mask[j] * (src[j] - dst[j]);
-    }
 }
 
 /// The linearised data terms of one row (pixels `row` of `d`) into `[a11, a12, a22, b1, b2]`.
@@ -330,17 +333,21 @@ impl Refinement {
                         du.row(y, 0, 1),
                         dv.row(y, 0, 1),
                     );
+                    // The last column has no right neighbour and the last row none below:
+                    // their differences are zero. Multiplying by these flags (rather than
+                    // branching per pixel) keeps the loop one vector pass.
+                    let has_below = (!last_row) as u8 as f32;
+                    let wrow = &mut wrow[..w];
+                    let [bu, bv, cu, cv, bur, bvr, cur, cvr, bud, bvd, cud, cvd] =
+                        [bu, bv, cu, cv, bur, bvr, cur, cvr, bud, bvd, cud, cvd].map(|r| &r[..w]);
                     for x in 0..w {
+                        let has_right = (x + 1 < w) as u8 as f32;
                         let (u, v) = (bu[x] + cu[x], bv[x] + cv[x]);
-                        let (mut ux, mut vx) = (bur[x] + cur[x] - u, bvr[x] + cvr[x] - v);
-                        let (mut uy, mut vy) = (bud[x] + cud[x] - u, bvd[x] + cvd[x] - v);
-                        if x + 1 == w {
-                            (ux, vx) = (0.0, 0.0);
-                        }
-                        if last_row {
-                            (uy, vy) = (0.0, 0.0);
-                        }
-                        wrow[x] = alpha2 / (ux * ux + vx * vx + uy * uy + vy * vy + eps2).sqrt();
+                        let (ux, vx) = (bur[x] + cur[x] - u, bvr[x] + cvr[x] - v);
+                        let (uy, vy) = (bud[x] + cud[x] - u, bvd[x] + cvd[x] - v);
+                        let horizontal = has_right * (ux * ux + vx * vx);
+                        let vertical = has_below * (uy * uy + vy * vy);
+                        wrow[x] = alpha2 / (horizontal + vertical + eps2).sqrt();
                     }
                 }
                 let r = right.row_mut(y);
@@ -403,8 +410,8 @@ impl Refinement {
                             - s * bv[x];
                 }
             }
-            // Red-black SOR: every pixel's update from the current field, into `tmp`, then
-            // only this colour's pixels take theirs; one pass over the whole padded plane.
+            // Red-black SOR: every pixel's update from the current field, of which only this
+            // colour's pixels keep theirs, into `tmp`; one pass over the whole padded plane.
             let (start, end, pw) = (w + 2, (w + 2) * (h + 1), w + 2);
             for _ in 0..self.sor_iterations {
                 for mask in &colour_masks {
@@ -425,11 +432,13 @@ impl Refinement {
                             c2: shifted(start, end, &c2, 0),
                             a12: shifted(start, end, &a12, 0),
                         },
+                        &mask.data[start..end],
                         self.omega,
                     );
-                    let m = &mask.data[start..end];
-                    blend(&mut du.data[start..end], &tmp_u[start..end], m);
-                    blend(&mut dv.data[start..end], &tmp_v[start..end], m);
+                    // `tmp` now holds the whole next field (its border stays zero, as it is
+                    // never written): it becomes the field, and the old field the scratch.
+                    std::mem::swap(&mut du.data, &mut tmp_u);
+                    std::mem::swap(&mut dv.data, &mut tmp_v);
                 }
             }
         }
