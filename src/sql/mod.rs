@@ -7,7 +7,9 @@
 //! functions (`nearest_l2`, `knn`, ...) are registered ([`crate::retrieval::udf`]). Datasets may differ in their
 //! source columns and vector widths; the table schema is the union of the datasets' columns, a
 //! column missing from a dataset reads as NULL, and vector columns whose width differs between
-//! datasets are widened to `List<Float32>`.
+//! datasets are widened to `List<Float32>`. `embeddings` is scanned by flowret itself
+//! ([`vector_table`]), so its vectors skip arrow-rs's list reader; the others are DataFusion
+//! `ListingTable`s.
 
 use std::sync::Arc;
 
@@ -24,11 +26,13 @@ use object_store::path::Path as ObjectPath;
 use object_store::ObjectStore;
 use object_store::ObjectStoreExt;
 use parquet::arrow::parquet_to_arrow_schema;
-use parquet::file::metadata::ParquetMetaDataReader;
+use parquet::file::metadata::{ParquetMetaData, ParquetMetaDataReader};
 
 use crate::job::ledger;
 use crate::schema::{self, SchemaError};
 use crate::store::{layout, Root, StoreError};
+
+mod vector_table;
 
 /// Footers read at once when building table schemas.
 const FOOTER_READ_CONCURRENCY: usize = 16;
@@ -145,14 +149,14 @@ pub fn merge_schemas(parts: &[(String, SchemaRef)]) -> (SchemaRef, Vec<String>) 
 /// Length of the Parquet tail: a 4-byte footer length and the `PAR1` magic.
 const PARQUET_TAIL: u64 = 8;
 
-/// Reads a Parquet file's footer (two ranged reads) and returns its Arrow schema, after
+/// Reads a Parquet file's footer (two ranged reads) and returns it with its Arrow schema, after
 /// checking its flowret schema version.
 async fn footer_schema(
     store: Arc<dyn ObjectStore>,
     path: ObjectPath,
     size: u64,
     display: String,
-) -> Result<SchemaRef, SqlError> {
+) -> Result<(Arc<ParquetMetaData>, SchemaRef), SqlError> {
     let bad = |what: String| SqlError::Footer {
         path: display.clone(),
         source: parquet::errors::ParquetError::General(what),
@@ -193,16 +197,24 @@ async fn footer_schema(
             }
         })?;
     schema::check_version(&display, schema.metadata())?;
-    Ok(Arc::new(schema))
+    Ok((Arc::new(meta), Arc::new(schema)))
 }
 
-/// Per-partition file schemas of a Hive-partitioned table folder (one schema per value of the
-/// `partitions` columns, e.g. per dataset, merged over its files).
+/// A table folder's files and schemas, as [`table_schemas`] reads them.
+struct TableFolder {
+    /// One schema per value of the partition columns (e.g. per dataset), merged over its files.
+    parts: Vec<(String, SchemaRef)>,
+    /// Every file with its footer, in path order.
+    files: Vec<vector_table::TableFile>,
+    warnings: Vec<String>,
+}
+
+/// Per-partition file schemas of a Hive-partitioned table folder, and its files.
 async fn table_schemas(
     root: &Root,
     table: &str,
     partitions: &[&str],
-) -> Result<(Vec<(String, SchemaRef)>, Vec<String>), SqlError> {
+) -> Result<TableFolder, SqlError> {
     let store = root.object_store();
     let base = ObjectPath::from_url_path(root.url().path()).map_err(|e| SqlError::Object {
         path: root.display().to_string(),
@@ -211,7 +223,11 @@ async fn table_schemas(
     let prefix = base.clone().join(table);
     if let Some(local) = root.local_path() {
         if !local.join(table).exists() {
-            return Ok((vec![], vec![]));
+            return Ok(TableFolder {
+                parts: vec![],
+                files: vec![],
+                warnings: vec![],
+            });
         }
     }
     let metas: Vec<_> = store
@@ -222,7 +238,7 @@ async fn table_schemas(
             path: format!("{}/{table}", root.display()),
             source,
         })?;
-    let mut files: Vec<(String, ObjectPath, u64)> = metas
+    let mut files: Vec<(Vec<String>, ObjectPath, u64)> = metas
         .into_iter()
         .filter(|m| layout::is_table_file(m.location.filename().unwrap_or("")))
         .filter_map(|m| {
@@ -235,12 +251,14 @@ async fn table_schemas(
             for (i, p) in partitions.iter().enumerate() {
                 group.push(rel.get(i)?.strip_prefix(&format!("{p}="))?.to_string());
             }
-            Some((group.join("/"), m.location, m.size))
+            Some((group, m.location, m.size))
         })
         .collect();
-    files.sort_by(|a, b| (&a.0, a.1.as_ref()).cmp(&(&b.0, b.1.as_ref())));
-    let schemas: Vec<(String, SchemaRef)> =
-        futures::stream::iter(files.into_iter().map(|(dataset, path, size)| {
+    // In the order of the partition key as one string ("model/dataset"), as the schemas
+    // below group by it.
+    files.sort_by_cached_key(|f| (f.0.join("/"), f.1.as_ref().to_string()));
+    let footers: Vec<vector_table::TableFile> =
+        futures::stream::iter(files.into_iter().map(|(partition_values, path, size)| {
             let display = format!(
                 "{}/{}",
                 root.display().trim_end_matches('/'),
@@ -250,14 +268,25 @@ async fn table_schemas(
             );
             let store = Arc::clone(&store);
             async move {
-                footer_schema(store, path, size, display)
-                    .await
-                    .map(|s| (dataset, s))
+                let (metadata, schema) =
+                    footer_schema(store, path.clone(), size, display.clone()).await?;
+                Ok::<_, SqlError>(vector_table::TableFile {
+                    path,
+                    display,
+                    size,
+                    partition_values,
+                    metadata,
+                    schema,
+                })
             }
         }))
         .buffered(FOOTER_READ_CONCURRENCY)
         .try_collect()
         .await?;
+    let schemas: Vec<(String, SchemaRef)> = footers
+        .iter()
+        .map(|f| (f.partition_values.join("/"), f.schema.clone()))
+        .collect();
     // One schema per dataset: files of a dataset share a layout; if they do not (a source
     // re-ingested with another features.json), merge them like datasets.
     let mut per_dataset: Vec<(String, Vec<(String, SchemaRef)>)> = Vec::new();
@@ -276,7 +305,11 @@ async fn table_schemas(
             (d, s)
         })
         .collect();
-    Ok((parts, warnings))
+    Ok(TableFolder {
+        parts,
+        files: footers,
+        warnings,
+    })
 }
 
 async fn register_table(
@@ -285,11 +318,31 @@ async fn register_table(
     table: &str,
     empty: Vec<Field>,
 ) -> Result<Vec<String>, SqlError> {
-    register_partitioned(ctx, root, table, table, &["dataset"], empty).await
+    register_partitioned(
+        ctx,
+        root,
+        table,
+        table,
+        &["dataset"],
+        empty,
+        Scanner::Listing,
+    )
+    .await
+}
+
+/// Who scans a registered table's files.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Scanner {
+    /// DataFusion's `ListingTable` (arrow-rs's Parquet reader, statistics pruning).
+    Listing,
+    /// flowret's [`vector_table::VectorTable`], whose vector columns skip arrow-rs's list
+    /// reader: for tables of many fixed-size vectors.
+    Vectors,
 }
 
 /// Registers the Parquet files under `folder` as `table`, with Hive partition columns
-/// `partitions` (outermost first); an empty folder gives an empty table of `empty` columns.
+/// `partitions` (outermost first), scanned by `scanner`; an empty folder gives an empty table
+/// of `empty` columns.
 async fn register_partitioned(
     ctx: &SessionContext,
     root: &Root,
@@ -297,8 +350,13 @@ async fn register_partitioned(
     folder: &str,
     partitions: &[&str],
     empty: Vec<Field>,
+    scanner: Scanner,
 ) -> Result<Vec<String>, SqlError> {
-    let (parts, mut warnings) = table_schemas(root, folder, partitions).await?;
+    let TableFolder {
+        parts,
+        files,
+        mut warnings,
+    } = table_schemas(root, folder, partitions).await?;
     if parts.is_empty() {
         let mut fields: Vec<Field> = partitions
             .iter()
@@ -311,6 +369,11 @@ async fn register_partitioned(
     }
     let (schema, w) = merge_schemas(&parts);
     warnings.extend(w);
+    if scanner == Scanner::Vectors {
+        let t = vector_table::VectorTable::new(&schema, partitions, files, root.object_store());
+        ctx.register_table(table, Arc::new(t))?;
+        return Ok(warnings);
+    }
     let url = ListingTableUrl::parse(format!("{}{folder}/", root.url()))?;
     let options = ListingOptions::new(Arc::new(ParquetFormat::default()))
         .with_file_extension(".parquet")
@@ -533,6 +596,7 @@ async fn session(
             layout::EMBEDDINGS,
             &["model", "dataset"],
             schema::embedding_key_fields(),
+            Scanner::Vectors,
         )
         .await?,
     );
@@ -544,6 +608,7 @@ async fn session(
             layout::VAE_LOSS,
             &["model"],
             schema::vae_loss_fields(),
+            Scanner::Listing,
         )
         .await?,
     );
@@ -555,6 +620,7 @@ async fn session(
             layout::POLICY_LOSS,
             &["policy"],
             schema::policy_loss_fields(),
+            Scanner::Listing,
         )
         .await?,
     );
@@ -566,6 +632,7 @@ async fn session(
             layout::RETRIEVALS,
             &[],
             schema::manifest_fields(),
+            Scanner::Listing,
         )
         .await?,
     );
@@ -714,6 +781,107 @@ pub fn format(batches: &[RecordBatch], format: OutputFormat) -> Result<String, S
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::store::parquet::TableWriter;
+    use arrow::array::{FixedSizeListArray, Float32Array, UInt32Array};
+
+    /// Writes one embeddings file of `groups` row groups of `rows` rows, `latent`-wide `z`.
+    fn write_embeddings(
+        root: &Root,
+        model: &str,
+        dataset: &str,
+        latent: usize,
+        rows: usize,
+        groups: usize,
+    ) {
+        let schema = Arc::new(Schema::new_with_metadata(
+            schema::embedding_fields(latent),
+            schema::table_metadata(layout::EMBEDDINGS),
+        ));
+        let mut w = TableWriter::create(
+            root,
+            &layout::embedding_part(model, dataset, "00000"),
+            &schema,
+        )
+        .unwrap();
+        for g in 0..groups {
+            let n = rows;
+            let strings = |v: &str| Arc::new(StringArray::from(vec![v; n])) as ArrayRef;
+            let item = Arc::new(Field::new_list_field(DataType::Float32, true));
+            let values: Vec<f32> = (0..n * latent)
+                .map(|i| ((g * 7919 + i) as f32 * 0.013).sin())
+                .collect();
+            let z = FixedSizeListArray::try_new(
+                item,
+                latent as i32,
+                Arc::new(Float32Array::from(values)),
+                None,
+            )
+            .unwrap();
+            let batch = RecordBatch::try_new(
+                schema.clone(),
+                vec![
+                    strings("train"),
+                    Arc::new(StringArray::from_iter_values(
+                        (0..n).map(|i| format!("{dataset}#{}", (g * n + i) / 10)),
+                    )),
+                    Arc::new(UInt32Array::from_iter_values(
+                        (0..n).map(|i| ((g * n + i) % 10) as u32),
+                    )),
+                    strings("image"),
+                    Arc::new(UInt32Array::from_iter_values((0..n).map(|_| 2))),
+                    Arc::new(Float32Array::from_iter_values(
+                        (0..n).map(|i| (i % 5) as f32 * 0.25),
+                    )),
+                    Arc::new(Float32Array::from_iter_values((0..n).map(|_| 0.1))),
+                    strings(model),
+                    Arc::new(z),
+                ],
+            )
+            .unwrap();
+            w.write_row_group(&batch).unwrap();
+        }
+        w.commit().unwrap();
+    }
+
+    #[test]
+    fn the_vector_scan_reads_what_a_listing_table_reads() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = Root::open(&dir.path().display().to_string()).unwrap();
+        // Two models of different widths (the merged `z` is a List), the narrow one written
+        // with a dictionary (the fast path declines it), files of one and of three row groups.
+        write_embeddings(&root, "m1", "a", 16, 1_000, 3);
+        write_embeddings(&root, "m1", "b", 16, 700, 1);
+        write_embeddings(&root, "m2", "a", 4, 300, 2);
+        let (ctx, _) = open_session(&root).unwrap();
+        crate::store::runtime()
+            .block_on(register_partitioned(
+                &ctx,
+                &root,
+                "embeddings_listing",
+                layout::EMBEDDINGS,
+                &["model", "dataset"],
+                schema::embedding_key_fields(),
+                Scanner::Listing,
+            ))
+            .unwrap();
+        for q in [
+            "SELECT * FROM {t} ORDER BY model, dataset, episode_id, step",
+            "SELECT dataset, z, step FROM {t} WHERE model = 'm1' AND dataset IN ('a') ORDER BY episode_id, step",
+            "SELECT model, count(*) AS n, sum(step) AS s FROM {t} WHERE max_magnitude >= 0.5 GROUP BY model ORDER BY model",
+            "SELECT count(*) AS n FROM {t} WHERE model = 'none'",
+            "SELECT count(*) AS n FROM {t}",
+            "SELECT dataset, count(*) AS n FROM {t} WHERE model = (SELECT max(model) FROM {t}) GROUP BY dataset",
+            "SELECT count(*) AS n FROM {t} WHERE model IN (SELECT 'm1') AND dataset <> 'b'",
+        ] {
+            let run = |t: &str| {
+                let batches = crate::store::runtime().block_on(query(&ctx, &q.replace("{t}", t))).unwrap();
+                format(&batches, OutputFormat::Ndjson).unwrap()
+            };
+            let (fast, listing) = (run("embeddings"), run("embeddings_listing"));
+            assert_eq!(fast, listing, "{q}");
+            assert!(fast.lines().count() >= 1, "{q} returned no rows");
+        }
+    }
 
     #[test]
     fn merge_widens_vectors_and_nulls_missing_columns() {

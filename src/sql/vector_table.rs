@@ -1,0 +1,537 @@
+//! A Hive-partitioned Parquet table that flowret scans itself, so that its vector columns
+//! (`FixedSizeList<Float32, D>`, the embeddings' `z`) take the fast path of
+//! [`crate::store::fixed_list`] instead of arrow-rs's generic list reader. Everything else
+//! (the other columns, any chunk the fast path declines) is read by arrow-rs.
+//!
+//! The table behaves as a `ListingTable` over the same folder does: file columns in the
+//! merged schema's order, then the partition columns (`Utf8`); a file lacking a column reads
+//! NULL there; a column whose type differs between files is cast to the merged type. Filters
+//! on partition columns prune whole files; every other filter is left to DataFusion, which
+//! applies it above the scan.
+
+use std::sync::Arc;
+
+use arrow::array::{
+    new_null_array, Array, ArrayRef, FixedSizeListArray, Float32Array, RecordBatch,
+    RecordBatchOptions, StringArray,
+};
+use arrow::compute::{cast, concat_batches};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use datafusion::catalog::Session;
+use datafusion::common::stats::{Precision, Statistics};
+use datafusion::common::tree_node::TreeNodeRecursion;
+use datafusion::common::{DFSchema, Result as DfResult};
+use datafusion::datasource::{TableProvider, TableType};
+use datafusion::error::DataFusionError;
+use datafusion::execution::TaskContext;
+use datafusion::logical_expr::{Expr, TableProviderFilterPushDown};
+use datafusion::physical_expr::LexOrdering;
+use datafusion::physical_expr::PhysicalExpr;
+use datafusion::physical_plan::empty::EmptyExec;
+use datafusion::physical_plan::execution_plan::ReplaceChildrenOptions;
+use datafusion::physical_plan::statistics::StatisticsArgs;
+use datafusion::physical_plan::stream::RecordBatchStreamAdapter;
+use datafusion::physical_plan::streaming::{PartitionStream, StreamingTableExec};
+use datafusion::physical_plan::{
+    DisplayAs, DisplayFormatType, ExecutionPlan, PlanProperties, SendableRecordBatchStream,
+};
+use futures::{StreamExt, TryStreamExt};
+use object_store::path::Path as ObjectPath;
+use object_store::{ObjectStore, ObjectStoreExt};
+use parquet::arrow::arrow_reader::{
+    ArrowReaderMetadata, ArrowReaderOptions, ParquetRecordBatchReaderBuilder,
+};
+use parquet::arrow::ProjectionMask;
+use parquet::file::metadata::ParquetMetaData;
+
+use crate::store::fixed_list::{self, FetchedRanges};
+
+/// One Parquet file of the table, with its footer (read once, when the session opens).
+#[derive(Debug)]
+pub struct TableFile {
+    /// Location in the root's object store.
+    pub path: ObjectPath,
+    /// How errors name it.
+    pub display: String,
+    pub size: u64,
+    /// Values of the table's partition columns, outermost first.
+    pub partition_values: Vec<String>,
+    pub metadata: Arc<ParquetMetaData>,
+    /// The file's Arrow schema.
+    pub schema: SchemaRef,
+}
+
+/// The table: files, their merged schema and the partition columns after it.
+#[derive(Debug)]
+pub struct VectorTable {
+    schema: SchemaRef,
+    partitions: Vec<String>,
+    files: Vec<Arc<TableFile>>,
+    store: Arc<dyn ObjectStore>,
+}
+
+impl VectorTable {
+    /// A table of `files` (in scan order) whose file columns merge to `file_schema`, with
+    /// `partitions` (Utf8) appended.
+    pub fn new(
+        file_schema: &Schema,
+        partitions: &[&str],
+        files: Vec<TableFile>,
+        store: Arc<dyn ObjectStore>,
+    ) -> Self {
+        let mut fields: Vec<Field> = file_schema
+            .fields()
+            .iter()
+            .map(|f| f.as_ref().clone())
+            .collect();
+        fields.extend(
+            partitions
+                .iter()
+                .map(|p| Field::new(*p, DataType::Utf8, false)),
+        );
+        VectorTable {
+            schema: Arc::new(Schema::new(fields)),
+            partitions: partitions.iter().map(|p| p.to_string()).collect(),
+            files: files.into_iter().map(Arc::new).collect(),
+            store,
+        }
+    }
+
+    fn is_partition_filter(&self, e: &Expr) -> bool {
+        let refs = e.column_refs();
+        !refs.is_empty() && refs.iter().all(|c| self.partitions.contains(&c.name))
+    }
+
+    /// The files whose partition values pass every partition-only filter.
+    fn prune(&self, state: &dyn Session, filters: &[Expr]) -> DfResult<Vec<Arc<TableFile>>> {
+        let part_schema = Arc::new(Schema::new(
+            self.partitions
+                .iter()
+                .map(|p| Field::new(p, DataType::Utf8, false))
+                .collect::<Vec<_>>(),
+        ));
+        let df_schema = DFSchema::try_from(part_schema.as_ref().clone())?;
+        // A filter that cannot be planned over the partition values alone (one holding a
+        // subquery, say) prunes nothing: DataFusion applies every filter above the scan too.
+        let exprs: Vec<_> = filters
+            .iter()
+            .filter(|e| self.is_partition_filter(e))
+            .filter_map(|e| state.create_physical_expr(e.clone(), &df_schema).ok())
+            .collect();
+        let mut kept = Vec::new();
+        for f in &self.files {
+            let values: Vec<ArrayRef> = f
+                .partition_values
+                .iter()
+                .map(|v| Arc::new(StringArray::from(vec![v.as_str()])) as ArrayRef)
+                .collect();
+            let row = RecordBatch::try_new(part_schema.clone(), values)?;
+            let mut keep = true;
+            for e in &exprs {
+                let Ok(v) = e.evaluate(&row).and_then(|v| v.into_array(1)) else {
+                    continue;
+                };
+                let b = v.as_any().downcast_ref::<arrow::array::BooleanArray>();
+                keep &= b.is_none_or(|b| b.is_valid(0) && b.value(0));
+            }
+            if keep {
+                kept.push(f.clone());
+            }
+        }
+        Ok(kept)
+    }
+}
+
+#[async_trait::async_trait]
+impl TableProvider for VectorTable {
+    fn schema(&self) -> SchemaRef {
+        self.schema.clone()
+    }
+
+    fn table_type(&self) -> TableType {
+        TableType::Base
+    }
+
+    fn supports_filters_pushdown(
+        &self,
+        filters: &[&Expr],
+    ) -> DfResult<Vec<TableProviderFilterPushDown>> {
+        Ok(filters
+            .iter()
+            .map(|e| {
+                if self.is_partition_filter(e) {
+                    TableProviderFilterPushDown::Inexact
+                } else {
+                    TableProviderFilterPushDown::Unsupported
+                }
+            })
+            .collect())
+    }
+
+    async fn scan(
+        &self,
+        state: &dyn Session,
+        projection: Option<&Vec<usize>>,
+        filters: &[Expr],
+        limit: Option<usize>,
+    ) -> DfResult<Arc<dyn ExecutionPlan>> {
+        let projected: Vec<usize> = match projection {
+            Some(p) => p.clone(),
+            None => (0..self.schema.fields().len()).collect(),
+        };
+        let out_schema = Arc::new(self.schema.project(&projected)?);
+        let files = self.prune(state, filters)?;
+        if files.is_empty() {
+            return Ok(Arc::new(EmptyExec::new(out_schema)));
+        }
+        let groups = state.config().target_partitions().clamp(1, files.len());
+        let mut grouped: Vec<Vec<Arc<TableFile>>> = vec![Vec::new(); groups];
+        for (i, f) in files.into_iter().enumerate() {
+            grouped[i % groups].push(f);
+        }
+        let scan = Arc::new(Scan {
+            table: self.schema.clone(),
+            partitions: self.partitions.clone(),
+            projected,
+            schema: out_schema.clone(),
+            store: self.store.clone(),
+            batch_size: state.config().batch_size(),
+        });
+        // What the optimizer needs to choose join sides: rows and the projected columns' bytes
+        // per partition, from the footers.
+        let names: Vec<&str> = scan
+            .projected
+            .iter()
+            .map(|&i| self.schema.field(i).name().as_str())
+            .collect();
+        let sizes: Vec<(usize, usize)> = grouped
+            .iter()
+            .map(|files| {
+                files.iter().fold((0, 0), |(rows, bytes), f| {
+                    let descr = f.metadata.file_metadata().schema_descr();
+                    let leaf_bytes: usize = f
+                        .metadata
+                        .row_groups()
+                        .iter()
+                        .flat_map(|rg| rg.columns().iter().enumerate())
+                        .filter(|(l, _)| names.contains(&descr.get_column_root(*l).name()))
+                        .map(|(_, c)| c.uncompressed_size().max(0) as usize)
+                        .sum();
+                    (
+                        rows + f.metadata.file_metadata().num_rows().max(0) as usize,
+                        bytes + leaf_bytes,
+                    )
+                })
+            })
+            .collect();
+        let streams: Vec<Arc<dyn PartitionStream>> = grouped
+            .into_iter()
+            .map(|files| {
+                Arc::new(FileGroup {
+                    scan: scan.clone(),
+                    files,
+                }) as Arc<dyn PartitionStream>
+            })
+            .collect();
+        let inner: Arc<dyn ExecutionPlan> = Arc::new(StreamingTableExec::try_new(
+            out_schema,
+            streams,
+            None,
+            Vec::<LexOrdering>::new(),
+            false,
+            limit,
+        )?);
+        Ok(Arc::new(CountedScan { inner, sizes }))
+    }
+}
+
+/// The scan's plan: DataFusion's streaming-table plan over the partition streams, with the
+/// row counts and sizes the footers give (the streaming plan reports none, and without them
+/// the optimizer hashes both sides of a join instead of collecting the small one).
+#[derive(Debug)]
+struct CountedScan {
+    inner: Arc<dyn ExecutionPlan>,
+    /// `(rows, bytes)` per partition.
+    sizes: Vec<(usize, usize)>,
+}
+
+impl DisplayAs for CountedScan {
+    fn fmt_as(&self, t: DisplayFormatType, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        write!(
+            f,
+            "VectorScan: rows={}, ",
+            self.sizes.iter().map(|s| s.0).sum::<usize>()
+        )?;
+        self.inner.fmt_as(t, f)
+    }
+}
+
+impl ExecutionPlan for CountedScan {
+    fn name(&self) -> &'static str {
+        "VectorScan"
+    }
+
+    fn properties(&self) -> &Arc<PlanProperties> {
+        self.inner.properties()
+    }
+
+    fn children(&self) -> Vec<&Arc<dyn ExecutionPlan>> {
+        vec![]
+    }
+
+    fn apply_expressions(
+        &self,
+        _f: &mut dyn FnMut(&Arc<dyn PhysicalExpr>) -> DfResult<TreeNodeRecursion>,
+    ) -> DfResult<TreeNodeRecursion> {
+        Ok(TreeNodeRecursion::Continue)
+    }
+
+    fn replace_children(
+        self: Arc<Self>,
+        _: Vec<Arc<dyn ExecutionPlan>>,
+        _: ReplaceChildrenOptions,
+    ) -> DfResult<Arc<dyn ExecutionPlan>> {
+        Ok(self)
+    }
+
+    fn with_new_children(
+        self: Arc<Self>,
+        _: Vec<Arc<dyn ExecutionPlan>>,
+    ) -> DfResult<Arc<dyn ExecutionPlan>> {
+        Ok(self)
+    }
+
+    fn execute(
+        &self,
+        partition: usize,
+        context: Arc<TaskContext>,
+    ) -> DfResult<SendableRecordBatchStream> {
+        self.inner.execute(partition, context)
+    }
+
+    fn statistics_from_inputs(
+        &self,
+        _input_stats: &[Arc<Statistics>],
+        args: &StatisticsArgs,
+    ) -> DfResult<Arc<Statistics>> {
+        let (rows, bytes) = match args.partition() {
+            Some(p) => self.sizes.get(p).copied().unwrap_or_default(),
+            None => self
+                .sizes
+                .iter()
+                .fold((0, 0), |a, s| (a.0 + s.0, a.1 + s.1)),
+        };
+        Ok(Arc::new(
+            Statistics::new_unknown(&self.schema())
+                .with_num_rows(Precision::Inexact(rows))
+                .with_total_byte_size(Precision::Inexact(bytes)),
+        ))
+    }
+}
+
+/// What every partition of one scan shares.
+#[derive(Debug)]
+struct Scan {
+    table: SchemaRef,
+    partitions: Vec<String>,
+    /// Table column indices, in output order.
+    projected: Vec<usize>,
+    schema: SchemaRef,
+    store: Arc<dyn ObjectStore>,
+    batch_size: usize,
+}
+
+/// One partition of a scan: its files, read row group by row group.
+#[derive(Debug)]
+struct FileGroup {
+    scan: Arc<Scan>,
+    files: Vec<Arc<TableFile>>,
+}
+
+impl PartitionStream for FileGroup {
+    fn schema(&self) -> &SchemaRef {
+        &self.scan.schema
+    }
+
+    fn execute(&self, _ctx: Arc<TaskContext>) -> SendableRecordBatchStream {
+        let units: Vec<(Arc<TableFile>, usize)> = self
+            .files
+            .iter()
+            .flat_map(|f| (0..f.metadata.num_row_groups()).map(move |rg| (f.clone(), rg)))
+            .collect();
+        let scan = self.scan.clone();
+        let stream = futures::stream::iter(units)
+            .then(move |(file, rg)| {
+                let scan = scan.clone();
+                async move { scan.row_group(&file, rg).await }
+            })
+            .map_ok(|batches| futures::stream::iter(batches.into_iter().map(Ok)))
+            .try_flatten();
+        Box::pin(RecordBatchStreamAdapter::new(
+            self.scan.schema.clone(),
+            stream,
+        ))
+    }
+}
+
+/// `array` as the table's type `want` (a file's type may be narrower: see `merge_schemas`).
+fn conform(array: ArrayRef, want: &DataType) -> DfResult<ArrayRef> {
+    if array.data_type() == want {
+        Ok(array)
+    } else {
+        Ok(cast(&array, want)?)
+    }
+}
+
+fn failed(file: &TableFile, what: impl std::fmt::Display) -> DataFusionError {
+    DataFusionError::Execution(format!("{}: {what}", file.display))
+}
+
+impl Scan {
+    /// Row group `rg` of `file` in the scan's columns, as batches of at most `batch_size` rows.
+    async fn row_group(&self, file: &TableFile, rg: usize) -> DfResult<Vec<RecordBatch>> {
+        let meta = file.metadata.row_group(rg);
+        let rows = meta.num_rows() as usize;
+        let descr = file.metadata.file_metadata().schema_descr();
+        let mut columns: Vec<Option<ArrayRef>> = vec![None; self.projected.len()];
+        // File columns left to arrow-rs: (output index, file root index).
+        let mut via_arrow: Vec<(usize, usize)> = Vec::new();
+        for (out, &ti) in self.projected.iter().enumerate() {
+            let field = self.table.field(ti);
+            if let Some(p) = self.partitions.iter().position(|p| p == field.name()) {
+                let value = file
+                    .partition_values
+                    .get(p)
+                    .map(String::as_str)
+                    .unwrap_or("");
+                columns[out] = Some(Arc::new(StringArray::from(vec![value; rows])) as ArrayRef);
+                continue;
+            }
+            let Ok(fi) = file.schema.index_of(field.name()) else {
+                columns[out] = Some(new_null_array(field.data_type(), rows));
+                continue;
+            };
+            if let Some(array) = self.fast_vectors(file, rg, fi).await? {
+                columns[out] = Some(conform(array, field.data_type())?);
+            } else {
+                via_arrow.push((out, fi));
+            }
+        }
+        if !via_arrow.is_empty() {
+            let roots: Vec<usize> = via_arrow.iter().map(|&(_, fi)| fi).collect();
+            // Only the chunks of these columns, fetched in one request, decoded by arrow-rs.
+            let leaves: Vec<usize> = (0..descr.num_columns())
+                .filter(|&l| roots.contains(&descr.get_column_root_idx(l)))
+                .collect();
+            let ranges: Vec<std::ops::Range<u64>> = leaves
+                .iter()
+                .map(|&l| {
+                    let (start, len) = meta.column(l).byte_range();
+                    start..start + len
+                })
+                .collect();
+            let fetched = self
+                .store
+                .get_ranges(&file.path, &ranges)
+                .await
+                .map_err(|e| failed(file, e))?;
+            let bytes = FetchedRanges::new(
+                ranges.iter().map(|r| r.start).zip(fetched).collect(),
+                file.size,
+            );
+            let arrow_meta =
+                ArrowReaderMetadata::try_new(file.metadata.clone(), ArrowReaderOptions::new())
+                    .map_err(|e| failed(file, e))?;
+            let reader = ParquetRecordBatchReaderBuilder::new_with_metadata(bytes, arrow_meta)
+                .with_projection(ProjectionMask::roots(descr, roots))
+                .with_row_groups(vec![rg])
+                .with_batch_size(rows.max(1))
+                .build()
+                .map_err(|e| failed(file, e))?;
+            let batches: Vec<RecordBatch> = reader
+                .collect::<Result<_, _>>()
+                .map_err(|e| failed(file, e))?;
+            let batch = match batches.first() {
+                Some(b) => concat_batches(&b.schema(), &batches)?,
+                None => return Err(failed(file, format!("row group {rg} read no rows"))),
+            };
+            for (out, fi) in via_arrow {
+                let name = file.schema.field(fi).name();
+                let array = batch.column_by_name(name).cloned().ok_or_else(|| {
+                    failed(file, format!("column {name:?} missing after reading"))
+                })?;
+                let want = self.schema.field(out).data_type();
+                columns[out] = Some(conform(array, want)?);
+            }
+        }
+        let columns: Vec<ArrayRef> = columns
+            .into_iter()
+            .map(|c| c.ok_or_else(|| failed(file, "a column was not read")))
+            .collect::<DfResult<_>>()?;
+        // With the row count given, so that a scan of no columns (`count(*)`) still counts.
+        let batch = RecordBatch::try_new_with_options(
+            self.schema.clone(),
+            columns,
+            &RecordBatchOptions::new().with_row_count(Some(rows)),
+        )?;
+        let step = self.batch_size.max(1);
+        Ok((0..rows)
+            .step_by(step)
+            .map(|start| batch.slice(start, step.min(rows - start)))
+            .collect())
+    }
+
+    /// File column `fi` of row group `rg` through the fast path, when it is a vector column
+    /// the fast path takes; `None` leaves it to arrow-rs.
+    async fn fast_vectors(
+        &self,
+        file: &TableFile,
+        rg: usize,
+        fi: usize,
+    ) -> DfResult<Option<ArrayRef>> {
+        let field = file.schema.field(fi);
+        let DataType::FixedSizeList(item, width) = field.data_type() else {
+            return Ok(None);
+        };
+        if item.data_type() != &DataType::Float32 || *width <= 0 {
+            return Ok(None);
+        }
+        let descr = file.metadata.file_metadata().schema_descr();
+        let leaves: Vec<usize> = (0..descr.num_columns())
+            .filter(|&l| descr.get_column_root_idx(l) == fi)
+            .collect();
+        let [leaf] = leaves[..] else {
+            return Ok(None);
+        };
+        let meta = file.metadata.row_group(rg);
+        let chunk = meta.column(leaf);
+        let column = descr.column(leaf);
+        if !fixed_list::may_decode(&column, chunk) {
+            return Ok(None);
+        }
+        let (start, len) = chunk.byte_range();
+        let bytes = self
+            .store
+            .get_range(&file.path, start..start + len)
+            .await
+            .map_err(|e| failed(file, e))?;
+        let rows = meta.num_rows() as usize;
+        let Some(values) = fixed_list::decode(&column, chunk, bytes, rows, *width as usize)
+            .map_err(|e| {
+                failed(
+                    file,
+                    format!("column {:?}, row group {rg}: {e}", field.name()),
+                )
+            })?
+        else {
+            return Ok(None);
+        };
+        let array = FixedSizeListArray::try_new(
+            item.clone(),
+            *width,
+            Arc::new(Float32Array::from(values)),
+            None,
+        )?;
+        Ok(Some(Arc::new(array)))
+    }
+}

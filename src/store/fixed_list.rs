@@ -1,0 +1,463 @@
+//! A fast path for reading `FixedSizeList<Float32, D>` columns (the embeddings' `z`) from
+//! Parquet.
+//!
+//! arrow-rs reads such a column through its generic list machinery: it decodes the repetition
+//! and definition level of every one of the `D` values of every row, builds a validity bitmap
+//! from them and checks each list's length level by level. On 64-wide vectors that costs
+//! 0.52 s per 10^6 rows on one core, against 0.04 s for the same bytes as a flat column
+//! (measured, README "Retrieval kernel and query"). When a column chunk holds no nulls, its
+//! levels say nothing a fixed width does not: every definition level is the maximum and the
+//! repetition levels repeat `0, r, r, ..., r`. This module checks that on the encoded runs
+//! themselves (a run at a time, not a level at a time) and copies the PLAIN-encoded values
+//! straight into one buffer.
+//!
+//! Anything else (a dictionary, another value encoding, a null anywhere, a list of the wrong
+//! length) returns `Ok(None)`: the caller reads that chunk with arrow-rs, which handles every
+//! case. A fast path that declines is never an error.
+
+use std::sync::Arc;
+
+use bytes::Bytes;
+use parquet::basic::{Encoding, Type as PhysicalType};
+use parquet::column::page::{Page, PageReader};
+use parquet::errors::ParquetError;
+use parquet::file::metadata::ColumnChunkMetaData;
+use parquet::file::reader::{ChunkReader, Length};
+use parquet::file::serialized_reader::SerializedPageReader;
+use parquet::schema::types::ColumnDescriptor;
+
+/// Bytes of one PLAIN-encoded f32.
+const F32_BYTES: usize = 4;
+/// Bytes of the length prefix before each level section of a v1 data page (the Parquet
+/// format's RLE encoding of levels).
+const V1_LEVELS_PREFIX: usize = 4;
+
+/// Some byte ranges of a Parquet file, fetched on their own (column chunks, rather than the
+/// whole file) and addressed by their offsets in the file, which is how Parquet readers ask
+/// for them. A read outside every range is an error naming the offset.
+#[derive(Debug, Clone, Default)]
+pub struct FetchedRanges {
+    /// `(offset, bytes)`, sorted by offset, not overlapping.
+    ranges: Vec<(u64, Bytes)>,
+    /// The file's length.
+    file_len: u64,
+}
+
+impl FetchedRanges {
+    /// The ranges `ranges` (`(offset, bytes)`) of a file of `file_len` bytes.
+    pub fn new(mut ranges: Vec<(u64, Bytes)>, file_len: u64) -> Self {
+        ranges.sort_by_key(|r| r.0);
+        FetchedRanges { ranges, file_len }
+    }
+
+    fn slice(&self, start: u64, length: usize) -> parquet::errors::Result<Bytes> {
+        let i = self.ranges.partition_point(|r| r.0 <= start);
+        if let Some((offset, bytes)) = i.checked_sub(1).and_then(|i| self.ranges.get(i)) {
+            let from = (start - offset) as usize;
+            if from + length <= bytes.len() {
+                return Ok(bytes.slice(from..from + length));
+            }
+        }
+        Err(ParquetError::EOF(format!(
+            "{length} bytes at offset {start} were not fetched"
+        )))
+    }
+
+    /// Bytes from `start` to the end of the range holding it.
+    fn rest(&self, start: u64) -> parquet::errors::Result<Bytes> {
+        let i = self.ranges.partition_point(|r| r.0 <= start);
+        match i.checked_sub(1).and_then(|i| self.ranges.get(i)) {
+            Some((offset, bytes)) if start - offset <= bytes.len() as u64 => {
+                Ok(bytes.slice((start - offset) as usize..))
+            }
+            _ => Err(ParquetError::EOF(format!("offset {start} was not fetched"))),
+        }
+    }
+}
+
+impl Length for FetchedRanges {
+    fn len(&self) -> u64 {
+        self.file_len
+    }
+}
+
+impl ChunkReader for FetchedRanges {
+    type T = bytes::buf::Reader<Bytes>;
+
+    fn get_read(&self, start: u64) -> parquet::errors::Result<Self::T> {
+        use bytes::Buf;
+        Ok(self.rest(start)?.reader())
+    }
+
+    fn get_bytes(&self, start: u64, length: usize) -> parquet::errors::Result<Bytes> {
+        self.slice(start, length)
+    }
+}
+
+/// Whether a column chunk can take the fast path at all, from its metadata alone: f32 leaves
+/// of a list nested once, and no dictionary.
+pub fn may_decode(descr: &ColumnDescriptor, meta: &ColumnChunkMetaData) -> bool {
+    descr.physical_type() == PhysicalType::FLOAT
+        && descr.max_rep_level() == 1
+        && meta.dictionary_page_offset().is_none()
+}
+
+/// The values of a column chunk of `rows` lists of exactly `width` non-null f32 each, or
+/// `None` when the chunk is anything else. `chunk` holds the bytes of
+/// `meta.byte_range()`, fetched by the caller.
+pub fn decode(
+    descr: &ColumnDescriptor,
+    meta: &ColumnChunkMetaData,
+    chunk: Bytes,
+    rows: usize,
+    width: usize,
+) -> Result<Option<Vec<f32>>, ParquetError> {
+    if !may_decode(descr, meta) || width == 0 {
+        return Ok(None);
+    }
+    let (max_def, max_rep) = (descr.max_def_level(), descr.max_rep_level());
+    let (offset, len) = meta.byte_range();
+    let reader = Arc::new(FetchedRanges::new(vec![(offset, chunk)], offset + len));
+    let mut pages = SerializedPageReader::new(reader, meta, rows, None)?;
+    let total = rows * width;
+    let mut values: Vec<f32> = Vec::with_capacity(total);
+    // Levels seen so far in the chunk: a page may start anywhere in a list.
+    let mut position = 0usize;
+    while let Some(page) = pages.get_next_page()? {
+        let (buf, num_values, encoding, levels) = match page {
+            Page::DictionaryPage { .. } => return Ok(None),
+            Page::DataPage {
+                buf,
+                num_values,
+                encoding,
+                def_level_encoding,
+                rep_level_encoding,
+                ..
+            } => {
+                if def_level_encoding != Encoding::RLE || rep_level_encoding != Encoding::RLE {
+                    return Ok(None);
+                }
+                (buf, num_values as usize, encoding, None)
+            }
+            Page::DataPageV2 {
+                buf,
+                num_values,
+                encoding,
+                num_nulls,
+                def_levels_byte_len,
+                rep_levels_byte_len,
+                ..
+            } => {
+                if num_nulls != 0 {
+                    return Ok(None);
+                }
+                (
+                    buf,
+                    num_values as usize,
+                    encoding,
+                    Some((rep_levels_byte_len as usize, def_levels_byte_len as usize)),
+                )
+            }
+        };
+        if encoding != Encoding::PLAIN || position + num_values > total {
+            return Ok(None);
+        }
+        // Repetition levels, then definition levels.
+        let mut at = 0usize;
+        let Some(rep) = level_section(&buf, &mut at, levels.map(|l| l.0)) else {
+            return Ok(None);
+        };
+        let rep_ok = check_levels(rep, bit_width(max_rep), num_values, |run| {
+            repetition_run_ok(run, position, width, max_rep)
+        });
+        let Some(def) = level_section(&buf, &mut at, levels.map(|l| l.1)) else {
+            return Ok(None);
+        };
+        let def_ok = max_def == 0
+            || check_levels(def, bit_width(max_def), num_values, |run| {
+                run.value == max_def
+            });
+        if !rep_ok || !def_ok {
+            return Ok(None);
+        }
+        let Some(plain) = buf.get(at..at + num_values * F32_BYTES) else {
+            return Ok(None);
+        };
+        values.extend(
+            plain
+                .chunks_exact(F32_BYTES)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])),
+        );
+        position += num_values;
+    }
+    Ok((position == total).then_some(values))
+}
+
+/// The level section of a data page at `*at`, `len` bytes (v2 pages give it in their header)
+/// or, on v1 pages (`len` is `None`), as long as its 4-byte little-endian prefix says;
+/// advances `*at` past it. `None` when the page is too short.
+fn level_section<'a>(buf: &'a [u8], at: &mut usize, len: Option<usize>) -> Option<&'a [u8]> {
+    let len = match len {
+        Some(len) => len,
+        None => {
+            let prefix = buf.get(*at..*at + V1_LEVELS_PREFIX)?;
+            *at += V1_LEVELS_PREFIX;
+            u32::from_le_bytes(prefix.try_into().ok()?) as usize
+        }
+    };
+    let section = buf.get(*at..*at + len)?;
+    *at += len;
+    Some(section)
+}
+
+/// Bits per level for levels up to `max` (the format's bit width: that of `max`).
+fn bit_width(max: i16) -> u8 {
+    (16 - (max as u16).leading_zeros()) as u8
+}
+
+/// A run of equal levels: `len` of them from `start` (counted within the page).
+#[derive(Debug, Clone, Copy)]
+struct Run {
+    start: usize,
+    len: usize,
+    value: i16,
+}
+
+/// Whether a run of repetition levels fits lists of `width` values, the page's first level
+/// being level `page_start` of the chunk: a list starts (level 0) exactly every `width`
+/// levels, every other level continues one (`max_rep`).
+fn repetition_run_ok(run: Run, page_start: usize, width: usize, max_rep: i16) -> bool {
+    let first = page_start + run.start;
+    if run.value == 0 {
+        // Every level of the run starts a list: possible only for one level, or width 1.
+        first.is_multiple_of(width) && (run.len == 1 || width == 1)
+    } else if run.value == max_rep {
+        // No level of the run may be a list's first: the next multiple of `width` from
+        // `first` lies beyond the run.
+        !first.is_multiple_of(width) && first.div_ceil(width) * width >= first + run.len
+    } else {
+        false
+    }
+}
+
+/// Checks the first `count` levels of an RLE / bit-packed hybrid section, run by run: `ok`
+/// sees each RLE run whole, and each bit-packed value as a run of one.
+fn check_levels(data: &[u8], bits: u8, count: usize, mut ok: impl FnMut(Run) -> bool) -> bool {
+    let value_bytes = (bits as usize).div_ceil(8);
+    let (mut at, mut seen) = (0usize, 0usize);
+    while seen < count {
+        let Some((header, used)) = uleb128(&data[at.min(data.len())..]) else {
+            return false;
+        };
+        at += used;
+        if header & 1 == 0 {
+            // RLE: (header >> 1) copies of one value.
+            let len = ((header >> 1) as usize).min(count - seen);
+            let Some(bytes) = data.get(at..at + value_bytes) else {
+                return false;
+            };
+            at += value_bytes;
+            let value = bytes.iter().rev().fold(0i64, |v, &b| (v << 8) | b as i64);
+            if len == 0 || value > i16::MAX as i64 {
+                return false;
+            }
+            if !ok(Run {
+                start: seen,
+                len,
+                value: value as i16,
+            }) {
+                return false;
+            }
+            seen += len;
+        } else {
+            // Bit-packed: (header >> 1) groups of 8 values, `bits` bits each, LSB first.
+            let values = (header >> 1) as usize * 8;
+            let nbytes = values * bits as usize / 8;
+            let Some(packed) = data.get(at..at + nbytes) else {
+                return false;
+            };
+            at += nbytes;
+            let mask = (1u32 << bits) - 1;
+            for i in 0..values.min(count - seen) {
+                let bit = i * bits as usize;
+                let word = packed[bit / 8] as u32
+                    | packed.get(bit / 8 + 1).map_or(0, |&b| (b as u32) << 8);
+                let value = ((word >> (bit % 8)) & mask) as i16;
+                if !ok(Run {
+                    start: seen + i,
+                    len: 1,
+                    value,
+                }) {
+                    return false;
+                }
+            }
+            seen += values.min(count - seen);
+        }
+    }
+    true
+}
+
+/// An unsigned LEB128 varint and the bytes it took, or `None` if it is cut short or too long.
+fn uleb128(data: &[u8]) -> Option<(u64, usize)> {
+    let mut v = 0u64;
+    for (i, &b) in data.iter().enumerate().take(10) {
+        v |= ((b & 0x7f) as u64) << (7 * i);
+        if b & 0x80 == 0 {
+            return Some((v, i + 1));
+        }
+    }
+    None
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use arrow::array::{AsArray, FixedSizeListArray, Float32Array, RecordBatch};
+    use arrow::datatypes::{DataType, Field, Float32Type, Schema};
+    use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+    use parquet::arrow::ArrowWriter;
+    use parquet::basic::Compression;
+    use parquet::file::properties::{WriterProperties, WriterVersion};
+
+    /// Writes `rows` vectors of `width` with `props`; returns the file and the values.
+    fn write(
+        rows: usize,
+        width: usize,
+        nullable: bool,
+        null_row: Option<usize>,
+        props: WriterProperties,
+    ) -> (Bytes, Vec<f32>) {
+        let values: Vec<f32> = (0..rows * width).map(|i| (i as f32 * 0.37).sin()).collect();
+        let item = Arc::new(Field::new_list_field(DataType::Float32, nullable));
+        let nulls = null_row.map(|r| (0..rows).map(|i| i != r).collect());
+        let z = FixedSizeListArray::try_new(
+            item.clone(),
+            width as i32,
+            Arc::new(Float32Array::from(values.clone())),
+            nulls,
+        )
+        .unwrap();
+        let schema = Arc::new(Schema::new(vec![Field::new(
+            "z",
+            DataType::FixedSizeList(item, width as i32),
+            nullable || null_row.is_some(),
+        )]));
+        let batch = RecordBatch::try_new(schema.clone(), vec![Arc::new(z)]).unwrap();
+        let mut out = Vec::new();
+        let mut w = ArrowWriter::try_new(&mut out, schema, Some(props)).unwrap();
+        w.write(&batch).unwrap();
+        w.close().unwrap();
+        (Bytes::from(out), values)
+    }
+
+    /// The fast path's values for every row group of `file`'s first column, concatenated, or
+    /// `None` if any row group declined.
+    fn fast(file: &Bytes, width: usize) -> Option<Vec<f32>> {
+        let builder = ParquetRecordBatchReaderBuilder::try_new(file.clone()).unwrap();
+        let meta = builder.metadata().clone();
+        let descr = meta.file_metadata().schema_descr().column(0);
+        let mut all = Vec::new();
+        for rg in meta.row_groups() {
+            let col = rg.column(0);
+            let (start, len) = col.byte_range();
+            let chunk = file.slice(start as usize..(start + len) as usize);
+            let v = decode(&descr, col, chunk, rg.num_rows() as usize, width).unwrap()?;
+            all.extend(v);
+        }
+        Some(all)
+    }
+
+    /// arrow-rs's own reading of the column, flattened.
+    fn reference(file: &Bytes) -> Vec<f32> {
+        let reader = ParquetRecordBatchReaderBuilder::try_new(file.clone())
+            .unwrap()
+            .build()
+            .unwrap();
+        let mut all = Vec::new();
+        for b in reader {
+            let b = b.unwrap();
+            let z = b.column(0).as_fixed_size_list();
+            all.extend(z.values().as_primitive::<Float32Type>().values().iter());
+        }
+        all
+    }
+
+    fn props(
+        version: WriterVersion,
+        compression: Compression,
+        page_rows: usize,
+    ) -> WriterProperties {
+        WriterProperties::builder()
+            .set_writer_version(version)
+            .set_compression(compression)
+            .set_dictionary_enabled(false)
+            .set_data_page_row_count_limit(page_rows)
+            .set_write_batch_size(page_rows.min(1024))
+            .set_max_row_group_row_count(Some(3_000))
+            .build()
+    }
+
+    #[test]
+    fn reads_what_arrow_rs_reads_for_every_page_layout() {
+        for version in [WriterVersion::PARQUET_1_0, WriterVersion::PARQUET_2_0] {
+            for compression in [Compression::UNCOMPRESSED, Compression::SNAPPY] {
+                for (width, nullable, page_rows) in [
+                    (64, true, 500),
+                    (64, false, 333),
+                    (3, true, 7),
+                    (1, true, 100),
+                ] {
+                    let (file, values) = write(
+                        7_001,
+                        width,
+                        nullable,
+                        None,
+                        props(version, compression, page_rows),
+                    );
+                    let got = fast(&file, width).unwrap_or_else(|| {
+                        panic!("declined {version:?} {compression:?} width {width}")
+                    });
+                    assert_eq!(got, reference(&file));
+                    assert_eq!(got, values);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn declines_nulls_dictionaries_and_the_wrong_width() {
+        let p = || props(WriterVersion::PARQUET_2_0, Compression::UNCOMPRESSED, 500);
+        let (with_null, _) = write(2_000, 8, true, Some(1_234), p());
+        assert!(fast(&with_null, 8).is_none(), "a null list");
+        let (plain, _) = write(2_000, 8, true, None, p());
+        assert!(fast(&plain, 4).is_none(), "lists of 8 read as 4");
+        assert!(fast(&plain, 16).is_none(), "lists of 8 read as 16");
+        let dict = WriterProperties::builder()
+            .set_dictionary_enabled(true)
+            .build();
+        let (dictionary, _) = write(2_000, 8, true, None, dict);
+        assert!(fast(&dictionary, 8).is_none(), "a dictionary-encoded chunk");
+    }
+
+    #[test]
+    fn repetition_runs_are_checked_against_list_starts() {
+        let run = |start, len, value| Run { start, len, value };
+        // Width 4 from level 0: 0 1 1 1 | 0 1 1 1
+        assert!(repetition_run_ok(run(0, 1, 0), 0, 4, 1));
+        assert!(repetition_run_ok(run(1, 3, 1), 0, 4, 1));
+        assert!(
+            !repetition_run_ok(run(1, 4, 1), 0, 4, 1),
+            "runs into the next list's start"
+        );
+        assert!(
+            !repetition_run_ok(run(2, 1, 0), 0, 4, 1),
+            "a list start mid-list"
+        );
+        // A page starting mid-list, at level 6 of the chunk.
+        assert!(repetition_run_ok(run(0, 2, 1), 6, 4, 1));
+        assert!(repetition_run_ok(run(2, 1, 0), 6, 4, 1));
+        assert_eq!(bit_width(1), 1);
+        assert_eq!(bit_width(2), 2);
+        assert_eq!(bit_width(3), 2);
+    }
+}
