@@ -43,7 +43,8 @@ ranked AS (
 ),
 target_keys AS (
   SELECT episode_id, step,
-         row_number() OVER (ORDER BY dataset, split, episode_id, step) - 1 AS target_index
+         CAST(row_number() OVER (ORDER BY dataset, split, episode_id, step) AS BIGINT) - 1
+           AS target_index
   FROM target_frames
 ),
 retrieved AS (

@@ -37,7 +37,9 @@ scored AS (
                               FROM target_frames)) AS m
   FROM prior_frames
 ),
--- Rank by distance; ties broken by the frame key, so the cut is deterministic.
+-- Rank by distance; ties broken by the frame key, so the cut is deterministic. (Ranks and
+-- indices are cast to BIGINT where they meet signed numbers: row_number() is unsigned, and
+-- arithmetic mixing the two runs in DECIMAL.)
 ranked AS (
   SELECT *,
          row_number() OVER (ORDER BY m['distance'], dataset, split, episode_id, step) AS rank,
@@ -46,14 +48,15 @@ ranked AS (
 ),
 target_keys AS (
   SELECT episode_id, step,
-         row_number() OVER (ORDER BY dataset, split, episode_id, step) - 1 AS target_index
+         CAST(row_number() OVER (ORDER BY dataset, split, episode_id, step) AS BIGINT) - 1
+           AS target_index
   FROM target_frames
 ),
 retrieved AS (
   SELECT r.*, t.episode_id AS target_episode_id, t.step AS target_step
   FROM ranked r JOIN target_keys t ON r.m['target'] = t.target_index
   -- rank <= ceil(delta * N), in integers
-  WHERE r.rank * 1000000 <= r.n * {{delta_ppm}} + 999999
+  WHERE CAST(r.rank AS BIGINT) * 1000000 <= r.n * {{delta_ppm}} + 999999
 ),
 rows AS (
   SELECT 'retrieved' AS role, dataset, split, episode_id, step, k_effective,

@@ -35,13 +35,14 @@ ranked AS (
 ),
 target_keys AS (
   SELECT episode_id, step,
-         row_number() OVER (ORDER BY dataset, split, episode_id, step) - 1 AS target_index
+         CAST(row_number() OVER (ORDER BY dataset, split, episode_id, step) AS BIGINT) - 1
+           AS target_index
   FROM target_frames
 ),
 retrieved AS (
   SELECT r.*, t.episode_id AS target_episode_id, t.step AS target_step
   FROM ranked r JOIN target_keys t ON r.m['target'] = t.target_index
-  WHERE r.rank * 1000000 <= r.n * {{delta_ppm}} + 999999
+  WHERE CAST(r.rank AS BIGINT) * 1000000 <= r.n * {{delta_ppm}} + 999999
 ),
 rows AS (
   SELECT 'retrieved' AS role, dataset, split, episode_id, step, k_effective,

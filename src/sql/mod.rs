@@ -872,6 +872,11 @@ mod tests {
             "SELECT count(*) AS n FROM {t}",
             "SELECT dataset, count(*) AS n FROM {t} WHERE model = (SELECT max(model) FROM {t}) GROUP BY dataset",
             "SELECT count(*) AS n FROM {t} WHERE model IN (SELECT 'm1') AND dataset <> 'b'",
+            "SELECT count(*) AS n FROM {t} WHERE (dataset = 'a' OR model = 'm2') AND max_magnitude >= 0.5",
+            "SELECT count(*) AS n FROM {t} WHERE upper(dataset) = 'B' AND model LIKE 'm%'",
+            "SELECT dataset, sum(step) AS s FROM {t} WHERE max_magnitude >= 0.5 AND step > 3 AND model = 'm1' GROUP BY dataset ORDER BY dataset",
+            "SELECT count(*) AS n FROM (SELECT episode_id FROM {t} WHERE step % 2 = 0 LIMIT 7)",
+            "SELECT count(*) AS n FROM {t} WHERE step > 1000000",
         ] {
             let run = |t: &str| {
                 let batches = crate::store::runtime().block_on(query(&ctx, &q.replace("{t}", t))).unwrap();

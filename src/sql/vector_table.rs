@@ -6,8 +6,11 @@
 //! The table behaves as a `ListingTable` over the same folder does: file columns in the
 //! merged schema's order, then the partition columns (`Utf8`); a file lacking a column reads
 //! NULL there; a column whose type differs between files is cast to the merged type. Filters
-//! on partition columns prune whole files; every other filter is left to DataFusion, which
-//! applies it above the scan.
+//! on partition columns prune whole files. Plain filters (no subquery, nothing volatile) are
+//! exact: a partition-only one is decided by the pruning, any other is evaluated on each batch
+//! as it is read, and a batch whose rows all pass goes on as read, not copied (DataFusion's own
+//! filter re-assembles every batch it passes, vectors included). The rest are left to
+//! DataFusion, which applies them above the scan.
 
 use std::sync::Arc;
 
@@ -19,7 +22,7 @@ use arrow::compute::{cast, concat_batches};
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use datafusion::catalog::Session;
 use datafusion::common::stats::{Precision, Statistics};
-use datafusion::common::tree_node::TreeNodeRecursion;
+use datafusion::common::tree_node::{TreeNode, TreeNodeRecursion};
 use datafusion::common::{DFSchema, Result as DfResult};
 use datafusion::datasource::{TableProvider, TableType};
 use datafusion::error::DataFusionError;
@@ -102,6 +105,29 @@ impl VectorTable {
         !refs.is_empty() && refs.iter().all(|c| self.partitions.contains(&c.name))
     }
 
+    /// A partition filter that [`Self::prune`] decides exactly: one value per file, so the
+    /// files it keeps hold only rows that pass.
+    fn is_exact_partition_filter(&self, e: &Expr) -> bool {
+        self.is_partition_filter(e) && Self::is_plain(e)
+    }
+
+    /// A filter the scan can evaluate itself, row by row: no subquery (planned elsewhere) and
+    /// nothing volatile (a partition filter's one value per file would not do for it).
+    fn is_plain(e: &Expr) -> bool {
+        !e.is_volatile()
+            && !e
+                .exists(|x| {
+                    Ok(matches!(
+                        x,
+                        Expr::ScalarSubquery(_)
+                            | Expr::InSubquery(_)
+                            | Expr::Exists(_)
+                            | Expr::OuterReferenceColumn(..)
+                    ))
+                })
+                .unwrap_or(true)
+    }
+
     /// The files whose partition values pass every partition-only filter.
     fn prune(&self, state: &dyn Session, filters: &[Expr]) -> DfResult<Vec<Arc<TableFile>>> {
         let part_schema = Arc::new(Schema::new(
@@ -113,11 +139,16 @@ impl VectorTable {
         let df_schema = DFSchema::try_from(part_schema.as_ref().clone())?;
         // A filter that cannot be planned over the partition values alone (one holding a
         // subquery, say) prunes nothing: DataFusion applies every filter above the scan too.
-        let exprs: Vec<_> = filters
-            .iter()
-            .filter(|e| self.is_partition_filter(e))
-            .filter_map(|e| state.create_physical_expr(e.clone(), &df_schema).ok())
-            .collect();
+        // An exact filter must be decided, so its planning error is the query's.
+        let mut exprs = Vec::new();
+        for e in filters.iter().filter(|e| self.is_partition_filter(e)) {
+            let exact = self.is_exact_partition_filter(e);
+            match state.create_physical_expr(e.clone(), &df_schema) {
+                Ok(p) => exprs.push((p, exact)),
+                Err(err) if exact => return Err(err),
+                Err(_) => {}
+            }
+        }
         let mut kept = Vec::new();
         for f in &self.files {
             let values: Vec<ArrayRef> = f
@@ -127,11 +158,18 @@ impl VectorTable {
                 .collect();
             let row = RecordBatch::try_new(part_schema.clone(), values)?;
             let mut keep = true;
-            for e in &exprs {
-                let Ok(v) = e.evaluate(&row).and_then(|v| v.into_array(1)) else {
-                    continue;
+            for (e, exact) in &exprs {
+                let v = match e.evaluate(&row).and_then(|v| v.into_array(1)) {
+                    Ok(v) => v,
+                    Err(err) if *exact => return Err(err),
+                    Err(_) => continue,
                 };
                 let b = v.as_any().downcast_ref::<arrow::array::BooleanArray>();
+                if b.is_none() && *exact {
+                    return Err(DataFusionError::Plan(format!(
+                        "filter {e} on the partition columns is not boolean"
+                    )));
+                }
                 keep &= b.is_none_or(|b| b.is_valid(0) && b.value(0));
             }
             if keep {
@@ -159,7 +197,9 @@ impl TableProvider for VectorTable {
         Ok(filters
             .iter()
             .map(|e| {
-                if self.is_partition_filter(e) {
+                if Self::is_plain(e) {
+                    TableProviderFilterPushDown::Exact
+                } else if self.is_partition_filter(e) {
                     TableProviderFilterPushDown::Inexact
                 } else {
                     TableProviderFilterPushDown::Unsupported
@@ -184,6 +224,32 @@ impl TableProvider for VectorTable {
         if files.is_empty() {
             return Ok(Arc::new(EmptyExec::new(out_schema)));
         }
+        // The row filters (exact, so DataFusion does not apply them again) read their columns
+        // after the projected ones; they are dropped once the filter has run.
+        let row_filters: Vec<&Expr> = filters
+            .iter()
+            .filter(|e| Self::is_plain(e) && !self.is_partition_filter(e))
+            .collect();
+        let mut read = projected.clone();
+        for e in &row_filters {
+            for c in e.column_refs() {
+                let i = self.schema.index_of(&c.name)?;
+                if !read.contains(&i) {
+                    read.push(i);
+                }
+            }
+        }
+        let read_schema = Arc::new(self.schema.project(&read)?);
+        let predicate =
+            match datafusion::logical_expr::utils::conjunction(row_filters.into_iter().cloned()) {
+                Some(e) => {
+                    Some(state.create_physical_expr(
+                        e,
+                        &DFSchema::try_from(read_schema.as_ref().clone())?,
+                    )?)
+                }
+                None => None,
+            };
         let groups = state.config().target_partitions().clamp(1, files.len());
         let mut grouped: Vec<Vec<Arc<TableFile>>> = vec![Vec::new(); groups];
         for (i, f) in files.into_iter().enumerate() {
@@ -192,10 +258,12 @@ impl TableProvider for VectorTable {
         let scan = Arc::new(Scan {
             table: self.schema.clone(),
             partitions: self.partitions.clone(),
-            projected,
-            schema: out_schema.clone(),
+            projected: read,
+            schema: read_schema,
             store: self.store.clone(),
             batch_size: state.config().batch_size(),
+            predicate,
+            output: out_schema.clone(),
         });
         // What the optimizer needs to choose join sides: rows and the projected columns' bytes
         // per partition, from the footers.
@@ -334,11 +402,45 @@ impl ExecutionPlan for CountedScan {
 struct Scan {
     table: SchemaRef,
     partitions: Vec<String>,
-    /// Table column indices, in output order.
+    /// Table column indices read, in order: the projection's, then the row filter's.
     projected: Vec<usize>,
+    /// The schema of what is read (`projected`).
     schema: SchemaRef,
     store: Arc<dyn ObjectStore>,
     batch_size: usize,
+    /// The exact row filters, over `schema`.
+    predicate: Option<Arc<dyn PhysicalExpr>>,
+    /// The scan's output: `schema`'s first columns, the projection's.
+    output: SchemaRef,
+}
+
+impl Scan {
+    /// `batch` (read, of `schema`) as the scan's output: the rows that pass the predicate, the
+    /// projection's columns.
+    fn finish(&self, batch: RecordBatch) -> DfResult<RecordBatch> {
+        let batch = match &self.predicate {
+            None => batch,
+            Some(p) => {
+                let v = p.evaluate(&batch)?.into_array(batch.num_rows())?;
+                let keep = v
+                    .as_any()
+                    .downcast_ref::<arrow::array::BooleanArray>()
+                    .ok_or_else(|| DataFusionError::Plan(format!("filter {p} is not boolean")))?;
+                // All pass: the batch as read (its vectors not copied).
+                if keep.null_count() == 0 && keep.true_count() == batch.num_rows() {
+                    batch
+                } else {
+                    arrow::compute::filter_record_batch(&batch, keep)?
+                }
+            }
+        };
+        let columns = batch.columns()[..self.output.fields().len()].to_vec();
+        Ok(RecordBatch::try_new_with_options(
+            self.output.clone(),
+            columns,
+            &RecordBatchOptions::new().with_row_count(Some(batch.num_rows())),
+        )?)
+    }
 }
 
 /// One partition of a scan: its files, read row group by row group.
@@ -350,7 +452,7 @@ struct FileGroup {
 
 impl PartitionStream for FileGroup {
     fn schema(&self) -> &SchemaRef {
-        &self.scan.schema
+        &self.scan.output
     }
 
     fn execute(&self, _ctx: Arc<TaskContext>) -> SendableRecordBatchStream {
@@ -360,15 +462,17 @@ impl PartitionStream for FileGroup {
             .flat_map(|f| (0..f.metadata.num_row_groups()).map(move |rg| (f.clone(), rg)))
             .collect();
         let scan = self.scan.clone();
+        let finish = self.scan.clone();
         let stream = futures::stream::iter(units)
             .then(move |(file, rg)| {
                 let scan = scan.clone();
                 async move { scan.row_group(&file, rg).await }
             })
             .map_ok(|batches| futures::stream::iter(batches.into_iter().map(Ok)))
-            .try_flatten();
+            .try_flatten()
+            .and_then(move |batch| std::future::ready(finish.finish(batch)));
         Box::pin(RecordBatchStreamAdapter::new(
-            self.scan.schema.clone(),
+            self.scan.output.clone(),
             stream,
         ))
     }
