@@ -137,9 +137,9 @@ impl VectorTable {
                 .collect::<Vec<_>>(),
         ));
         let df_schema = DFSchema::try_from(part_schema.as_ref().clone())?;
-        // A filter that cannot be planned over the partition values alone (one holding a
-        // subquery, say) prunes nothing: DataFusion applies every filter above the scan too.
-        // An exact filter must be decided, so its planning error is the query's.
+        // An inexact filter that cannot be planned over the partition values alone (one
+        // holding a subquery, say) prunes nothing: DataFusion applies it above the scan too. An
+        // exact one must be decided here, so its planning error is the query's.
         let mut exprs = Vec::new();
         for e in filters.iter().filter(|e| self.is_partition_filter(e)) {
             let exact = self.is_exact_partition_filter(e);
