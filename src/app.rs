@@ -847,12 +847,18 @@ pub struct DisArgs {
     /// Distance between patch origins, pixels.
     #[arg(long)]
     pub stride: Option<usize>,
-    /// Gauss-Newton iterations per patch.
+    /// Gauss-Newton iterations per patch on the coarser levels.
     #[arg(long)]
     pub iterations: Option<usize>,
     /// Variational refinement fixed-point iterations per level (0: off).
     #[arg(long)]
     pub refine_iterations: Option<usize>,
+    /// SOR sweeps per fixed-point iteration of the variational refinement.
+    #[arg(long)]
+    pub sor_iterations: Option<usize>,
+    /// Gauss-Newton iterations per patch on the finest level searched.
+    #[arg(long)]
+    pub finest_iterations: Option<usize>,
 }
 
 impl DisArgs {
@@ -865,6 +871,8 @@ impl DisArgs {
             stride: None,
             iterations: None,
             refine_iterations: None,
+            sor_iterations: None,
+            finest_iterations: None,
         }
     }
 
@@ -875,8 +883,12 @@ impl DisArgs {
         d.patch = self.patch.unwrap_or(d.patch);
         d.stride = self.stride.unwrap_or(d.stride);
         d.iterations = self.iterations.unwrap_or(d.iterations);
+        d.finest_iterations = self.finest_iterations.unwrap_or(d.finest_iterations);
         if let Some(n) = self.refine_iterations {
             d.refinement.fixed_point_iterations = n;
+        }
+        if let Some(n) = self.sor_iterations {
+            d.refinement.sor_iterations = n;
         }
         if d.patch < 2 || d.stride == 0 {
             return Err(AppError::Estimator(format!(

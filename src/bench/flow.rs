@@ -1,7 +1,11 @@
 //! `flowret bench flow`: accuracy and speed of flowret's DIS presets beside OpenCV's DIS presets
 //! (the peer script `opencv_dis.py`), on the same ground-truth pairs resized to the same sizes,
 //! in the same run. Speed is timed on the estimator alone on both sides, on one thread and on
-//! two (two peer processes side by side, since the peer script pins OpenCV to one thread).
+//! two: two peer processes side by side (the peer script pins OpenCV to one thread), and two
+//! flowret workers side by side the same way, each timing every pair itself, their rates
+//! added. (Splitting the few pairs between two threads instead measured the pairs' unequal
+//! costs as much as the estimator: 1.25 - 1.9x the one-thread rate where the two workers make
+//! about 2x.)
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -110,6 +114,31 @@ fn peer_run(
     Ok((epe, rate))
 }
 
+/// Pairs per second of two one-thread workers running side by side, each over every pair: the
+/// peer's two-process measurement, in threads.
+fn side_by_side(
+    dis: &crate::flow::dis::Dis,
+    pairs: &Path,
+    size: (u32, u32),
+    repeat: usize,
+) -> Result<f64, BenchError> {
+    let rates = std::thread::scope(|s| {
+        let workers: Vec<_> = (0..2)
+            .map(|_| s.spawn(|| evaluate(dis, pairs, Some(size), 1, repeat)))
+            .collect();
+        workers
+            .into_iter()
+            .map(|w| match w.join() {
+                Ok(r) => r
+                    .map(|r| r.pairs_per_s)
+                    .map_err(|e| BenchError::Failed(e.to_string())),
+                Err(_) => Err(BenchError::Failed("a flow worker panicked".into())),
+            })
+            .collect::<Result<Vec<f64>, _>>()
+    })?;
+    Ok(rates.iter().sum())
+}
+
 /// Runs the benchmark.
 pub fn run(o: &FlowBenchOptions) -> Result<FlowBenchReport, BenchError> {
     let mut rows = Vec::new();
@@ -124,8 +153,7 @@ pub fn run(o: &FlowBenchOptions) -> Result<FlowBenchReport, BenchError> {
             let dis = preset.dis();
             let one = evaluate(&dis, &o.pairs, Some((w, h)), 1, o.repeat)
                 .map_err(|e| BenchError::Failed(e.to_string()))?;
-            let two = evaluate(&dis, &o.pairs, Some((w, h)), 2, o.repeat)
-                .map_err(|e| BenchError::Failed(e.to_string()))?;
+            let two = side_by_side(&dis, &o.pairs, (w, h), o.repeat)?;
             pairs = one.pairs;
             rows.push(FlowBenchRow {
                 estimator: "flowret DIS".into(),
@@ -134,7 +162,7 @@ pub fn run(o: &FlowBenchOptions) -> Result<FlowBenchReport, BenchError> {
                 height: h,
                 mean_epe: one.mean_epe,
                 pairs_per_s_1_thread: one.pairs_per_s,
-                pairs_per_s_2_threads: two.pairs_per_s,
+                pairs_per_s_2_threads: two,
             });
         }
         if let Some((python, script)) = &o.peer {

@@ -17,8 +17,14 @@ pub const PATCH: usize = 8;
 /// Distance between patch origins: 3 px (overlap 5/8, denser than DIS's default of half a
 /// patch): measured more accurate on every fixture and at every size, for ~20% more time.
 pub const STRIDE: usize = 3;
-/// Gauss-Newton iterations per patch (DIS's default 16).
+/// Gauss-Newton iterations per patch on the coarser levels (DIS's default 16).
 pub const ITERATIONS: usize = 16;
+/// Gauss-Newton iterations per patch on the finest level searched; by default as many as on
+/// the coarser levels. Fewer lowered the EPE on every fixture, size and preset (8: 24 of 24;
+/// README) and, with 8, kept peg world's nut at its speed (median ratio 0.51), but changed the
+/// demo's flows enough that its motion VAE reconstructed held-out episodes at 89% of the
+/// mean-field baseline's error instead of 42%, so the default stays at [`ITERATIONS`].
+pub const FINEST_ITERATIONS: usize = ITERATIONS;
 /// The pyramid stops once the smaller side would drop below this.
 pub const COARSEST_SIDE: usize = 24;
 /// Pyramid level the search stops at by default (0 is full resolution).
@@ -46,8 +52,10 @@ pub struct Dis {
     pub patch: usize,
     /// Distance between patch origins, pixels.
     pub stride: usize,
-    /// Gauss-Newton iterations per patch.
+    /// Gauss-Newton iterations per patch on the coarser levels.
     pub iterations: usize,
+    /// Gauss-Newton iterations per patch on the finest level searched.
+    pub finest_iterations: usize,
     /// Pyramid level the search stops at (0: full resolution); the field is upsampled from it.
     pub finest_level: usize,
     /// Variational refinement after each level (`fixed_point_iterations = 0` turns it off).
@@ -60,6 +68,7 @@ impl Default for Dis {
             patch: PATCH,
             stride: STRIDE,
             iterations: ITERATIONS,
+            finest_iterations: FINEST_ITERATIONS,
             finest_level: FINEST_LEVEL,
             refinement: Refinement::default(),
         }
@@ -284,6 +293,17 @@ impl<'a> Bordered<'a> {
 /// chains in one vector register. The per-patch reductions below are most of DIS's time.
 const LANES: usize = 8;
 
+/// The lanes' total, added in lane order (the arithmetic of `Iterator::sum`, whose call the
+/// AVX2 copies of the loops did not inline: 4.5% of `default`'s time went to the call).
+#[inline(always)]
+fn lane_total(lanes: [f32; LANES]) -> f32 {
+    let mut total = lanes[0];
+    for x in &lanes[1..] {
+        total += x;
+    }
+    total
+}
+
 /// `K` sums over `i in 0..n` of `term(i)`, accumulated in [`LANES`] interleaved partial sums.
 #[inline(always)]
 #[allow(clippy::needless_range_loop)] // `l` and `k` index the two axes of `acc` and of `t`
@@ -298,7 +318,7 @@ fn lane_sums<const K: usize>(n: usize, term: impl Fn(usize) -> [f32; K]) -> [f32
             }
         }
     }
-    let mut out = acc.map(|a| a.iter().sum::<f32>());
+    let mut out = acc.map(lane_total);
     for i in full..n {
         let t = term(i);
         for k in 0..K {
@@ -471,7 +491,7 @@ impl Bordered<'_> {
                 acc[3][c] += d * d;
             }
         }
-        Some(acc.map(|a| a.iter().sum::<f32>()))
+        Some(acc.map(lane_total))
     }
 }
 
@@ -500,21 +520,28 @@ impl Scratch {
 }
 
 impl Dis {
-    /// One pyramid level: refine `init` (a dense field at this level) by patch search, densify.
+    /// One pyramid level: refine `init` (a dense field at this level) by patch search with
+    /// `iterations` Gauss-Newton steps per patch, densify.
     #[inline(always)]
-    fn level(&self, a: &Gray, b: &Gray, init: &FlowField) -> FlowField {
+    fn level(&self, a: &Gray, b: &Gray, init: &FlowField, iterations: usize) -> FlowField {
         // The default patch gets its own copy with the side a constant, so every per-patch loop
         // has a known trip count and is unrolled and vectorised whole.
         if self.patch.min(a.width).min(a.height) == PATCH {
-            self.level_with::<PATCH>(a, b, init)
+            self.level_with::<PATCH>(a, b, init, iterations)
         } else {
-            self.level_with::<0>(a, b, init)
+            self.level_with::<0>(a, b, init, iterations)
         }
     }
 
     /// [`Dis::level`] for patch side `P`, or for the configured side when `P` is 0.
     #[inline(always)]
-    fn level_with<const P: usize>(&self, a: &Gray, b: &Gray, init: &FlowField) -> FlowField {
+    fn level_with<const P: usize>(
+        &self,
+        a: &Gray,
+        b: &Gray,
+        init: &FlowField,
+        iterations: usize,
+    ) -> FlowField {
         let (w, h) = (a.width, a.height);
         let p = if P > 0 { P } else { self.patch.min(w).min(h) };
         let (gx, gy) = gradients(a);
@@ -564,7 +591,7 @@ impl Dis {
                     let (t, tgx, tgy) = (&s.t[..pp], &s.tgx[..pp], &s.tgy[..pp]);
                     let (mut best, mut best_uv, mut best_step) = (f32::INFINITY, (u0, v0), 0);
                     let mut unevaluated = false;
-                    for step in 0..self.iterations {
+                    for step in 0..iterations {
                         // (An `if`, not `bool::then`: a closure there is not inlined into the
                         // AVX2 copy of this loop.)
                         let fused = if P == LANES && step > 0 {
@@ -594,7 +621,7 @@ impl Dis {
                         if du * du + dv * dv < CONVERGED_STEP2 {
                             break;
                         }
-                        unevaluated = step + 1 == self.iterations;
+                        unevaluated = step + 1 == iterations;
                     }
                     // The loop may end on a step it has not scored yet.
                     let mut at_end = false;
@@ -649,12 +676,19 @@ impl Dis {
     }
 
     /// Patch search of one level with the code compiled for `isa`.
-    fn search(&self, isa: Isa, a: &Gray, b: &Gray, init: &FlowField) -> FlowField {
+    fn search(
+        &self,
+        isa: Isa,
+        a: &Gray,
+        b: &Gray,
+        init: &FlowField,
+        iterations: usize,
+    ) -> FlowField {
         match isa {
-            Isa::Baseline => self.level(a, b, init),
+            Isa::Baseline => self.level(a, b, init, iterations),
             // SAFETY: `Isa::Avx2` is only chosen where the CPU has AVX2 and FMA.
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => unsafe { self.level_avx2(a, b, init) },
+            Isa::Avx2 => unsafe { self.level_avx2(a, b, init, iterations) },
         }
     }
 
@@ -674,8 +708,8 @@ impl Dis {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     #[inline(never)]
-    fn level_avx2(&self, a: &Gray, b: &Gray, init: &FlowField) -> FlowField {
-        self.level(a, b, init)
+    fn level_avx2(&self, a: &Gray, b: &Gray, init: &FlowField, iterations: usize) -> FlowField {
+        self.level(a, b, init, iterations)
     }
 
     /// [`Refinement::refine`] compiled for AVX2 + FMA.
@@ -703,11 +737,16 @@ impl Dis {
         let finest = self.finest_level.min(pa.len() - 1);
         let top = pa.last().expect("level");
         let mut flow = FlowField::zeros(top.width, top.height);
-        for (la, lb) in pa.iter().zip(&pb).skip(finest).rev() {
+        for (level, (la, lb)) in pa.iter().zip(&pb).enumerate().skip(finest).rev() {
             if flow.width != la.width || flow.height != la.height {
                 flow = flow.resized(la.width, la.height);
             }
-            flow = self.search(isa, la, lb, &flow);
+            let iterations = if level == finest {
+                self.finest_iterations
+            } else {
+                self.iterations
+            };
+            flow = self.search(isa, la, lb, &flow, iterations);
             self.refine(isa, la, lb, &mut flow);
         }
         if finest > 0 {

@@ -217,13 +217,21 @@ impl Gray {
     pub fn half(&self) -> Gray {
         let (w, h) = (self.width.div_ceil(2), self.height.div_ceil(2));
         let mut data = Vec::with_capacity(w * h);
+        // Whole rows and pairs of columns, the odd last column apart, so the loop vectorises
+        // (per-pixel `at` calls with clamped indices did not: 10% of the `fast` preset's time).
+        let pairs = self.width / 2;
         for y in 0..h {
-            for x in 0..w {
-                let (x0, y0) = (2 * x, 2 * y);
-                let (x1, y1) = ((x0 + 1).min(self.width - 1), (y0 + 1).min(self.height - 1));
-                data.push(
-                    0.25 * (self.at(x0, y0) + self.at(x1, y0) + self.at(x0, y1) + self.at(x1, y1)),
-                );
+            let (y0, y1) = (2 * y, (2 * y + 1).min(self.height - 1));
+            let top = &self.data[y0 * self.width..(y0 + 1) * self.width];
+            let bottom = &self.data[y1 * self.width..(y1 + 1) * self.width];
+            data.extend(
+                top.chunks_exact(2)
+                    .zip(bottom.chunks_exact(2))
+                    .map(|(t, b)| 0.25 * (t[0] + t[1] + b[0] + b[1])),
+            );
+            if w > pairs {
+                let x = self.width - 1;
+                data.push(0.25 * (top[x] + top[x] + bottom[x] + bottom[x]));
             }
         }
         Gray {
@@ -271,4 +279,35 @@ pub trait FlowEstimator: Sync {
     fn config(&self) -> String;
     /// Flow from `a` to `b` (same size), in pixels of that size.
     fn estimate(&self, a: &Gray, b: &Gray) -> FlowField;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn half_averages_each_2x2_block_and_clamps_odd_edges() {
+        for (w, h) in [(5usize, 3usize), (4, 4), (1, 1), (6, 1), (1, 7)] {
+            let img = Gray {
+                width: w,
+                height: h,
+                data: (0..w * h).map(|i| (i * 37 % 101) as f32 * 0.5).collect(),
+            };
+            let half = img.half();
+            assert_eq!((half.width, half.height), (w.div_ceil(2), h.div_ceil(2)));
+            for y in 0..half.height {
+                for x in 0..half.width {
+                    let (x0, y0) = (2 * x, 2 * y);
+                    let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
+                    let want =
+                        0.25 * (img.at(x0, y0) + img.at(x1, y0) + img.at(x0, y1) + img.at(x1, y1));
+                    assert_eq!(
+                        half.at(x, y).to_bits(),
+                        want.to_bits(),
+                        "{w}x{h} at ({x}, {y})"
+                    );
+                }
+            }
+        }
+    }
 }
