@@ -20,21 +20,34 @@ WHERE fl.max_magnitude >= CAST({{min_flow}} AS REAL);
 CREATE VIEW target_frames AS SELECT * FROM proprio WHERE dataset = {{target}};
 CREATE VIEW prior_frames AS SELECT * FROM proprio WHERE dataset IN ({{priors}});
 
+-- Score every prior frame once (a table: the cut, the threshold and the ranking all read it).
+CREATE TABLE scored AS
+SELECT dataset, split, episode_id, step, k_effective,
+       nearest_l2_match(z, (SELECT array_agg(z ORDER BY dataset, split, episode_id, step)
+                            FROM target_frames)) AS m
+FROM prior_frames;
+
 WITH
-scored AS (
-  SELECT dataset, split, episode_id, step, k_effective,
-         nearest_l2_match(z, (SELECT array_agg(z ORDER BY dataset, split, episode_id, step)
-                              FROM target_frames)) AS m
-  FROM prior_frames
+-- N, and how many are kept: ceil(delta * N), in integers.
+cut AS (
+  SELECT count(*) AS n, (count(*) * {{delta_ppm}} + 999999) / 1000000 AS kept FROM scored
 ),
+-- The paper's threshold eta: the kept-th smallest distance (an exact selection in linear time).
+threshold AS (
+  SELECT kth_smallest(m['distance'], (SELECT kept FROM cut)) AS eta FROM scored
+),
+-- Rank the frames at or under eta by distance, ties broken by the frame key, so the cut is
+-- deterministic; no farther frame can rank before them, so only these need sorting. (Ranks
+-- and indices are cast to BIGINT where they meet signed numbers: row_number() is unsigned,
+-- and arithmetic mixing the two runs in DECIMAL.)
 ranked AS (
   SELECT *,
-         row_number() OVER (ORDER BY m['distance'], dataset, split, episode_id, step) AS rank,
-         count(*) OVER () AS n
+         row_number() OVER (ORDER BY m['distance'], dataset, split, episode_id, step) AS rank
   FROM scored
+  WHERE m['distance'] <= (SELECT eta FROM threshold)
 ),
 target_keys AS (
-  SELECT episode_id, step,
+  SELECT dataset, split, episode_id, step, k_effective,
          CAST(row_number() OVER (ORDER BY dataset, split, episode_id, step) AS BIGINT) - 1
            AS target_index
   FROM target_frames
@@ -42,22 +55,28 @@ target_keys AS (
 retrieved AS (
   SELECT r.*, t.episode_id AS target_episode_id, t.step AS target_step
   FROM ranked r JOIN target_keys t ON r.m['target'] = t.target_index
-  WHERE CAST(r.rank AS BIGINT) * 1000000 <= r.n * {{delta_ppm}} + 999999
+  -- ties at eta beyond the cut are dropped by rank
+  WHERE CAST(r.rank AS BIGINT) <= (SELECT kept FROM cut)
 ),
+-- Every row with its place in the manifest: targets first in key order, then by rank (one
+-- number to sort on, rather than the role and the key's strings).
 rows AS (
   SELECT 'retrieved' AS role, dataset, split, episode_id, step, k_effective,
-         m['distance'] AS distance, rank, target_episode_id, target_step, n
+         m['distance'] AS distance, rank, target_episode_id, target_step,
+         1 AS role_order, CAST(rank AS BIGINT) AS position
   FROM retrieved
   UNION ALL
-  SELECT 'target', dataset, split, episode_id, step, k_effective, NULL, NULL, NULL, NULL, NULL
-  FROM target_frames
+  SELECT 'target', dataset, split, episode_id, step, k_effective,
+         NULL, NULL, NULL, NULL, 0, target_index
+  FROM target_keys
 )
+-- Join back to frames: the episode length (for padding action chunks) and proof the frame exists.
 SELECT {{run}} AS run, {{method}} AS method, x.role, x.dataset, x.split, x.episode_id, x.step,
        x.step + x.k_effective AS window_end, f.episode_len, x.distance, x.rank,
        x.target_episode_id, x.target_step,
-       x.n AS n_prior  -- N, for the summary (not a manifest column)
+       (SELECT n FROM cut) AS n_prior  -- N, for the summary (not a manifest column)
 FROM rows x
 JOIN frames f
   ON f.dataset = x.dataset AND f.split = x.split AND f.episode_id = x.episode_id
  AND f.step = x.step
-ORDER BY x.role DESC, x.rank, x.dataset, x.split, x.episode_id, x.step;
+ORDER BY x.role_order, x.position;

@@ -462,3 +462,140 @@ fn behavior_retrieval_keeps_the_prior_frames_above_the_normalised_score_cut() {
         "{msg}"
     );
 }
+
+/// The whole-ranking formulation the pipeline replaced (every prior frame sorted, the cut from
+/// a count window): the oracle for the threshold-first pipeline.
+const RANK_EVERY_FRAME_SQL: &str = "
+CREATE VIEW target_frames AS SELECT dataset, split, episode_id, step, k_effective, z FROM embeddings
+WHERE model = {{model}} AND dataset = {{target}} AND max_magnitude >= CAST({{min_flow}} AS REAL);
+CREATE VIEW prior_frames AS SELECT dataset, split, episode_id, step, k_effective, z FROM embeddings
+WHERE model = {{model}} AND dataset IN ({{priors}}) AND max_magnitude >= CAST({{min_flow}} AS REAL);
+WITH
+scored AS (
+  SELECT dataset, split, episode_id, step, k_effective,
+         nearest_l2_match(z, (SELECT array_agg(z ORDER BY dataset, split, episode_id, step)
+                              FROM target_frames)) AS m
+  FROM prior_frames),
+ranked AS (
+  SELECT *, row_number() OVER (ORDER BY m['distance'], dataset, split, episode_id, step) AS rank,
+         count(*) OVER () AS n
+  FROM scored),
+target_keys AS (
+  SELECT episode_id, step,
+         CAST(row_number() OVER (ORDER BY dataset, split, episode_id, step) AS BIGINT) - 1 AS target_index
+  FROM target_frames),
+retrieved AS (
+  SELECT r.*, t.episode_id AS target_episode_id, t.step AS target_step
+  FROM ranked r JOIN target_keys t ON r.m['target'] = t.target_index
+  WHERE CAST(r.rank AS BIGINT) * 1000000 <= r.n * {{delta_ppm}} + 999999),
+rows AS (
+  SELECT 'retrieved' AS role, dataset, split, episode_id, step, k_effective,
+         m['distance'] AS distance, rank, target_episode_id, target_step, n
+  FROM retrieved
+  UNION ALL
+  SELECT 'target', dataset, split, episode_id, step, k_effective, NULL, NULL, NULL, NULL, NULL
+  FROM target_frames)
+SELECT {{run}} AS run, {{method}} AS method, x.role, x.dataset, x.split, x.episode_id, x.step,
+       x.step + x.k_effective AS window_end, f.episode_len, x.distance, x.rank,
+       x.target_episode_id, x.target_step, x.n AS n_prior
+FROM rows x JOIN frames f
+  ON f.dataset = x.dataset AND f.split = x.split AND f.episode_id = x.episode_id AND f.step = x.step
+ORDER BY x.role DESC, x.rank, x.dataset, x.split, x.episode_id, x.step;
+";
+
+/// Copies `from`'s files to `to` (one level of partition folders).
+fn copy_partition(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
+    }
+}
+
+#[test]
+fn ties_at_the_threshold_are_cut_by_the_frame_key_as_a_full_ranking_cuts_them() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = root_with_embeddings(tmp.path());
+    // A twin of the prior dataset: every frame and vector again under the dataset `pri2`, so
+    // every distance is tied with its twin's, the one at the cut included.
+    copy_partition(
+        &root.join("frames/dataset=pri"),
+        &root.join("frames/dataset=pri2"),
+    );
+    let model_dir = std::fs::read_dir(root.join("embeddings"))
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
+    copy_partition(
+        &model_dir.join("dataset=pri"),
+        &model_dir.join("dataset=pri2"),
+    );
+    let n: u64 = scalar(
+        &root,
+        "SELECT count(*) FROM embeddings WHERE dataset IN ('pri', 'pri2')",
+    )
+    .parse()
+    .unwrap();
+    // An odd cut splits a twin pair: delta (in thousandths) chosen so ceil(delta * N) is odd.
+    let (delta, kept) = (300..1000u64)
+        .map(|milli| (milli, (milli * n).div_ceil(1000)))
+        .find(|&(_, kept)| kept % 2 == 1)
+        .unwrap();
+    let delta = format!("{}", delta as f64 / 1000.0);
+    let oracle = tmp.path().join("rank_every_frame.sql");
+    std::fs::write(&oracle, RANK_EVERY_FRAME_SQL).unwrap();
+    for (run, sql) in [("piped", None), ("oracle", Some(&oracle))] {
+        let mut extra = vec![
+            "--prior",
+            "pri2",
+            "--delta",
+            &delta,
+            "--min-flow",
+            "0",
+            "--run",
+            run,
+        ];
+        if let Some(f) = sql {
+            extra.extend_from_slice(&["--sql", f.to_str().unwrap()]);
+        }
+        let r = retrieve(&root, &extra);
+        assert_eq!(r["summary"]["n_prior"], n, "{run}");
+        assert_eq!(r["summary"]["retrieved"], kept, "{run}");
+    }
+    // The same rows in the same order, ranks and distances included.
+    let cols = "role, dataset, split, episode_id, step, window_end, episode_len, distance, rank, \
+                target_episode_id, target_step";
+    let differing = scalar(
+        &root,
+        &format!(
+            "SELECT count(*) FROM (\
+             (SELECT {cols} FROM manifest WHERE run = 'piped' EXCEPT SELECT {cols} FROM manifest WHERE run = 'oracle') \
+             UNION ALL \
+             (SELECT {cols} FROM manifest WHERE run = 'oracle' EXCEPT SELECT {cols} FROM manifest WHERE run = 'piped'))"
+        ),
+    );
+    assert_eq!(differing, "0");
+    let piped = std::fs::read(root.join("retrievals/piped/manifest.parquet")).unwrap();
+    let oracle_rows = sql_csv(
+        &root,
+        "SELECT role, dataset, episode_id, step, rank FROM manifest WHERE run = 'oracle'",
+    );
+    let piped_rows = sql_csv(
+        &root,
+        "SELECT role, dataset, episode_id, step, rank FROM manifest WHERE run = 'piped'",
+    );
+    assert_eq!(piped_rows, oracle_rows, "row order");
+    assert!(!piped.is_empty());
+    // The last frame kept is the `pri` twin of a tied pair; its `pri2` twin is left out.
+    let last = scalar(
+        &root,
+        &format!(
+            "SELECT m.dataset || ' ' || (SELECT count(*) FROM manifest t WHERE t.run = 'piped' \
+             AND t.dataset = 'pri2' AND t.episode_id = m.episode_id AND t.step = m.step) \
+             FROM manifest m WHERE m.run = 'piped' AND m.rank = {kept}"
+        ),
+    );
+    assert_eq!(last, "pri 0");
+}

@@ -190,15 +190,6 @@ pub fn run(o: &RetrieveBenchOptions) -> Result<RetrieveBenchReport, BenchError> 
     let (n, m) = (prior.len() / d, target.len() / d);
     let dir = o.root_dir.join(format!("n{n}-m{m}-d{d}"));
     let model = build_root(&dir, &prior, &target, d)?;
-    let mut kernel_seconds = f64::INFINITY;
-    for _ in 0..o.repeat.max(1) {
-        let t = Instant::now();
-        let set = TargetSet::new(&target, d).map_err(failed)?;
-        let r = kernel::nearest(&prior, &set).map_err(failed)?;
-        std::hint::black_box(r);
-        kernel_seconds = kernel_seconds.min(t.elapsed().as_secs_f64());
-    }
-    drop(prior);
     let options = RetrieveOptions {
         target: "bench_target".into(),
         priors: vec!["bench_prior".into()],
@@ -213,7 +204,15 @@ pub fn run(o: &RetrieveBenchOptions) -> Result<RetrieveBenchReport, BenchError> 
     let mut retrieve_seconds = f64::INFINITY;
     let mut query_seconds = f64::INFINITY;
     let mut retrieved = 0;
+    // The two sides alternate, each keeping its best, so a machine whose speed drifts between
+    // runs (as shared VMs do) slows both alike instead of only the side timed in its slow spell.
+    let mut kernel_seconds = f64::INFINITY;
     for _ in 0..o.repeat.max(1) {
+        let t = Instant::now();
+        let set = TargetSet::new(&target, d).map_err(failed)?;
+        let r = kernel::nearest(&prior, &set).map_err(failed)?;
+        std::hint::black_box(r);
+        kernel_seconds = kernel_seconds.min(t.elapsed().as_secs_f64());
         let _ = std::fs::remove_dir_all(dir.join(layout::RETRIEVALS));
         let _ =
             std::fs::remove_dir_all(dir.join(layout::JOBS).join(crate::stages::retrieve::STAGE));

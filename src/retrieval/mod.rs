@@ -1,6 +1,8 @@
-//! Retrieval: the exact distance kernel ([`kernel`]) and the DataFusion functions that expose
-//! it to SQL ([`udf`]): `nearest_l2`, `l2_distance` and the `knn` table function.
+//! Retrieval: the exact distance kernel ([`kernel`]), the DataFusion functions that expose
+//! it to SQL ([`udf`]): `nearest_l2`, `l2_distance` and the `knn` table function, and the
+//! `kth_smallest` aggregate that finds the top-delta threshold ([`order_stat`]).
 
 pub mod kernel;
+pub mod order_stat;
 pub mod udf;
 pub mod vectors;

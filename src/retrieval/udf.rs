@@ -20,6 +20,9 @@
 //!   equally near prior rows the earlier row of the `prior` query wins: give it an `ORDER BY`
 //!   for results that do not depend on scan order.
 //!
+//! - `kth_smallest(value, k)`: an aggregate, the exact k-th smallest value
+//!   ([`super::order_stat`]), registered here with the rest.
+//!
 //! Vectors are `FixedSizeList<Float32, D>` read in place, or any list of floats (copied).
 //! NULL vectors and mismatched dimensions are errors naming the function and row.
 
@@ -69,6 +72,9 @@ pub fn register_with_pool(ctx: &SessionContext, pool: Option<Arc<rayon::ThreadPo
         ctx.register_udf(ScalarUDF::new_from_impl(VectorOp::new(kind)));
     }
     ctx.register_udtf("knn", Arc::new(KnnFunction { pool }));
+    ctx.register_udaf(datafusion::logical_expr::AggregateUDF::new_from_impl(
+        super::order_stat::KthSmallest::default(),
+    ));
 }
 
 fn is_vector_type(t: &DataType) -> bool {
