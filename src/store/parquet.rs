@@ -1,18 +1,23 @@
 //! How flowret writes Parquet: zstd on numeric and string columns, encoded image bytes stored
 //! as they are (JPEG and PNG do not compress further, and dictionary pages or min/max
 //! statistics over picture bytes only cost time and space), row groups closed at episode
-//! boundaries once they reach [`ROW_GROUP_TARGET_BYTES`].
+//! boundaries once they reach [`ROW_GROUP_TARGET_BYTES`]. A row group's columns are encoded in
+//! parallel on the rayon pool (the bytes are those of arrow-rs's sequential `ArrowWriter`:
+//! each column chunk is encoded alone and the chunks are appended in schema order).
 
 use std::fs::File;
 
 use arrow::datatypes::{DataType, Schema};
 use arrow::record_batch::RecordBatch;
 use bytes::Bytes;
+use parquet::arrow::arrow_writer::{compute_leaves, ArrowColumnChunk, ArrowRowGroupWriterFactory};
 use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, ZstdLevel};
 use parquet::errors::ParquetError;
 use parquet::file::properties::{EnabledStatistics, WriterProperties};
+use parquet::file::writer::SerializedFileWriter;
 use parquet::schema::types::ColumnPath;
+use rayon::prelude::*;
 
 use super::{Root, StagedFile, StoreError};
 
@@ -219,7 +224,10 @@ pub fn write_columns(
 pub struct TableWriter {
     rel: String,
     staged: StagedFile,
-    writer: ArrowWriter<File>,
+    writer: SerializedFileWriter<File>,
+    /// Column writers for each row group, configured as `ArrowWriter` configures its own.
+    columns: ArrowRowGroupWriterFactory,
+    row_groups: usize,
     schema: std::sync::Arc<Schema>,
     rows: u64,
 }
@@ -237,15 +245,21 @@ impl TableWriter {
             path: staged.path().display().to_string(),
             source,
         })?;
-        let writer = ArrowWriter::try_new(file, schema.clone(), Some(writer_properties(schema)))
-            .map_err(|source| WriteError::Parquet {
-                path: rel.to_string(),
-                source,
-            })?;
+        // Through `ArrowWriter`, so the file carries the same properties and embedded Arrow
+        // schema as one it wrote; its lower-level writer then takes the column chunks.
+        let (writer, columns) =
+            ArrowWriter::try_new(file, schema.clone(), Some(writer_properties(schema)))
+                .and_then(|w| w.into_serialized_writer())
+                .map_err(|source| WriteError::Parquet {
+                    path: rel.to_string(),
+                    source,
+                })?;
         Ok(TableWriter {
             rel: rel.to_string(),
             staged,
             writer,
+            columns,
+            row_groups: 0,
             schema: schema.clone(),
             rows: 0,
         })
@@ -261,17 +275,46 @@ impl TableWriter {
         self.schema.clone()
     }
 
-    /// Writes `batch` as (the rest of) one row group and closes it.
+    /// Writes `batch` as one row group and closes it (an empty batch writes nothing).
     pub fn write_row_group(&mut self, batch: &RecordBatch) -> Result<(), WriteError> {
         let err = |source| WriteError::Parquet {
             path: self.rel.clone(),
             source,
         };
-        self.writer.write(batch).map_err(err)?;
-        self.writer.flush().map_err(|source| WriteError::Parquet {
-            path: self.rel.clone(),
-            source,
-        })?;
+        if batch.num_rows() == 0 {
+            // As `ArrowWriter`: an empty batch adds no row group.
+            return Ok(());
+        }
+        let writers = self
+            .columns
+            .create_column_writers(self.row_groups)
+            .map_err(err)?;
+        let mut leaves = Vec::with_capacity(writers.len());
+        for (field, column) in self.schema.fields().iter().zip(batch.columns()) {
+            leaves.extend(compute_leaves(field, column).map_err(err)?);
+        }
+        if leaves.len() != writers.len() {
+            return Err(err(ParquetError::General(format!(
+                "{} leaf columns for {} column writers",
+                leaves.len(),
+                writers.len()
+            ))));
+        }
+        let chunks: Vec<ArrowColumnChunk> = writers
+            .into_par_iter()
+            .zip(leaves)
+            .map(|(mut w, leaf)| {
+                w.write(&leaf)?;
+                w.close()
+            })
+            .collect::<Result<_, ParquetError>>()
+            .map_err(err)?;
+        let mut row_group = self.writer.next_row_group().map_err(err)?;
+        for chunk in chunks {
+            chunk.append_to_row_group(&mut row_group).map_err(err)?;
+        }
+        row_group.close().map_err(err)?;
+        self.row_groups += 1;
         self.rows += batch.num_rows() as u64;
         Ok(())
     }
@@ -282,6 +325,8 @@ impl TableWriter {
             rel,
             staged,
             writer,
+            columns: _,
+            row_groups: _,
             schema: _,
             rows,
         } = self;
@@ -294,5 +339,83 @@ impl TableWriter {
             .unwrap_or(0);
         staged.commit()?;
         Ok((rows, bytes))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use arrow::array::{ArrayRef, FixedSizeListArray, Float32Array, StringArray, UInt32Array};
+    use arrow::datatypes::Field;
+    use std::sync::Arc;
+
+    /// A batch with the column kinds flowret writes: strings (with NULLs), integers, a narrow
+    /// and a wide float vector.
+    fn batch(rows: usize, seed: u32) -> RecordBatch {
+        let item = Arc::new(Field::new_list_field(DataType::Float32, true));
+        let vector = |width: usize| -> ArrayRef {
+            let values: Vec<f32> = (0..rows * width)
+                .map(|i| {
+                    ((i as u32).wrapping_mul(2654435761).wrapping_add(seed) % 1000) as f32 / 7.0
+                })
+                .collect();
+            Arc::new(
+                FixedSizeListArray::try_new(
+                    item.clone(),
+                    width as i32,
+                    Arc::new(Float32Array::from(values)),
+                    None,
+                )
+                .unwrap(),
+            )
+        };
+        let schema = Arc::new(Schema::new(vec![
+            Field::new("episode_id", DataType::Utf8, true),
+            Field::new("step", DataType::UInt32, false),
+            Field::new("z", vector(64).data_type().clone(), false),
+            Field::new("image", vector(WIDE_LIST).data_type().clone(), false),
+        ]));
+        RecordBatch::try_new(
+            schema,
+            vec![
+                Arc::new(StringArray::from_iter((0..rows).map(|i| {
+                    (i % 11 != 3).then(|| format!("ep-{}", (i as u32 + seed) / 17))
+                }))),
+                Arc::new(UInt32Array::from_iter_values(
+                    (0..rows as u32).map(|i| i % 100),
+                )),
+                vector(64),
+                vector(WIDE_LIST),
+            ],
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn parallel_columns_write_the_bytes_arrow_writer_writes() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = Root::open(&dir.path().display().to_string()).unwrap();
+        let groups = [batch(5000, 1), batch(0, 2), batch(1234, 3)];
+        let schema = groups[0].schema();
+        let mut w = TableWriter::create(&root, "t/part-0.parquet", &schema).unwrap();
+        for b in &groups {
+            w.write_row_group(b).unwrap();
+        }
+        assert_eq!(w.commit().unwrap().0, 6234);
+        let ours = root.read("t/part-0.parquet").unwrap().unwrap();
+        let mut reference = Vec::new();
+        let mut aw = ArrowWriter::try_new(
+            &mut reference,
+            schema.clone(),
+            Some(writer_properties(&schema)),
+        )
+        .unwrap();
+        for b in &groups {
+            aw.write(b).unwrap();
+            aw.flush().unwrap();
+        }
+        aw.close().unwrap();
+        assert_eq!(ours.len(), reference.len());
+        assert!(ours[..] == reference[..], "the files differ");
     }
 }
