@@ -633,7 +633,7 @@ impl Scan {
         let array = FixedSizeListArray::try_new(
             item.clone(),
             *width,
-            Arc::new(Float32Array::from(values)),
+            Arc::new(Float32Array::new(values, None)),
             None,
         )?;
         Ok(Some(Arc::new(array)))

@@ -8,8 +8,10 @@
 //! (measured, README "Retrieval kernel and query"). When a column chunk holds no nulls, its
 //! levels say nothing a fixed width does not: every definition level is the maximum and the
 //! repetition levels repeat `0, r, r, ..., r`. This module checks that on the encoded runs
-//! themselves (a run at a time, not a level at a time) and copies the PLAIN-encoded values
-//! straight into one buffer.
+//! themselves (a run at a time, not a level at a time) and gathers the PLAIN-encoded values
+//! into one buffer: in place, in the fetched chunk's own memory, when the caller hands over the
+//! only reference to it (the values move down over the page headers and levels), so a scan
+//! neither allocates nor faults in a second buffer per chunk; into a new one otherwise.
 //!
 //! Anything else (a dictionary, another value encoding, a null anywhere, a list of the wrong
 //! length) returns `Ok(None)`: the caller reads that chunk with arrow-rs, which handles every
@@ -17,6 +19,7 @@
 
 use std::sync::Arc;
 
+use arrow::buffer::{Buffer, ScalarBuffer};
 use bytes::Bytes;
 use parquet::basic::{Encoding, Type as PhysicalType};
 use parquet::column::page::{Page, PageReader};
@@ -104,23 +107,25 @@ pub fn may_decode(descr: &ColumnDescriptor, meta: &ColumnChunkMetaData) -> bool 
 
 /// The values of a column chunk of `rows` lists of exactly `width` non-null f32 each, or
 /// `None` when the chunk is anything else. `chunk` holds the bytes of
-/// `meta.byte_range()`, fetched by the caller.
+/// `meta.byte_range()`, fetched by the caller; when it is the only reference to them (and
+/// the pages are uncompressed), the values are returned in its memory.
 pub fn decode(
     descr: &ColumnDescriptor,
     meta: &ColumnChunkMetaData,
     chunk: Bytes,
     rows: usize,
     width: usize,
-) -> Result<Option<Vec<f32>>, ParquetError> {
+) -> Result<Option<ScalarBuffer<f32>>, ParquetError> {
     if !may_decode(descr, meta) || width == 0 {
         return Ok(None);
     }
     let (max_def, max_rep) = (descr.max_def_level(), descr.max_rep_level());
     let (offset, len) = meta.byte_range();
+    let whole = chunk.clone();
     let reader = Arc::new(FetchedRanges::new(vec![(offset, chunk)], offset + len));
     let mut pages = SerializedPageReader::new(reader, meta, rows, None)?;
     let total = rows * width;
-    let mut values: Vec<f32> = Vec::with_capacity(total);
+    let mut values = Gathered::InChunk(Vec::new());
     // Levels seen so far in the chunk: a page may start anywhere in a list.
     let mut position = 0usize;
     while let Some(page) = pages.get_next_page()? {
@@ -183,14 +188,89 @@ pub fn decode(
         let Some(plain) = buf.get(at..at + num_values * F32_BYTES) else {
             return Ok(None);
         };
-        values.extend(
-            plain
-                .chunks_exact(F32_BYTES)
-                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])),
-        );
+        values.push(&whole, plain, total);
         position += num_values;
     }
-    Ok((position == total).then_some(values))
+    if position != total {
+        return Ok(None);
+    }
+    drop(pages);
+    Ok(Some(values.finish(whole, total)))
+}
+
+/// A chunk's values as its pages are read: where they lie in the chunk (uncompressed pages
+/// are slices of it), or, once a page lies elsewhere (decompressed), copied out.
+enum Gathered {
+    /// `(offset in the chunk, bytes)` of each page's values, in order.
+    InChunk(Vec<(usize, usize)>),
+    Copied(Vec<f32>),
+}
+
+/// Appends little-endian f32s to `out`.
+fn extend_f32(out: &mut Vec<f32>, plain: &[u8]) {
+    out.extend(
+        plain
+            .chunks_exact(F32_BYTES)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])),
+    );
+}
+
+impl Gathered {
+    /// Records a page's values `plain`, found in `chunk` or not.
+    fn push(&mut self, chunk: &Bytes, plain: &[u8], total: usize) {
+        let at = (plain.as_ptr() as usize)
+            .checked_sub(chunk.as_ptr() as usize)
+            .filter(|&at| at + plain.len() <= chunk.len());
+        match (&mut *self, at) {
+            (Gathered::InChunk(pages), Some(at)) => pages.push((at, plain.len())),
+            (Gathered::InChunk(pages), None) => {
+                let mut out = Vec::with_capacity(total);
+                for &(at, len) in pages.iter() {
+                    extend_f32(&mut out, &chunk[at..at + len]);
+                }
+                extend_f32(&mut out, plain);
+                *self = Gathered::Copied(out);
+            }
+            (Gathered::Copied(out), _) => extend_f32(out, plain),
+        }
+    }
+
+    /// The `total` values as one buffer: the pages' values moved down to the start of
+    /// `chunk`'s own memory when nothing else holds it (each page's values start after its
+    /// header and levels, so a move never overwrites values not yet moved), else a copy.
+    fn finish(self, chunk: Bytes, total: usize) -> ScalarBuffer<f32> {
+        let pages = match self {
+            Gathered::Copied(out) => return ScalarBuffer::from(out),
+            Gathered::InChunk(pages) => pages,
+        };
+        let copy = |chunk: &[u8]| {
+            let mut out = Vec::with_capacity(total);
+            for &(at, len) in &pages {
+                extend_f32(&mut out, &chunk[at..at + len]);
+            }
+            ScalarBuffer::from(out)
+        };
+        if cfg!(target_endian = "big") {
+            return copy(&chunk);
+        }
+        let mut bytes = match chunk.try_into_mut() {
+            Ok(bytes) => bytes,
+            Err(shared) => return copy(&shared),
+        };
+        let mut to = 0;
+        for &(at, len) in &pages {
+            bytes.copy_within(at..at + len, to);
+            to += len;
+        }
+        bytes.truncate(to);
+        let buffer = Buffer::from(bytes.freeze());
+        if buffer.as_ptr().align_offset(std::mem::align_of::<f32>()) != 0 {
+            let mut out = Vec::with_capacity(total);
+            extend_f32(&mut out, buffer.as_slice());
+            return ScalarBuffer::from(out);
+        }
+        ScalarBuffer::new(buffer, 0, total)
+    }
 }
 
 /// The level section of a data page at `*at`, `len` bytes (v2 pages give it in their header)
@@ -362,7 +442,7 @@ mod tests {
             let (start, len) = col.byte_range();
             let chunk = file.slice(start as usize..(start + len) as usize);
             let v = decode(&descr, col, chunk, rg.num_rows() as usize, width).unwrap()?;
-            all.extend(v);
+            all.extend_from_slice(&v);
         }
         Some(all)
     }
@@ -395,6 +475,37 @@ mod tests {
             .set_write_batch_size(page_rows.min(1024))
             .set_max_row_group_row_count(Some(3_000))
             .build()
+    }
+
+    #[test]
+    fn gathers_the_values_in_the_chunks_own_memory_when_it_owns_it() {
+        for version in [WriterVersion::PARQUET_1_0, WriterVersion::PARQUET_2_0] {
+            for compression in [Compression::UNCOMPRESSED, Compression::SNAPPY] {
+                let (file, _) = write(7_001, 64, false, None, props(version, compression, 333));
+                let builder = ParquetRecordBatchReaderBuilder::try_new(file.clone()).unwrap();
+                let meta = builder.metadata().clone();
+                let descr = meta.file_metadata().schema_descr().column(0);
+                let mut all = Vec::new();
+                for rg in meta.row_groups() {
+                    let col = rg.column(0);
+                    let (start, len) = col.byte_range();
+                    // A chunk of its own, as a fetch from the store returns it.
+                    let chunk = Bytes::from(file[start as usize..(start + len) as usize].to_vec());
+                    let at = chunk.as_ptr();
+                    let v = decode(&descr, col, chunk, rg.num_rows() as usize, 64)
+                        .unwrap()
+                        .unwrap();
+                    let in_place = std::ptr::eq(v.as_ptr().cast::<u8>(), at);
+                    assert_eq!(
+                        in_place,
+                        compression == Compression::UNCOMPRESSED,
+                        "{version:?} {compression:?}"
+                    );
+                    all.extend_from_slice(&v);
+                }
+                assert_eq!(all, reference(&file), "{version:?} {compression:?}");
+            }
+        }
     }
 
     #[test]
