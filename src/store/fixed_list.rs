@@ -433,18 +433,32 @@ mod tests {
     /// The fast path's values for every row group of `file`'s first column, concatenated, or
     /// `None` if any row group declined.
     fn fast(file: &Bytes, width: usize) -> Option<Vec<f32>> {
+        fast_chunks(file, width, false).map(|(values, _)| values)
+    }
+
+    /// [`fast`], each chunk handed over as a slice of `file` or (`own`) as a buffer of its own,
+    /// as a fetch from the store returns it; also whether each chunk's values came back in the
+    /// chunk's own memory.
+    fn fast_chunks(file: &Bytes, width: usize, own: bool) -> Option<(Vec<f32>, Vec<bool>)> {
         let builder = ParquetRecordBatchReaderBuilder::try_new(file.clone()).unwrap();
         let meta = builder.metadata().clone();
         let descr = meta.file_metadata().schema_descr().column(0);
-        let mut all = Vec::new();
+        let (mut all, mut in_place) = (Vec::new(), Vec::new());
         for rg in meta.row_groups() {
             let col = rg.column(0);
             let (start, len) = col.byte_range();
-            let chunk = file.slice(start as usize..(start + len) as usize);
+            let range = start as usize..(start + len) as usize;
+            let chunk = if own {
+                Bytes::from(file[range].to_vec())
+            } else {
+                file.slice(range)
+            };
+            let at = chunk.as_ptr();
             let v = decode(&descr, col, chunk, rg.num_rows() as usize, width).unwrap()?;
+            in_place.push(std::ptr::eq(v.as_ptr().cast::<u8>(), at));
             all.extend_from_slice(&v);
         }
-        Some(all)
+        Some((all, in_place))
     }
 
     /// arrow-rs's own reading of the column, flattened.
@@ -482,28 +496,18 @@ mod tests {
         for version in [WriterVersion::PARQUET_1_0, WriterVersion::PARQUET_2_0] {
             for compression in [Compression::UNCOMPRESSED, Compression::SNAPPY] {
                 let (file, _) = write(7_001, 64, false, None, props(version, compression, 333));
-                let builder = ParquetRecordBatchReaderBuilder::try_new(file.clone()).unwrap();
-                let meta = builder.metadata().clone();
-                let descr = meta.file_metadata().schema_descr().column(0);
-                let mut all = Vec::new();
-                for rg in meta.row_groups() {
-                    let col = rg.column(0);
-                    let (start, len) = col.byte_range();
-                    // A chunk of its own, as a fetch from the store returns it.
-                    let chunk = Bytes::from(file[start as usize..(start + len) as usize].to_vec());
-                    let at = chunk.as_ptr();
-                    let v = decode(&descr, col, chunk, rg.num_rows() as usize, 64)
-                        .unwrap()
-                        .unwrap();
-                    let in_place = std::ptr::eq(v.as_ptr().cast::<u8>(), at);
-                    assert_eq!(
-                        in_place,
-                        compression == Compression::UNCOMPRESSED,
-                        "{version:?} {compression:?}"
-                    );
-                    all.extend_from_slice(&v);
-                }
-                assert_eq!(all, reference(&file), "{version:?} {compression:?}");
+                let (values, in_place) = fast_chunks(&file, 64, true).unwrap();
+                assert_eq!(values, reference(&file), "{version:?} {compression:?}");
+                // Uncompressed pages are slices of the chunk, so their values move within it;
+                // decompressed ones are copied out.
+                let want = compression == Compression::UNCOMPRESSED;
+                assert!(
+                    in_place.iter().all(|&p| p == want),
+                    "{version:?} {compression:?}: {in_place:?}"
+                );
+                // A chunk the caller still shares is never written to.
+                let (_, in_place) = fast_chunks(&file, 64, false).unwrap();
+                assert!(in_place.iter().all(|&p| !p));
             }
         }
     }
