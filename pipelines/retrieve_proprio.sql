@@ -27,6 +27,12 @@ SELECT dataset, split, episode_id, step, k_effective,
                             FROM target_frames)) AS m
 FROM prior_frames;
 
+-- The joins below are written with the small table first, the side DataFusion builds its hash
+-- table from (the target keys, the episodes), so the ranked rows stream past it in order; the
+-- planner's row estimates for `ranked` are far too low, and by them it would build from the
+-- ranked rows instead (measured: 5x the join's time, the output gathered out of order).
+SET datafusion.optimizer.join_reordering = false;
+
 WITH
 -- N, and how many are kept: ceil(delta * N), in integers.
 cut AS (
@@ -54,7 +60,7 @@ target_keys AS (
 ),
 retrieved AS (
   SELECT r.*, t.episode_id AS target_episode_id, t.step AS target_step
-  FROM ranked r JOIN target_keys t ON r.m['target'] = t.target_index
+  FROM target_keys t JOIN ranked r ON r.m['target'] = t.target_index
   -- ties at eta beyond the cut are dropped by rank
   WHERE CAST(r.rank AS BIGINT) <= (SELECT kept FROM cut)
 ),
@@ -70,13 +76,17 @@ rows AS (
          NULL, NULL, NULL, NULL, 0, target_index
   FROM target_keys
 )
--- Join back to frames: the episode length (for padding action chunks) and proof the frame exists.
+-- Join back to the ingested episodes: the episode length (for padding action chunks) and
+-- proof the frame exists (its step lies inside an ingested episode). `episodes` has one row per
+-- episode where `frames` has one per frame: the same answer from a hundredth of the keys. An
+-- outer join, so a frame no episode holds keeps its row with no length, and flowret refuses
+-- the manifest naming it rather than dropping the frame unseen.
 SELECT {{run}} AS run, {{method}} AS method, x.role, x.dataset, x.split, x.episode_id, x.step,
-       x.step + x.k_effective AS window_end, f.episode_len, x.distance, x.rank,
+       x.step + x.k_effective AS window_end, e.num_steps AS episode_len, x.distance, x.rank,
        x.target_episode_id, x.target_step,
        (SELECT n FROM cut) AS n_prior  -- N, for the summary (not a manifest column)
-FROM rows x
-JOIN frames f
-  ON f.dataset = x.dataset AND f.split = x.split AND f.episode_id = x.episode_id
- AND f.step = x.step
+FROM episodes e
+RIGHT JOIN rows x
+  ON e.dataset = x.dataset AND e.split = x.split AND e.episode_id = x.episode_id
+ AND x.step < e.num_steps
 ORDER BY x.role_order, x.position;

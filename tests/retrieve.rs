@@ -356,6 +356,35 @@ fn bad_requests_name_what_is_wrong_and_write_nothing() {
                 .next()
                 .is_none()
     );
+    // Frames whose episodes are gone from `episodes` (one of its files deleted): with every
+    // prior frame kept, some are among them, and the run fails naming one instead of
+    // writing a manifest without them.
+    let episodes = root.join("episodes/dataset=pri");
+    let first = std::fs::read_dir(&episodes)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .min()
+        .unwrap();
+    std::fs::remove_file(&first).unwrap();
+    fails(
+        &[
+            "retrieve",
+            "--root",
+            r,
+            "--target",
+            "tgt",
+            "--prior",
+            "pri",
+            "--delta",
+            "1",
+            "--on-error",
+            "fail",
+            "--run",
+            "orphans",
+        ],
+        "no episode in the root's `episodes` table holds this frame",
+    );
+    assert!(!root.join("retrievals/orphans/manifest.parquet").exists());
 }
 
 #[test]
@@ -516,12 +545,14 @@ fn copy_partition(from: &Path, to: &Path) {
 fn ties_at_the_threshold_are_cut_by_the_frame_key_as_a_full_ranking_cuts_them() {
     let tmp = tempfile::tempdir().unwrap();
     let root = root_with_embeddings(tmp.path());
-    // A twin of the prior dataset: every frame and vector again under the dataset `pri2`, so
-    // every distance is tied with its twin's, the one at the cut included.
-    copy_partition(
-        &root.join("frames/dataset=pri"),
-        &root.join("frames/dataset=pri2"),
-    );
+    // A twin of the prior dataset: every episode, frame and vector again under the dataset
+    // `pri2`, so every distance is tied with its twin's, the one at the cut included.
+    for table in ["frames", "episodes"] {
+        copy_partition(
+            &root.join(format!("{table}/dataset=pri")),
+            &root.join(format!("{table}/dataset=pri2")),
+        );
+    }
     let model_dir = std::fs::read_dir(root.join("embeddings"))
         .unwrap()
         .next()

@@ -1,18 +1,20 @@
 //! `flowret bench retrieve`: the query overhead of a whole `flowret retrieve` run (job engine,
-//! SQL planning, the scalar UDF's kernel pass, the window ranking, the join back to `frames`,
-//! writing the manifest and summary) over the bare kernel on the same vectors.
+//! SQL planning, the scalar UDF's kernel pass, the window ranking, the join back to the
+//! ingested episodes, writing the manifest and summary) over the bare kernel on the same
+//! vectors.
 //!
-//! The root is synthetic but real in form: `frames` (key columns and `episode_len`) and
-//! `embeddings` Parquet files as the stages write them, with the random vectors of
-//! `flowret bench knn` (the FAISS peer's data) as `z`, under a model whose weights are a real
-//! (untrained) VAE so the run resolves it like any other.
+//! The root is synthetic but real in form: `frames` (key columns and `episode_len`),
+//! `episodes` and `embeddings` Parquet files as the stages write them, with the random vectors
+//! of `flowret bench knn` (the FAISS peer's data) as `z`, under a model whose weights are a
+//! real (untrained) VAE so the run resolves it like any other.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
 use arrow::array::{
-    ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, RecordBatch, StringArray, UInt32Array,
+    ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, RecordBatch, StringArray,
+    UInt32Array, UInt64Array,
 };
 use arrow::datatypes::{DataType, Field, Schema};
 use serde::Serialize;
@@ -31,6 +33,8 @@ const EPISODE_STEPS: usize = 100;
 /// Rows per embeddings (and frames) file: units of the size the embed stage writes for a
 /// typical shard.
 const FILE_ROWS: usize = 100_000;
+// Files hold whole episodes, so each file's `episodes` rows are those that start in it.
+const _: () = assert!(FILE_ROWS.is_multiple_of(EPISODE_STEPS));
 
 /// What to measure.
 #[derive(Debug, Clone)]
@@ -122,6 +126,40 @@ fn write_dataset(
         .map_err(failed)?;
         w.write_row_group(&frames).map_err(failed)?;
         w.commit().map_err(failed)?;
+        // Episodes: one row per episode that starts in this file (files hold whole episodes).
+        let first_steps: Vec<usize> = idx.clone().step_by(EPISODE_STEPS).collect();
+        let episodes_schema = Arc::new(Schema::new_with_metadata(
+            schema::episode_key_fields(),
+            schema::table_metadata(layout::EPISODES),
+        ));
+        let source = format!("{dataset}-{unit_name}.synthetic");
+        let episodes = RecordBatch::try_new(
+            episodes_schema.clone(),
+            vec![
+                strings(first_steps.iter().map(|_| "train".to_string())),
+                strings(first_steps.iter().map(|&i| episode(i))),
+                strings(first_steps.iter().map(|_| source.clone())),
+                Arc::new(UInt64Array::from_iter_values(
+                    first_steps.iter().map(|&i| (i / EPISODE_STEPS) as u64),
+                )),
+                Arc::new(UInt64Array::from_iter_values(first_steps.iter().map(|_| 0))),
+                Arc::new(UInt32Array::from_iter_values(
+                    first_steps.iter().map(|&i| len(i)),
+                )),
+                Arc::new(StringArray::new_null(first_steps.len())),
+                strings(first_steps.iter().map(|_| "bench".to_string())),
+                Arc::new(Float32Array::new_null(first_steps.len())),
+            ],
+        )
+        .map_err(failed)?;
+        let mut w = TableWriter::create(
+            root,
+            &layout::table_part(layout::EPISODES, dataset, &unit_name),
+            &episodes_schema,
+        )
+        .map_err(failed)?;
+        w.write_row_group(&episodes).map_err(failed)?;
+        w.commit().map_err(failed)?;
         let emb_schema = Arc::new(Schema::new_with_metadata(
             schema::embedding_fields(d),
             schema::table_metadata(layout::EMBEDDINGS),
@@ -167,7 +205,8 @@ fn write_dataset(
 
 /// Builds the synthetic root in `dir` once (an unfinished one is rebuilt); returns its model id.
 fn build_root(dir: &Path, prior: &[f32], target: &[f32], d: usize) -> Result<String, BenchError> {
-    let done = dir.join("_bench_root_complete");
+    // Named for the root's layout: a root of an older layout (without `episodes`) is rebuilt.
+    let done = dir.join("_bench_root_complete_v2");
     let vae = crate::model::vae::Vae::new(super::vae::config(64, d), 0).map_err(failed)?;
     let model = crate::model::store::model_id(&vae).map_err(failed)?;
     if done.exists() {

@@ -563,7 +563,19 @@ impl RetrieveStage {
                     let c = arrow::compute::cast(c, f.data_type())
                         .map_err(|e| format!("{}: column {name:?}: {e}", self.sql_source))?;
                     if !f.is_nullable() && c.null_count() > 0 {
-                        return Err(format!("{}: column {name:?} has NULLs", self.sql_source));
+                        let row = (0..rows).find(|&i| c.is_null(i)).unwrap_or(0);
+                        // The built-in files join the episodes outside-in, so a frame that no
+                        // ingested episode holds reaches here with no length.
+                        let hint = if name == "episode_len" {
+                            ": no episode in the root's `episodes` table holds this frame"
+                        } else {
+                            ""
+                        };
+                        return Err(format!(
+                            "{}: column {name:?} is NULL in row {row} ({}){hint}",
+                            self.sql_source,
+                            frame_key_at(&all, row)
+                        ));
                     }
                     c
                 }
@@ -628,6 +640,23 @@ impl RetrieveStage {
 
 /// The largest value of the result's optional `n_prior` column (`None` when it has none or
 /// only NULLs).
+/// Row `row`'s frame key (`dataset/split/episode_id step N`), as far as `batch` has its columns.
+fn frame_key_at(batch: &RecordBatch, row: usize) -> String {
+    let text = |name: &str| {
+        batch
+            .column_by_name(name)
+            .and_then(|c| arrow::util::display::array_value_to_string(c, row).ok())
+            .unwrap_or_else(|| "?".into())
+    };
+    format!(
+        "{}/{}/{} step {}",
+        text("dataset"),
+        text("split"),
+        text("episode_id"),
+        text("step")
+    )
+}
+
 fn reported_n_prior(batches: &[RecordBatch]) -> Result<Option<u64>, String> {
     let mut n: Option<u64> = None;
     for b in batches {

@@ -172,9 +172,8 @@ pub fn decode(
         let Some(rep) = level_section(&buf, &mut at, levels.map(|l| l.0)) else {
             return Ok(None);
         };
-        let rep_ok = check_levels(rep, bit_width(max_rep), num_values, |run| {
-            repetition_run_ok(run, position, width, max_rep)
-        });
+        let mut shape = ListShape::new(position, width, max_rep);
+        let rep_ok = check_levels(rep, bit_width(max_rep), num_values, |run| shape.accept(run));
         let Some(def) = level_section(&buf, &mut at, levels.map(|l| l.1)) else {
             return Ok(None);
         };
@@ -295,33 +294,59 @@ fn bit_width(max: i16) -> u8 {
     (16 - (max as u16).leading_zeros()) as u8
 }
 
-/// A run of equal levels: `len` of them from `start` (counted within the page).
+/// A run of equal levels: `len` of them, in the order they come.
 #[derive(Debug, Clone, Copy)]
 struct Run {
-    start: usize,
     len: usize,
     value: i16,
 }
 
-/// Whether a run of repetition levels fits lists of `width` values, the page's first level
-/// being level `page_start` of the chunk: a list starts (level 0) exactly every `width`
-/// levels, every other level continues one (`max_rep`).
-fn repetition_run_ok(run: Run, page_start: usize, width: usize, max_rep: i16) -> bool {
-    let first = page_start + run.start;
-    if run.value == 0 {
-        // Every level of the run starts a list: possible only for one level, or width 1.
-        first.is_multiple_of(width) && (run.len == 1 || width == 1)
-    } else if run.value == max_rep {
-        // No level of the run may be a list's first: the next multiple of `width` from
-        // `first` lies beyond the run.
-        !first.is_multiple_of(width) && first.div_ceil(width) * width >= first + run.len
-    } else {
-        false
+/// Repetition levels checked against lists of `width` values, run after run in page order: a
+/// list starts (level 0) exactly every `width` levels, every other level continues one
+/// (`max_rep`). It tracks where in its list the next level falls rather than dividing each
+/// run's position by `width`: a list of 64 floats is written as eight bit-packed levels and a
+/// run, so the check sees nine runs a row (perf: the level check fell from 15% of a scan's
+/// samples to 10% without the divisions).
+struct ListShape {
+    width: usize,
+    max_rep: i16,
+    /// Index within its list of the next level.
+    phase: usize,
+}
+
+impl ListShape {
+    /// The shape for a page whose first level is level `page_start` of the chunk.
+    fn new(page_start: usize, width: usize, max_rep: i16) -> Self {
+        ListShape {
+            width,
+            max_rep,
+            phase: page_start % width,
+        }
+    }
+
+    /// Whether the next run fits the shape (and moves past it).
+    fn accept(&mut self, run: Run) -> bool {
+        if run.value == 0 {
+            // Every level of the run starts a list: possible only for one level, or width 1.
+            if self.phase != 0 || (run.len != 1 && self.width != 1) {
+                return false;
+            }
+            self.phase = 1 % self.width;
+        } else if run.value == self.max_rep {
+            // Continues the current list, and stays inside it.
+            if self.phase == 0 || self.phase + run.len > self.width {
+                return false;
+            }
+            self.phase = (self.phase + run.len) % self.width;
+        } else {
+            return false;
+        }
+        true
     }
 }
 
-/// Checks the first `count` levels of an RLE / bit-packed hybrid section, run by run: `ok`
-/// sees each RLE run whole, and each bit-packed value as a run of one.
+/// Checks the first `count` levels of an RLE / bit-packed hybrid section, run by run in order:
+/// `ok` sees each RLE run whole, and each bit-packed value as a run of one.
 fn check_levels(data: &[u8], bits: u8, count: usize, mut ok: impl FnMut(Run) -> bool) -> bool {
     let value_bytes = (bits as usize).div_ceil(8);
     let (mut at, mut seen) = (0usize, 0usize);
@@ -342,7 +367,6 @@ fn check_levels(data: &[u8], bits: u8, count: usize, mut ok: impl FnMut(Run) -> 
                 return false;
             }
             if !ok(Run {
-                start: seen,
                 len,
                 value: value as i16,
             }) {
@@ -363,11 +387,7 @@ fn check_levels(data: &[u8], bits: u8, count: usize, mut ok: impl FnMut(Run) -> 
                 let word = packed[bit / 8] as u32
                     | packed.get(bit / 8 + 1).map_or(0, |&b| (b as u32) << 8);
                 let value = ((word >> (bit % 8)) & mask) as i16;
-                if !ok(Run {
-                    start: seen + i,
-                    len: 1,
-                    value,
-                }) {
+                if !ok(Run { len: 1, value }) {
                     return false;
                 }
             }
@@ -556,21 +576,31 @@ mod tests {
 
     #[test]
     fn repetition_runs_are_checked_against_list_starts() {
-        let run = |start, len, value| Run { start, len, value };
-        // Width 4 from level 0: 0 1 1 1 | 0 1 1 1
-        assert!(repetition_run_ok(run(0, 1, 0), 0, 4, 1));
-        assert!(repetition_run_ok(run(1, 3, 1), 0, 4, 1));
+        let run = |len, value| Run { len, value };
+        let accepts = |page_start, runs: &[Run]| {
+            let mut shape = ListShape::new(page_start, 4, 1);
+            runs.iter().all(|&r| shape.accept(r))
+        };
+        // Width 4 from level 0: 0 1 1 1 | 0 1 1 1, as runs and as single levels.
+        assert!(accepts(0, &[run(1, 0), run(3, 1), run(1, 0), run(3, 1)]));
+        assert!(accepts(0, &[run(1, 0), run(1, 1), run(2, 1), run(1, 0)]));
         assert!(
-            !repetition_run_ok(run(1, 4, 1), 0, 4, 1),
+            !accepts(0, &[run(1, 0), run(4, 1)]),
             "runs into the next list's start"
         );
         assert!(
-            !repetition_run_ok(run(2, 1, 0), 0, 4, 1),
+            !accepts(0, &[run(1, 0), run(1, 1), run(1, 0)]),
             "a list start mid-list"
         );
+        assert!(!accepts(0, &[run(2, 0)]), "two list starts in a run");
+        assert!(!accepts(0, &[run(1, 1)]), "no list start at level 0");
+        assert!(!accepts(0, &[run(1, 0), run(1, 2)]), "a level over max_rep");
         // A page starting mid-list, at level 6 of the chunk.
-        assert!(repetition_run_ok(run(0, 2, 1), 6, 4, 1));
-        assert!(repetition_run_ok(run(2, 1, 0), 6, 4, 1));
+        assert!(accepts(6, &[run(2, 1), run(1, 0), run(3, 1)]));
+        assert!(!accepts(6, &[run(1, 0)]));
+        // Width 1: every level starts a list.
+        let mut single = ListShape::new(5, 1, 1);
+        assert!(single.accept(run(7, 0)) && !single.accept(run(1, 1)));
         assert_eq!(bit_width(1), 1);
         assert_eq!(bit_width(2), 2);
         assert_eq!(bit_width(3), 2);
