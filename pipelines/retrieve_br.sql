@@ -63,12 +63,14 @@ rows AS (
   SELECT 'target', dataset, split, episode_id, step, k_effective, NULL, NULL, NULL, NULL, NULL
   FROM target_frames
 )
+-- Join back to the ingested episodes for the episode length, as retrieve_flow.sql does (a
+-- frame no episode holds fails the run).
 SELECT {{run}} AS run, {{method}} AS method, x.role, x.dataset, x.split, x.episode_id, x.step,
-       x.step + x.k_effective AS window_end, f.episode_len, x.distance, x.rank,
+       x.step + x.k_effective AS window_end, e.num_steps AS episode_len, x.distance, x.rank,
        x.target_episode_id, x.target_step,
        x.n AS n_prior  -- N, for the summary (not a manifest column)
-FROM rows x
-JOIN frames f
-  ON f.dataset = x.dataset AND f.split = x.split AND f.episode_id = x.episode_id
- AND f.step = x.step
+FROM episodes e
+RIGHT JOIN rows x
+  ON e.dataset = x.dataset AND e.split = x.split AND e.episode_id = x.episode_id
+ AND x.step < e.num_steps
 ORDER BY x.role DESC, x.rank, x.dataset, x.split, x.episode_id, x.step;
