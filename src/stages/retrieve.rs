@@ -37,6 +37,10 @@ pub const RETRIEVE_OUTPUT_VERSION: u32 = 1;
 pub const RETRIEVE_BATCH_ROWS: usize = 32_768;
 /// Delta is bound in parts per million so `ceil(delta * N)` is exact integer arithmetic.
 pub const DELTA_SCALE: f64 = 1e6;
+/// Manifest columns written without a dictionary: one rank per retrieved row, and distances
+/// in the embedding space, which almost never repeat (see
+/// [`crate::store::parquet::writer_properties_without_dictionary`]).
+pub const MANIFEST_DISTINCT_COLUMNS: &[&str] = &["rank", "distance"];
 /// The paper's small-motion threshold (the research code's 1 px on the largest flow).
 pub const DEFAULT_MIN_FLOW: f32 = 1.0;
 /// The FlowRetrieval SQL.
@@ -711,8 +715,13 @@ impl Stage for RetrieveStage {
         }
         let t = Instant::now();
         let rel = manifest_path(&self.run);
-        let (rows, bytes) = crate::store::parquet::write_batch(&self.root, &rel, &manifest)
-            .map_err(|e| e.to_string())?;
+        let props = crate::store::parquet::writer_properties_without_dictionary(
+            &manifest.schema(),
+            MANIFEST_DISTINCT_COLUMNS,
+        );
+        let (rows, bytes) =
+            crate::store::parquet::write_batch_with(&self.root, &rel, &manifest, props)
+                .map_err(|e| e.to_string())?;
         let mut summary = self.summarize(&manifest, n_prior);
         summary.query_seconds = query_seconds;
         summary.write_seconds = t.elapsed().as_secs_f64();

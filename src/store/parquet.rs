@@ -14,7 +14,7 @@ use parquet::arrow::arrow_writer::{compute_leaves, ArrowColumnChunk, ArrowRowGro
 use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, ZstdLevel};
 use parquet::errors::ParquetError;
-use parquet::file::properties::{EnabledStatistics, WriterProperties};
+use parquet::file::properties::{EnabledStatistics, WriterProperties, WriterPropertiesBuilder};
 use parquet::file::writer::SerializedFileWriter;
 use parquet::schema::types::ColumnPath;
 use rayon::prelude::*;
@@ -112,6 +112,24 @@ pub enum WriteError {
 /// Writer properties for a schema: binary columns (image bytes) and embedding-width float
 /// vectors uncompressed, without dictionary or statistics; everything else zstd.
 pub fn writer_properties(schema: &Schema) -> WriterProperties {
+    properties_builder(schema).build()
+}
+
+/// [`writer_properties`], with no dictionary for the top-level `columns`: for columns whose
+/// values are all or nearly all distinct (a rank, a distance), where a dictionary only grows
+/// until arrow-rs gives it up for plain encoding. Measured on the retrieval bench's 352,000-row
+/// manifest: `distance` took 38.5 ms and 1.46 MB with the dictionary, 16.7 ms and 0.82 MB
+/// without; `rank` 29.9 ms and 651 KB, 21.6 ms and 370 KB.
+pub fn writer_properties_without_dictionary(schema: &Schema, columns: &[&str]) -> WriterProperties {
+    columns
+        .iter()
+        .fold(properties_builder(schema), |b, c| {
+            b.set_column_dictionary_enabled(ColumnPath::new(vec![c.to_string()]), false)
+        })
+        .build()
+}
+
+fn properties_builder(schema: &Schema) -> WriterPropertiesBuilder {
     let mut b = WriterProperties::builder()
         .set_compression(Compression::ZSTD(
             ZstdLevel::try_new(ZSTD_LEVEL).expect("valid zstd level"),
@@ -160,7 +178,7 @@ pub fn writer_properties(schema: &Schema) -> WriterProperties {
                 .set_column_statistics_enabled(col, EnabledStatistics::None);
         }
     }
-    b.build()
+    b
 }
 
 /// Writes `batches` as one Parquet file (one row group) at a local `path`, through a staged
@@ -200,7 +218,17 @@ pub fn write_local_file(
 /// Writes `batch` as a whole file of one row group at `rel` under `root`, visible only once
 /// complete. Returns rows and bytes written.
 pub fn write_batch(root: &Root, rel: &str, batch: &RecordBatch) -> Result<(u64, u64), WriteError> {
-    let mut w = TableWriter::create(root, rel, &batch.schema())?;
+    write_batch_with(root, rel, batch, writer_properties(&batch.schema()))
+}
+
+/// [`write_batch`] with the writer properties `props`.
+pub fn write_batch_with(
+    root: &Root,
+    rel: &str,
+    batch: &RecordBatch,
+    props: WriterProperties,
+) -> Result<(u64, u64), WriteError> {
+    let mut w = TableWriter::create_with(root, rel, &batch.schema(), props)?;
     w.write_row_group(batch)?;
     w.commit()
 }
@@ -240,6 +268,16 @@ impl TableWriter {
         rel: &str,
         schema: &std::sync::Arc<Schema>,
     ) -> Result<Self, WriteError> {
+        Self::create_with(root, rel, schema, writer_properties(schema))
+    }
+
+    /// [`TableWriter::create`] with the writer properties `props`.
+    pub fn create_with(
+        root: &Root,
+        rel: &str,
+        schema: &std::sync::Arc<Schema>,
+        props: WriterProperties,
+    ) -> Result<Self, WriteError> {
         let staged = root.stage(rel)?;
         let file = File::create(staged.path()).map_err(|source| StoreError::Io {
             path: staged.path().display().to_string(),
@@ -247,13 +285,12 @@ impl TableWriter {
         })?;
         // Through `ArrowWriter`, so the file carries the same properties and embedded Arrow
         // schema as one it wrote; its lower-level writer then takes the column chunks.
-        let (writer, columns) =
-            ArrowWriter::try_new(file, schema.clone(), Some(writer_properties(schema)))
-                .and_then(|w| w.into_serialized_writer())
-                .map_err(|source| WriteError::Parquet {
-                    path: rel.to_string(),
-                    source,
-                })?;
+        let (writer, columns) = ArrowWriter::try_new(file, schema.clone(), Some(props))
+            .and_then(|w| w.into_serialized_writer())
+            .map_err(|source| WriteError::Parquet {
+                path: rel.to_string(),
+                source,
+            })?;
         Ok(TableWriter {
             rel: rel.to_string(),
             staged,
@@ -417,5 +454,33 @@ mod tests {
         aw.close().unwrap();
         assert_eq!(ours.len(), reference.len());
         assert!(ours[..] == reference[..], "the files differ");
+    }
+
+    #[test]
+    fn columns_named_distinct_are_written_without_a_dictionary_and_read_back_the_same() {
+        use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+        use parquet::basic::Encoding;
+        let dir = tempfile::tempdir().unwrap();
+        let root = Root::open(&dir.path().display().to_string()).unwrap();
+        let b = batch(3000, 4);
+        let props = writer_properties_without_dictionary(&b.schema(), &["step"]);
+        write_batch_with(&root, "t.parquet", &b, props).unwrap();
+        let bytes = root.read("t.parquet").unwrap().unwrap();
+        let reader = ParquetRecordBatchReaderBuilder::try_new(bytes).unwrap();
+        let dictionary = |leaf: usize| {
+            reader
+                .metadata()
+                .row_group(0)
+                .column(leaf)
+                .encodings()
+                .any(|e| matches!(e, Encoding::RLE_DICTIONARY | Encoding::PLAIN_DICTIONARY))
+        };
+        assert!(dictionary(0), "episode_id keeps its dictionary");
+        assert!(!dictionary(1), "step is written plain");
+        let back: Vec<RecordBatch> = reader.build().unwrap().map(|b| b.unwrap()).collect();
+        assert_eq!(
+            arrow::compute::concat_batches(&b.schema(), &back).unwrap(),
+            b
+        );
     }
 }
