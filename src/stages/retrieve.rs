@@ -568,7 +568,7 @@ impl RetrieveStage {
                         .map_err(|e| format!("{}: column {name:?}: {e}", self.sql_source))?;
                     if !f.is_nullable() && c.null_count() > 0 {
                         let row = (0..rows).find(|&i| c.is_null(i)).unwrap_or(0);
-                        // The built-in files join the episodes outside-in, so a frame that no
+                        // The built-in files outer-join the episodes, so a frame that no
                         // ingested episode holds reaches here with no length.
                         let hint = if name == "episode_len" {
                             ": no episode in the root's `episodes` table holds this frame"
@@ -642,8 +642,6 @@ impl RetrieveStage {
     }
 }
 
-/// The largest value of the result's optional `n_prior` column (`None` when it has none or
-/// only NULLs).
 /// Row `row`'s frame key (`dataset/split/episode_id step N`), as far as `batch` has its columns.
 fn frame_key_at(batch: &RecordBatch, row: usize) -> String {
     let text = |name: &str| {
@@ -661,6 +659,8 @@ fn frame_key_at(batch: &RecordBatch, row: usize) -> String {
     )
 }
 
+/// The largest value of the result's optional `n_prior` column (`None` when it has none or
+/// only NULLs).
 fn reported_n_prior(batches: &[RecordBatch]) -> Result<Option<u64>, String> {
     let mut n: Option<u64> = None;
     for b in batches {
