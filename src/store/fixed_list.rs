@@ -173,7 +173,7 @@ pub fn decode(
             return Ok(None);
         };
         let mut shape = ListShape::new(position, width, max_rep);
-        let rep_ok = check_levels(rep, bit_width(max_rep), num_values, |run| shape.accept(run));
+        let rep_ok = check_repetition(rep, bit_width(max_rep), num_values, &mut shape);
         let Some(def) = level_section(&buf, &mut at, levels.map(|l| l.1)) else {
             return Ok(None);
         };
@@ -348,20 +348,91 @@ impl ListShape {
 /// Checks the first `count` levels of an RLE / bit-packed hybrid section, run by run in order:
 /// `ok` sees each RLE run whole, and each bit-packed value as a run of one.
 fn check_levels(data: &[u8], bits: u8, count: usize, mut ok: impl FnMut(Run) -> bool) -> bool {
-    let value_bytes = (bits as usize).div_ceil(8);
-    let (mut at, mut seen) = (0usize, 0usize);
-    while seen < count {
-        let Some((header, used)) = uleb128(&data[at.min(data.len())..]) else {
+    let mut levels = LevelCursor::new(data, bits, count);
+    while levels.seen < count {
+        if !levels.step(&mut ok) {
+            return false;
+        }
+    }
+    true
+}
+
+/// Checks the first `count` repetition levels of a page against `shape`, as [`check_levels`]
+/// does, but once one list's levels have been checked from a run boundary to a run boundary,
+/// every later list whose encoded bytes are the same is taken whole: the hybrid encoding reads
+/// the same bytes as the same levels wherever they lie, and a list starting where the
+/// remembered one started (at a list's first level) ends the same way. Writers encode each
+/// 64-wide list alike (a bit-packed group and a run), so a page's check becomes a comparison
+/// of a few bytes per row instead of nine runs.
+fn check_repetition(data: &[u8], bits: u8, count: usize, shape: &mut ListShape) -> bool {
+    let mut levels = LevelCursor::new(data, bits, count);
+    // The bytes of one list checked whole, and where the current list began (when it began
+    // on a run boundary).
+    let mut remembered: Option<std::ops::Range<usize>> = None;
+    let mut list_start = (shape.phase == 0).then_some((0usize, 0usize));
+    while levels.seen < count {
+        if let (0, Some(list)) = (shape.phase, &remembered) {
+            let len = list.len();
+            if levels.seen + shape.width <= count
+                && data.get(levels.at..levels.at + len) == data.get(list.clone())
+            {
+                levels.at += len;
+                levels.seen += shape.width;
+                continue;
+            }
+        }
+        if !levels.step(&mut |run| shape.accept(run)) {
+            return false;
+        }
+        if shape.phase == 0 {
+            if let Some((at, seen)) = list_start {
+                if remembered.is_none() && levels.seen - seen == shape.width {
+                    remembered = Some(at..levels.at);
+                }
+            }
+            list_start = Some((levels.at, levels.seen));
+        }
+    }
+    true
+}
+
+/// A position in an RLE / bit-packed hybrid section: `at` bytes read, `seen` levels of the
+/// `count` wanted.
+struct LevelCursor<'a> {
+    data: &'a [u8],
+    bits: u8,
+    count: usize,
+    at: usize,
+    seen: usize,
+}
+
+impl<'a> LevelCursor<'a> {
+    fn new(data: &'a [u8], bits: u8, count: usize) -> Self {
+        LevelCursor {
+            data,
+            bits,
+            count,
+            at: 0,
+            seen: 0,
+        }
+    }
+
+    /// Reads one RLE run or one bit-packed section and checks its levels with `ok`; `false`
+    /// when the section is malformed or `ok` refuses a run.
+    fn step(&mut self, ok: &mut impl FnMut(Run) -> bool) -> bool {
+        let (data, bits, left) = (self.data, self.bits, self.count - self.seen);
+        let Some((header, used)) = uleb128(&data[self.at.min(data.len())..]) else {
             return false;
         };
-        at += used;
+        self.at += used;
         if header & 1 == 0 {
             // RLE: (header >> 1) copies of one value.
-            let len = ((header >> 1) as usize).min(count - seen);
-            let Some(bytes) = data.get(at..at + value_bytes) else {
+            let len = usize::try_from(header >> 1).map_or(left, |n| n.min(left));
+            let value_bytes = (bits as usize).div_ceil(8);
+            let Some(bytes) = data.get(self.at..self.at + value_bytes) else {
                 return false;
             };
-            at += value_bytes;
+            self.at += value_bytes;
             let value = bytes.iter().rev().fold(0i64, |v, &b| (v << 8) | b as i64);
             if len == 0 || value > i16::MAX as i64 {
                 return false;
@@ -372,17 +443,24 @@ fn check_levels(data: &[u8], bits: u8, count: usize, mut ok: impl FnMut(Run) -> 
             }) {
                 return false;
             }
-            seen += len;
+            self.seen += len;
         } else {
             // Bit-packed: (header >> 1) groups of 8 values, `bits` bits each, LSB first.
-            let values = (header >> 1) as usize * 8;
-            let nbytes = values * bits as usize / 8;
-            let Some(packed) = data.get(at..at + nbytes) else {
+            let Some(values) = usize::try_from(header >> 1)
+                .ok()
+                .and_then(|groups| groups.checked_mul(8))
+            else {
                 return false;
             };
-            at += nbytes;
+            let Some(packed) = values
+                .checked_mul(bits as usize)
+                .and_then(|b| data.get(self.at..self.at.checked_add(b / 8)?))
+            else {
+                return false;
+            };
+            self.at += packed.len();
             let mask = (1u32 << bits) - 1;
-            for i in 0..values.min(count - seen) {
+            for i in 0..values.min(left) {
                 let bit = i * bits as usize;
                 let word = packed[bit / 8] as u32
                     | packed.get(bit / 8 + 1).map_or(0, |&b| (b as u32) << 8);
@@ -391,10 +469,10 @@ fn check_levels(data: &[u8], bits: u8, count: usize, mut ok: impl FnMut(Run) -> 
                     return false;
                 }
             }
-            seen += values.min(count - seen);
+            self.seen += values.min(left);
         }
+        true
     }
-    true
 }
 
 /// An unsigned LEB128 varint and the bytes it took, or `None` if it is cut short or too long.
@@ -572,6 +650,51 @@ mod tests {
             .build();
         let (dictionary, _) = write(2_000, 8, true, None, dict);
         assert!(fast(&dictionary, 8).is_none(), "a dictionary-encoded chunk");
+    }
+
+    #[test]
+    fn remembered_lists_accept_and_refuse_what_the_run_by_run_check_does() {
+        // Width 16, one bit per level: each list is a bit-packed group (0 then seven 1s) and a
+        // run of eight 1s, as arrow-rs writes them.
+        let list = [0x03u8, 0xFE, 0x10, 0x01];
+        let lists: Vec<u8> = list.iter().copied().cycle().take(4 * 6).collect();
+        let by_runs = |data: &[u8], count: usize, start: usize| {
+            let mut shape = ListShape::new(start, 16, 1);
+            check_levels(data, 1, count, |run| shape.accept(run))
+        };
+        let remembered = |data: &[u8], count: usize, start: usize| {
+            check_repetition(data, 1, count, &mut ListShape::new(start, 16, 1))
+        };
+        assert!(remembered(&lists, 96, 0));
+        assert!(remembered(&lists, 90, 0), "a page ending mid-list");
+        assert!(
+            !remembered(&lists, 96, 3),
+            "a page that does not start a list"
+        );
+        let mut bad = lists.clone();
+        bad[4 * 4 + 1] = 0xFC; // the fifth list starts two lists
+        assert!(!remembered(&bad, 96, 0));
+        let mut long = lists.clone();
+        long[4 * 2 + 2] = 0x12; // the third list's run runs into the fourth's start
+        assert!(!remembered(&long, 96, 0));
+        // Width 1: a run of zeros is sixteen lists, never one to remember.
+        let runs = [0x20u8, 0x00, 0x20, 0x00];
+        assert!(check_repetition(&runs, 1, 32, &mut ListShape::new(0, 1, 1)));
+        // Every one-byte change anywhere: the same verdict as the run-by-run check.
+        let mut x = 12345u32;
+        for _ in 0..2000 {
+            x = x.wrapping_mul(1664525).wrapping_add(1013904223);
+            let mut data = lists.clone();
+            let at = (x >> 8) as usize % data.len();
+            data[at] = (x >> 20) as u8;
+            let count = 80 + (x as usize % 17);
+            assert_eq!(
+                remembered(&data, count, 0),
+                by_runs(&data, count, 0),
+                "byte {at} = {:#x}, {count} levels",
+                data[at]
+            );
+        }
     }
 
     #[test]
