@@ -25,7 +25,7 @@ use crate::retrieval::kernel::{self, TargetSet};
 use crate::retrieval::vectors;
 use crate::schema;
 use crate::stages::retrieve::{Method, RetrieveOptions, Strategy};
-use crate::store::parquet::TableWriter;
+use crate::store::parquet::write_batch;
 use crate::store::{layout, Root};
 
 /// Frames per synthetic episode.
@@ -118,14 +118,12 @@ fn write_dataset(
             ],
         )
         .map_err(failed)?;
-        let mut w = TableWriter::create(
+        write_batch(
             root,
             &layout::table_part(layout::FRAMES, dataset, &unit_name),
-            &frames_schema,
+            &frames,
         )
         .map_err(failed)?;
-        w.write_row_group(&frames).map_err(failed)?;
-        w.commit().map_err(failed)?;
         // Episodes: one row per episode that starts in this file (files hold whole episodes).
         let first_steps: Vec<usize> = idx.clone().step_by(EPISODE_STEPS).collect();
         let episodes_schema = Arc::new(Schema::new_with_metadata(
@@ -152,14 +150,12 @@ fn write_dataset(
             ],
         )
         .map_err(failed)?;
-        let mut w = TableWriter::create(
+        write_batch(
             root,
             &layout::table_part(layout::EPISODES, dataset, &unit_name),
-            &episodes_schema,
+            &episodes,
         )
         .map_err(failed)?;
-        w.write_row_group(&episodes).map_err(failed)?;
-        w.commit().map_err(failed)?;
         let emb_schema = Arc::new(Schema::new_with_metadata(
             schema::embedding_fields(d),
             schema::table_metadata(layout::EMBEDDINGS),
@@ -191,14 +187,12 @@ fn write_dataset(
             ],
         )
         .map_err(failed)?;
-        let mut w = TableWriter::create(
+        write_batch(
             root,
             &layout::embedding_part(model, dataset, &unit_name),
-            &emb_schema,
+            &emb,
         )
         .map_err(failed)?;
-        w.write_row_group(&emb).map_err(failed)?;
-        w.commit().map_err(failed)?;
     }
     Ok(())
 }
