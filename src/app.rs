@@ -859,6 +859,14 @@ pub struct DisArgs {
     /// Gauss-Newton iterations per patch on the finest level searched.
     #[arg(long)]
     pub finest_iterations: Option<usize>,
+    /// Consecutive Gauss-Newton steps whose SSD does not fall after which a patch stops (0:
+    /// never; 1 is OpenCV's rule).
+    #[arg(long)]
+    pub patience: Option<usize>,
+    /// Share of the first minimum's SSD a displacement found after the SSD rose must get under
+    /// to replace it (1: the least SSD visited wins; 0: the first minimum always stays).
+    #[arg(long)]
+    pub escape_ratio: Option<f32>,
 }
 
 impl DisArgs {
@@ -873,6 +881,8 @@ impl DisArgs {
             refine_iterations: None,
             sor_iterations: None,
             finest_iterations: None,
+            patience: None,
+            escape_ratio: None,
         }
     }
 
@@ -884,11 +894,19 @@ impl DisArgs {
         d.stride = self.stride.unwrap_or(d.stride);
         d.iterations = self.iterations.unwrap_or(d.iterations);
         d.finest_iterations = self.finest_iterations.unwrap_or(d.finest_iterations);
+        d.patience = self.patience.unwrap_or(d.patience);
+        d.escape_ratio = self.escape_ratio.unwrap_or(d.escape_ratio);
         if let Some(n) = self.refine_iterations {
             d.refinement.fixed_point_iterations = n;
         }
         if let Some(n) = self.sor_iterations {
             d.refinement.sor_iterations = n;
+        }
+        if !(0.0..=1.0).contains(&d.escape_ratio) {
+            return Err(AppError::Estimator(format!(
+                "--escape-ratio {}: a share of the first minimum's SSD, from 0 to 1",
+                d.escape_ratio
+            )));
         }
         if d.patch < 2 || d.stride == 0 {
             return Err(AppError::Estimator(format!(

@@ -89,3 +89,56 @@ fn flow_pair_writes_flo_and_png() {
     assert_eq!(flo::read(&out).unwrap().width, 50);
     assert_eq!(image::open(&png).unwrap().width(), 50);
 }
+
+/// OpenCV 5.1 DIS `medium`'s mean EPE on the fixtures (`opencv_dis.py --preset medium`, the
+/// issue's and the README's figures): FlyingChairs at full size, FlyingChairs at 128x96,
+/// mmflow.
+const OPENCV_MEDIUM_EPE: [(&str, Option<&str>, f64); 3] = [
+    ("flyingchairs", None, 3.64),
+    ("flyingchairs", Some("128x96"), 1.22),
+    ("mmflow", None, 0.90),
+];
+
+#[test]
+fn default_preset_is_as_accurate_as_opencv_medium_and_the_first_minimum_rule_is_what_gets_it_there()
+{
+    let Some(dir) = shared_fixture("flow") else {
+        return;
+    };
+    let epe = |sub: &str, size: Option<&str>, extra: &[&str]| -> f64 {
+        let d = dir.join(sub);
+        let mut args = vec!["flow-eval", "--pairs", d.to_str().unwrap(), "--repeat", "1"];
+        if let Some(s) = size {
+            args.extend(["--size", s]);
+        }
+        args.extend(extra);
+        let r: serde_json::Value = serde_json::from_slice(&run_ok(&args).stdout).unwrap();
+        r["mean_epe"].as_f64().unwrap()
+    };
+    for (sub, size, medium) in OPENCV_MEDIUM_EPE {
+        let default = epe(sub, size, &[]);
+        assert!(
+            default <= medium,
+            "{sub} {size:?}: default EPE {default} vs OpenCV medium {medium}"
+        );
+    }
+    // Letting the least SSD visited win (the estimator before the escape ratio) drifts to
+    // false matches on FlyingChairs: 3.43 px against 3.02 at full size.
+    let (kept, least) = (
+        epe("flyingchairs", None, &[]),
+        epe("flyingchairs", None, &["--escape-ratio", "1"]),
+    );
+    assert!(kept < least - 0.2, "escape ratio 0.5: {kept}, 1: {least}");
+    let refused = run(&[
+        "flow-eval",
+        "--pairs",
+        dir.join("mmflow").to_str().unwrap(),
+        "--escape-ratio",
+        "1.5",
+    ]);
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        !refused.status.success() && stderr.contains("--escape-ratio 1.5"),
+        "{stderr}"
+    );
+}

@@ -20,11 +20,25 @@ pub const STRIDE: usize = 3;
 /// Gauss-Newton iterations per patch on the coarser levels (DIS's default 16).
 pub const ITERATIONS: usize = 16;
 /// Gauss-Newton iterations per patch on the finest level searched; by default as many as on
-/// the coarser levels. Fewer lowered the EPE on every fixture, size and preset (8: 24 of 24;
-/// README) and, with 8, kept peg world's nut at its speed (median ratio 0.51), but changed the
-/// demo's flows enough that its motion VAE reconstructed held-out episodes at 89% of the
-/// mean-field baseline's error instead of 42%, so the default stays at [`ITERATIONS`].
+/// the coarser levels. Before [`ESCAPE_RATIO`], fewer lowered the EPE on every fixture, size
+/// and preset (8: 24 of 24; README) and, with 8, kept peg world's nut at its speed (median
+/// ratio 0.51), but changed the demo's flows enough that its motion VAE reconstructed held-out
+/// episodes at 89% of the mean-field baseline's error instead of 42%, so the default stays at
+/// [`ITERATIONS`].
 pub const FINEST_ITERATIONS: usize = ITERATIONS;
+/// Gauss-Newton steps without a lower SSD after which a patch stops: 0, never. OpenCV's DIS
+/// stops at the first rise; on peg world that keeps the small nut at 12% of its speed (2: 27%,
+/// 3: 30%, never: 43%, with [`ESCAPE_RATIO`]; tests/peg_world.rs), for 10 - 30% more speed.
+pub const PATIENCE: usize = 0;
+/// Share of the first minimum's SSD a later displacement must get under to replace it. A
+/// patch's SSD often rises and then falls again: on a robot frame's small moving object because
+/// the patch climbs out of the static background's minimum towards the object's match, on
+/// FlyingChairs mostly because it drifts to a slightly better false match. Half the SSD tells
+/// the two apart. Measured with the `default` preset (FlyingChairs full / 128x96 / 128x128 /
+/// 256x256 EPE px; peg world nut speed ratio): 1.0 (least SSD wins) 3.43 / 1.03 / 1.13 / 2.06,
+/// 0.51; 0.5: 3.02 / 0.96 / 1.06 / 1.83, 0.43; 0 (first minimum, OpenCV's choice) 2.99 / 0.94
+/// / 1.07 / 1.85, 0.12.
+pub const ESCAPE_RATIO: f32 = 0.5;
 /// The pyramid stops once the smaller side would drop below this.
 pub const COARSEST_SIDE: usize = 24;
 /// Pyramid level the search stops at by default (0 is full resolution).
@@ -58,6 +72,12 @@ pub struct Dis {
     pub finest_iterations: usize,
     /// Pyramid level the search stops at (0: full resolution); the field is upsampled from it.
     pub finest_level: usize,
+    /// A patch's Gauss-Newton stops after this many consecutive steps whose SSD does not fall
+    /// (0: never, the default; 1 is OpenCV's DIS rule).
+    pub patience: usize,
+    /// A displacement found after the patch's SSD first rose replaces the one before the rise
+    /// only when its SSD is below this share of that one's (1: the least SSD visited wins).
+    pub escape_ratio: f32,
     /// Variational refinement after each level (`fixed_point_iterations = 0` turns it off).
     pub refinement: Refinement,
 }
@@ -70,6 +90,8 @@ impl Default for Dis {
             iterations: ITERATIONS,
             finest_iterations: FINEST_ITERATIONS,
             finest_level: FINEST_LEVEL,
+            patience: PATIENCE,
+            escape_ratio: ESCAPE_RATIO,
             refinement: Refinement::default(),
         }
     }
@@ -582,15 +604,17 @@ impl Dis {
                 // Which buffer holds the samples at the displacement the patch ends with.
                 let mut at_start = true;
                 if det > MIN_DET * n * n {
-                    // Gauss-Newton from the coarser level's flow; the patch keeps the visited
-                    // displacement of least mean-normalised SSD, not the last one. The steps are
-                    // not stopped when the SSD rises (OpenCV's DIS stops there): on robot frames
-                    // a small moving object's patches climb out of the background's minimum
-                    // before they find it (peg world's nut: median speed 12% of the true one
-                    // with the stop, 51% without; tests/peg_world.rs).
+                    // Gauss-Newton from the coarser level's flow. The patch keeps the
+                    // displacement of least mean-normalised SSD among those visited before the
+                    // SSD first rose, unless a later one undercuts it by `escape_ratio`; the
+                    // steps go on after a rise (OpenCV's DIS stops there) so that a small moving
+                    // object's patches can climb out of the background's minimum ([`PATIENCE`]).
                     let (t, tgx, tgy) = (&s.t[..pp], &s.tgx[..pp], &s.tgy[..pp]);
                     let (mut best, mut best_uv, mut best_step) = (f32::INFINITY, (u0, v0), 0);
                     let mut unevaluated = false;
+                    let (mut previous, mut rises) = (f32::INFINITY, 0);
+                    // (SSD, displacement, step) of the best visited before the first rise.
+                    let mut first_minimum: Option<(f32, (f32, f32), usize)> = None;
                     for step in 0..iterations {
                         // (An `if`, not `bool::then`: a closure there is not inlined into the
                         // AVX2 copy of this loop.)
@@ -613,6 +637,14 @@ impl Dis {
                         if cost < best {
                             (best, best_uv, best_step) = (cost, (u, v), step);
                         }
+                        rises = if cost >= previous { rises + 1 } else { 0 };
+                        previous = cost;
+                        if first_minimum.is_none() && rises > 0 {
+                            first_minimum = Some((best, best_uv, best_step));
+                        }
+                        if self.patience > 0 && rises >= self.patience {
+                            break;
+                        }
                         let du = (hyy * bx - hxy * by) / det;
                         let dv = (hxx * by - hxy * bx) / det;
                         u -= du;
@@ -627,8 +659,18 @@ impl Dis {
                     let mut at_end = false;
                     if unevaluated {
                         s.end.sample(&bp, x0, y0, p, u, v);
-                        at_end =
-                            gauss_newton_terms(t, tgx, tgy, &s.end).is_some_and(|c| c.0 < best);
+                        if let Some(c) = gauss_newton_terms(t, tgx, tgy, &s.end) {
+                            if c.0 < best {
+                                (best, best_uv, best_step) = (c.0, (u, v), iterations);
+                                at_end = true;
+                            }
+                        }
+                    }
+                    if let Some((cost, uv, step)) = first_minimum {
+                        if best >= self.escape_ratio * cost {
+                            (best_uv, best_step) = (uv, step);
+                            at_end = false;
+                        }
                     }
                     if !at_end {
                         (u, v) = best_uv;
