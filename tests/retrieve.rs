@@ -282,12 +282,12 @@ fn bad_requests_name_what_is_wrong_and_write_nothing() {
             "{args:?}: {err}"
         );
     };
-    fails(
-        &[
-            "retrieve", "--root", r, "--target", "tgt", "--prior", "pri", "--delta", "0",
-        ],
-        "--delta 0",
-    );
+    // The dataset names apart, every case runs `retrieve --target tgt --prior pri`.
+    let refused = |extra: &[&str], want: &str| {
+        let err = retrieve_fails(&root, extra);
+        assert!(err.contains(want), "{extra:?}: {err}");
+    };
+    refused(&["--delta", "0"], "--delta 0");
     fails(
         &[
             "retrieve", "--root", r, "--target", "nope", "--prior", "pri",
@@ -304,49 +304,18 @@ fn bad_requests_name_what_is_wrong_and_write_nothing() {
         ],
         "no data for prior dataset typo",
     );
-    fails(
-        &[
-            "retrieve", "--root", r, "--target", "tgt", "--prior", "pri", "--model", "feedbeef",
-        ],
-        "feedbeef",
-    );
+    refused(&["--model", "feedbeef"], "feedbeef");
     let sql = tmp.path().join("mine.sql");
+    let sql_arg = sql.to_str().unwrap();
     std::fs::write(&sql, "SELECT {{nope}}").unwrap();
-    fails(
-        &[
-            "retrieve",
-            "--root",
-            r,
-            "--target",
-            "tgt",
-            "--prior",
-            "pri",
-            "--sql",
-            sql.to_str().unwrap(),
-        ],
-        "mine.sql: parameter {{nope}}",
-    );
+    refused(&["--sql", sql_arg], "mine.sql: parameter {{nope}}");
     std::fs::write(
         &sql,
         "SELECT 'target' AS role, dataset, split, episode_id FROM frames",
     )
     .unwrap();
-    fails(
-        &[
-            "retrieve",
-            "--root",
-            r,
-            "--target",
-            "tgt",
-            "--prior",
-            "pri",
-            "--sql",
-            sql.to_str().unwrap(),
-            "--on-error",
-            "fail",
-            "--run",
-            "bad",
-        ],
+    refused(
+        &["--sql", sql_arg, "--on-error", "fail", "--run", "bad"],
         "no column \"step\"",
     );
     assert!(
@@ -366,22 +335,8 @@ fn bad_requests_name_what_is_wrong_and_write_nothing() {
         .min()
         .unwrap();
     std::fs::remove_file(&first).unwrap();
-    fails(
-        &[
-            "retrieve",
-            "--root",
-            r,
-            "--target",
-            "tgt",
-            "--prior",
-            "pri",
-            "--delta",
-            "1",
-            "--on-error",
-            "fail",
-            "--run",
-            "orphans",
-        ],
+    refused(
+        &["--delta", "1", "--on-error", "fail", "--run", "orphans"],
         "no episode in the root's `episodes` table holds this frame",
     );
     assert!(!root.join("retrievals/orphans/manifest.parquet").exists());

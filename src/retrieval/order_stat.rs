@@ -15,7 +15,7 @@ use std::sync::Arc;
 use arrow::array::{Array, ArrayRef, AsArray, Float64Array, Int64Array, ListArray};
 use arrow::buffer::OffsetBuffer;
 use arrow::compute::cast;
-use arrow::datatypes::{DataType, Field, FieldRef, Float64Type, Int64Type};
+use arrow::datatypes::{DataType, Field, FieldRef, Float32Type, Float64Type, Int64Type};
 use datafusion::common::{exec_err, plan_err, Result, ScalarValue};
 use datafusion::logical_expr::function::{AccumulatorArgs, StateFieldsArgs};
 use datafusion::logical_expr::utils::format_state_name;
@@ -120,9 +120,19 @@ impl KthSmallestAccumulator {
 
 impl Accumulator for KthSmallestAccumulator {
     fn update_batch(&mut self, values: &[ArrayRef]) -> Result<()> {
-        let v = cast(&values[0], &DataType::Float64)?;
+        // The kernel's f32 distances widen straight into the buffer (a cast would first build
+        // a second, f64 copy of the batch).
+        if let Some(v) = values[0].as_primitive_opt::<Float32Type>() {
+            if v.null_count() == 0 {
+                self.values.extend(v.values().iter().map(|&x| f64::from(x)));
+            } else {
+                self.values.extend(v.iter().flatten().map(f64::from));
+            }
+        } else {
+            let v = cast(&values[0], &DataType::Float64)?;
+            self.extend(v.as_primitive::<Float64Type>());
+        }
         let k = cast(&values[1], &DataType::Int64)?;
-        self.extend(v.as_primitive::<Float64Type>());
         self.merge_k(k.as_primitive::<Int64Type>())
     }
 
@@ -235,6 +245,14 @@ mod tests {
         )
         .await;
         assert_eq!(got, ScalarValue::Float64(None));
+        // Nulls among REAL values (the distances' type) are skipped too.
+        let got = one(
+            &ctx,
+            "SELECT kth_smallest(x, 2) FROM (VALUES (CAST(NULL AS REAL)), (CAST(0.5 AS REAL)), \
+             (NULL), (CAST(0.25 AS REAL)), (CAST(0.75 AS REAL))) v(x)",
+        )
+        .await;
+        assert_eq!(got, ScalarValue::Float32(Some(0.5)));
     }
 
     #[tokio::test]

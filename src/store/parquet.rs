@@ -255,7 +255,6 @@ pub struct TableWriter {
     writer: SerializedFileWriter<File>,
     /// Column writers for each row group, configured as `ArrowWriter` configures its own.
     columns: ArrowRowGroupWriterFactory,
-    row_groups: usize,
     schema: std::sync::Arc<Schema>,
     rows: u64,
 }
@@ -296,7 +295,6 @@ impl TableWriter {
             staged,
             writer,
             columns,
-            row_groups: 0,
             schema: schema.clone(),
             rows: 0,
         })
@@ -322,10 +320,9 @@ impl TableWriter {
             // As `ArrowWriter`: an empty batch adds no row group.
             return Ok(());
         }
-        let writers = self
-            .columns
-            .create_column_writers(self.row_groups)
-            .map_err(err)?;
+        // The next row group's index: how many the file writer has closed.
+        let index = self.writer.flushed_row_groups().len();
+        let writers = self.columns.create_column_writers(index).map_err(err)?;
         let mut leaves = Vec::with_capacity(writers.len());
         for (field, column) in self.schema.fields().iter().zip(batch.columns()) {
             leaves.extend(compute_leaves(field, column).map_err(err)?);
@@ -351,7 +348,6 @@ impl TableWriter {
             chunk.append_to_row_group(&mut row_group).map_err(err)?;
         }
         row_group.close().map_err(err)?;
-        self.row_groups += 1;
         self.rows += batch.num_rows() as u64;
         Ok(())
     }
@@ -363,7 +359,6 @@ impl TableWriter {
             staged,
             writer,
             columns: _,
-            row_groups: _,
             schema: _,
             rows,
         } = self;
