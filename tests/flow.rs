@@ -115,17 +115,21 @@ fn default_preset_is_as_accurate_as_opencv_medium_and_the_first_minimum_rule_is_
         let r: serde_json::Value = serde_json::from_slice(&run_ok(&args).stdout).unwrap();
         r["mean_epe"].as_f64().unwrap()
     };
-    for (sub, size, medium) in OPENCV_MEDIUM_EPE {
-        let default = epe(sub, size, &[]);
-        assert!(
-            default <= medium,
-            "{sub} {size:?}: default EPE {default} vs OpenCV medium {medium}"
-        );
-    }
+    let defaults: Vec<f64> = OPENCV_MEDIUM_EPE
+        .iter()
+        .map(|&(sub, size, medium)| {
+            let default = epe(sub, size, &[]);
+            assert!(
+                default <= medium,
+                "{sub} {size:?}: default EPE {default} vs OpenCV medium {medium}"
+            );
+            default
+        })
+        .collect();
     // Letting the least SSD visited win (the estimator before the escape ratio) drifts to
-    // false matches on FlyingChairs: 3.43 px against 3.02 at full size.
+    // false matches on FlyingChairs: 3.43 px against 3.02 at full size (the first case above).
     let (kept, least) = (
-        epe("flyingchairs", None, &[]),
+        defaults[0],
         epe("flyingchairs", None, &["--escape-ratio", "1"]),
     );
     assert!(kept < least - 0.2, "escape ratio 0.5: {kept}, 1: {least}");
