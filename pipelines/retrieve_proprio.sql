@@ -29,8 +29,8 @@ FROM prior_frames;
 
 -- The joins below are written with the small table first, the side DataFusion builds its hash
 -- table from (the target keys, the episodes), so the ranked rows stream past it in order; the
--- planner's row estimates for `ranked` are far too low, and by them it would build from the
--- ranked rows instead (measured: 5x the join's time, the output gathered out of order).
+-- planner's row estimates for the ranked rows are far too low, and by them it would build from
+-- them instead (measured: 5x the join's time, the output gathered out of order).
 SET datafusion.optimizer.join_reordering = false;
 
 WITH
@@ -42,51 +42,61 @@ cut AS (
 threshold AS (
   SELECT kth_smallest(m['distance'], (SELECT kept FROM cut)) AS eta FROM scored
 ),
--- Rank the frames at or under eta by distance, ties broken by the frame key, so the cut is
--- deterministic; no farther frame can rank before them, so only these need sorting. (Ranks
--- and indices are cast to BIGINT where they meet signed numbers: row_number() is unsigned,
--- and arithmetic mixing the two runs in DECIMAL.)
-ranked AS (
-  SELECT *,
-         row_number() OVER (ORDER BY m['distance'], dataset, split, episode_id, step) AS rank
+n_target AS (SELECT count(*) AS n FROM target_frames),
+-- The manifest's rows before the cut: the target frames, and the prior frames at or under
+-- eta (no farther frame can rank before them, so only these need sorting).
+candidates AS (
+  SELECT 0 AS role_order, dataset, split, episode_id, step, k_effective,
+         CAST(NULL AS REAL) AS distance, CAST(NULL AS INT UNSIGNED) AS target
+  FROM target_frames
+  UNION ALL
+  SELECT 1, dataset, split, episode_id, step, k_effective, m['distance'], m['target']
   FROM scored
   WHERE m['distance'] <= (SELECT eta FROM threshold)
 ),
+-- One numbering in manifest order: the targets first in key order (their distance is NULL),
+-- then the prior frames by distance, ties broken by the frame key, so the cut is deterministic.
+-- A single window whose order the joins below keep, so the final ORDER BY is only a merge: no
+-- second sort of the manifest's rows. (Numbers are cast to BIGINT where they meet signed ones:
+-- row_number() is unsigned, and arithmetic mixing the two runs in DECIMAL.)
+numbered AS (
+  SELECT *,
+         CAST(row_number() OVER (ORDER BY role_order, distance, dataset, split, episode_id, step)
+              AS BIGINT) AS position
+  FROM candidates
+),
+-- A retrieved frame's rank is its position after the targets; ties at eta beyond the cut go.
+kept_rows AS (
+  SELECT * FROM numbered
+  WHERE position <= (SELECT n FROM n_target) + (SELECT kept FROM cut)
+),
+-- The targets' 0-based indices in key order: the order `scored` aggregated them in.
 target_keys AS (
-  SELECT dataset, split, episode_id, step, k_effective,
+  SELECT episode_id, step,
          CAST(row_number() OVER (ORDER BY dataset, split, episode_id, step) AS BIGINT) - 1
            AS target_index
   FROM target_frames
 ),
-retrieved AS (
-  SELECT r.*, t.episode_id AS target_episode_id, t.step AS target_step
-  FROM target_keys t JOIN ranked r ON r.m['target'] = t.target_index
-  -- ties at eta beyond the cut are dropped by rank
-  WHERE CAST(r.rank AS BIGINT) <= (SELECT kept FROM cut)
-),
--- Every row with its place in the manifest: targets first in key order, then by rank (one
--- number to sort on, rather than the role and the key's strings).
-rows AS (
-  SELECT 'retrieved' AS role, dataset, split, episode_id, step, k_effective,
-         m['distance'] AS distance, rank, target_episode_id, target_step,
-         1 AS role_order, CAST(rank AS BIGINT) AS position
-  FROM retrieved
-  UNION ALL
-  SELECT 'target', dataset, split, episode_id, step, k_effective,
-         NULL, NULL, NULL, NULL, 0, target_index
-  FROM target_keys
+-- Each retrieved frame with the target frame it matched (a target's own row matches none).
+matched AS (
+  SELECT k.*, t.episode_id AS target_episode_id, t.step AS target_step
+  FROM target_keys t
+  RIGHT JOIN kept_rows k ON CAST(k.target AS BIGINT) = t.target_index
 )
 -- Join back to the ingested episodes: the episode length (for padding action chunks) and
 -- proof the frame exists (its step lies inside an ingested episode). `episodes` has one row per
 -- episode where `frames` has one per frame: the same answer from a hundredth of the keys. An
 -- outer join, so a frame no episode holds keeps its row with no length, and flowret refuses
 -- the manifest naming it rather than dropping the frame unseen.
-SELECT {{run}} AS run, {{method}} AS method, x.role, x.dataset, x.split, x.episode_id, x.step,
-       x.step + x.k_effective AS window_end, e.num_steps AS episode_len, x.distance, x.rank,
+SELECT {{run}} AS run, {{method}} AS method,
+       CASE WHEN x.role_order = 0 THEN 'target' ELSE 'retrieved' END AS role,
+       x.dataset, x.split, x.episode_id, x.step,
+       x.step + x.k_effective AS window_end, e.num_steps AS episode_len, x.distance,
+       CASE WHEN x.role_order = 1 THEN x.position - (SELECT n FROM n_target) END AS rank,
        x.target_episode_id, x.target_step,
        (SELECT n FROM cut) AS n_prior  -- N, for the summary (not a manifest column)
 FROM episodes e
-RIGHT JOIN rows x
+RIGHT JOIN matched x
   ON e.dataset = x.dataset AND e.split = x.split AND e.episode_id = x.episode_id
  AND x.step < e.num_steps
-ORDER BY x.role_order, x.position;
+ORDER BY x.position;
