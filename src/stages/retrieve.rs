@@ -542,23 +542,36 @@ impl RetrieveStage {
         Ok((result, n_prior))
     }
 
-    /// The last statement's rows as the manifest schema: columns by name, cast to their
-    /// canonical types; `run` and `method` are flowret's own.
-    fn conform(&self, batches: &[RecordBatch]) -> Result<RecordBatch, String> {
+    /// The last statement's rows as the manifest schema, batch by batch (no copy of the rows
+    /// into one batch): columns by name, cast to their canonical types; `run` and `method`
+    /// are flowret's own. An error names the row by its place in the whole result.
+    fn conform(&self, batches: &[RecordBatch]) -> Result<Vec<RecordBatch>, String> {
         let schema = manifest_schema();
-        let Some(first) = batches.first() else {
-            return Ok(RecordBatch::new_empty(schema));
-        };
-        let all =
-            arrow::compute::concat_batches(&first.schema(), batches).map_err(|e| e.to_string())?;
-        let rows = all.num_rows();
+        let mut out = Vec::with_capacity(batches.len());
+        let mut first_row = 0;
+        for batch in batches {
+            out.push(self.conform_batch(&schema, batch, first_row)?);
+            first_row += batch.num_rows();
+        }
+        Ok(out)
+    }
+
+    /// One batch of [`RetrieveStage::conform`], whose first row is row `first_row` of the
+    /// result.
+    fn conform_batch(
+        &self,
+        schema: &SchemaRef,
+        batch: &RecordBatch,
+        first_row: usize,
+    ) -> Result<RecordBatch, String> {
+        let rows = batch.num_rows();
         let mut cols: Vec<ArrayRef> = Vec::new();
         for f in schema.fields() {
             let col: ArrayRef = match f.name().as_str() {
                 "run" => Arc::new(StringArray::from(vec![self.run.as_str(); rows])),
                 "method" => Arc::new(StringArray::from(vec![self.opts.method.name(); rows])),
                 name => {
-                    let c = all.column_by_name(name).ok_or_else(|| {
+                    let c = batch.column_by_name(name).ok_or_else(|| {
                         format!(
                             "{}: the last statement has no column {name:?} (schemas/manifest.md lists the manifest's columns)",
                             self.sql_source
@@ -576,9 +589,10 @@ impl RetrieveStage {
                             ""
                         };
                         return Err(format!(
-                            "{}: column {name:?} is NULL in row {row} ({}){hint}",
+                            "{}: column {name:?} is NULL in row {} ({}){hint}",
                             self.sql_source,
-                            frame_key_at(&all, row)
+                            first_row + row,
+                            frame_key_at(batch, row)
                         ));
                     }
                     c
@@ -589,32 +603,41 @@ impl RetrieveStage {
         let role = cols[schema.index_of("role").expect("manifest has a role")].as_string::<i32>();
         if let Some(i) = (0..rows).find(|&i| !matches!(role.value(i), "target" | "retrieved")) {
             return Err(format!(
-                "{}: row {i} has role {:?}; roles are 'target' and 'retrieved'",
+                "{}: row {} has role {:?}; roles are 'target' and 'retrieved'",
                 self.sql_source,
+                first_row + i,
                 role.value(i)
             ));
         }
-        RecordBatch::try_new(schema, cols).map_err(|e| e.to_string())
+        RecordBatch::try_new(schema.clone(), cols).map_err(|e| e.to_string())
     }
 
-    fn summarize(&self, m: &RecordBatch, n_prior: Option<u64>) -> RetrievalSummary {
-        // The manifest's own schema (`conform`), so the columns are there.
-        let col = |name: &str| m.column_by_name(name).expect("manifest column");
-        let role = col("role").as_string::<i32>();
-        let dataset = col("dataset").as_string::<i32>();
-        let distance = col("distance").as_primitive::<arrow::datatypes::Float32Type>();
+    fn summarize(&self, manifest: &[RecordBatch], n_prior: Option<u64>) -> RetrievalSummary {
         let mut per = BTreeMap::new();
         let mut eta: Option<f32> = None;
         let (mut retrieved, mut n_target) = (0, 0);
-        for i in 0..m.num_rows() {
-            if role.value(i) == "target" {
-                n_target += 1;
-            }
-            if role.value(i) == "retrieved" {
-                retrieved += 1;
-                *per.entry(dataset.value(i).to_string()).or_insert(0) += 1;
-                if distance.is_valid(i) {
-                    eta = Some(eta.map_or(distance.value(i), |e| e.max(distance.value(i))));
+        for m in manifest {
+            // The manifest's own schema (`conform`), so the columns are there.
+            let col = |name: &str| m.column_by_name(name).expect("manifest column");
+            let role = col("role").as_string::<i32>();
+            let dataset = col("dataset").as_string::<i32>();
+            let distance = col("distance").as_primitive::<arrow::datatypes::Float32Type>();
+            for i in 0..m.num_rows() {
+                if role.value(i) == "target" {
+                    n_target += 1;
+                }
+                if role.value(i) == "retrieved" {
+                    retrieved += 1;
+                    // Counted under a borrowed name; a dataset's first row allocates its own.
+                    match per.get_mut(dataset.value(i)) {
+                        Some(n) => *n += 1,
+                        None => {
+                            per.insert(dataset.value(i).to_string(), 1);
+                        }
+                    }
+                    if distance.is_valid(i) {
+                        eta = Some(eta.map_or(distance.value(i), |e| e.max(distance.value(i))));
+                    }
                 }
             }
         }
@@ -715,12 +738,13 @@ impl Stage for RetrieveStage {
         }
         let t = Instant::now();
         let rel = manifest_path(&self.run);
+        let schema = manifest_schema();
         let props = crate::store::parquet::writer_properties_without_dictionary(
-            &manifest.schema(),
+            &schema,
             MANIFEST_DISTINCT_COLUMNS,
         );
         let (rows, bytes) =
-            crate::store::parquet::write_batch_with(&self.root, &rel, &manifest, props)
+            crate::store::parquet::write_batches_with(&self.root, &rel, &schema, &manifest, props)
                 .map_err(|e| e.to_string())?;
         let mut summary = self.summarize(&manifest, n_prior);
         summary.query_seconds = query_seconds;

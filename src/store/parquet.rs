@@ -34,6 +34,12 @@ pub const WIDE_LIST: usize = 256;
 /// 1.03 s to 0.68 s for 10^6 vectors of 64, the whole run from 3.2 s to 2.9 s).
 pub const VECTOR_LIST: usize = 16;
 
+/// Rows per piece when a row group is written from several batches
+/// ([`TableWriter::write_row_group_batches`]): a multiple of arrow-rs's default mini-batch
+/// (`write_batch_size`, 1024 rows) and the size of a retrieval query's batches, so a query's
+/// output is cut where it already is.
+pub const ROW_GROUP_PIECE_ROWS: usize = 32 * 1024;
+
 /// zstd level for numeric and string columns: level 3 is zstd's own default, the usual
 /// speed/ratio balance.
 pub const ZSTD_LEVEL: i32 = 3;
@@ -215,6 +221,73 @@ pub fn write_local_file(
     write_batch(&root, name, &batch)
 }
 
+/// The rows of `batches` cut at every multiple of `grid` rows: a piece that lies inside one
+/// batch is a slice of it (no copy); only a piece across batches' boundaries is copied.
+fn grid_pieces(
+    schema: &arrow::datatypes::SchemaRef,
+    batches: &[RecordBatch],
+    grid: usize,
+) -> Result<Vec<RecordBatch>, arrow::error::ArrowError> {
+    let grid = grid.max(1);
+    let mut pieces = Vec::new();
+    // Slices of the piece being gathered across a boundary, and their rows.
+    let mut open: Vec<RecordBatch> = Vec::new();
+    let mut open_rows = 0;
+    for b in batches {
+        let mut at = 0;
+        while at < b.num_rows() {
+            let take = (grid - open_rows).min(b.num_rows() - at);
+            let slice = b.slice(at, take);
+            at += take;
+            if open_rows == 0 && take == grid {
+                pieces.push(slice);
+                continue;
+            }
+            open.push(slice);
+            open_rows += take;
+            if open_rows == grid {
+                pieces.push(arrow::compute::concat_batches(schema, &open)?);
+                open.clear();
+                open_rows = 0;
+            }
+        }
+    }
+    match open.len() {
+        0 => {}
+        1 => pieces.extend(open),
+        _ => pieces.push(arrow::compute::concat_batches(schema, &open)?),
+    }
+    pieces.into_iter().map(without_empty_validity).collect()
+}
+
+/// `batch` with the validity bitmap of every column that has no NULLs dropped. A slice keeps
+/// its batch's bitmap where a copy has none, and arrow-rs encodes a column with a bitmap in
+/// smaller steps than one without, so without this the bytes would depend on which pieces
+/// were copied.
+fn without_empty_validity(batch: RecordBatch) -> Result<RecordBatch, arrow::error::ArrowError> {
+    if batch
+        .columns()
+        .iter()
+        .all(|c| c.nulls().is_none() || c.null_count() > 0)
+    {
+        return Ok(batch);
+    }
+    let columns = batch
+        .columns()
+        .iter()
+        .map(|c| {
+            if c.nulls().is_some() && c.null_count() == 0 {
+                Ok(arrow::array::make_array(
+                    c.to_data().into_builder().nulls(None).build()?,
+                ))
+            } else {
+                Ok(c.clone())
+            }
+        })
+        .collect::<Result<Vec<_>, arrow::error::ArrowError>>()?;
+    RecordBatch::try_new(batch.schema(), columns)
+}
+
 /// Writes `batch` as a whole file of one row group at `rel` under `root`, visible only once
 /// complete. Returns rows and bytes written.
 pub fn write_batch(root: &Root, rel: &str, batch: &RecordBatch) -> Result<(u64, u64), WriteError> {
@@ -230,6 +303,20 @@ pub fn write_batch_with(
 ) -> Result<(u64, u64), WriteError> {
     let mut w = TableWriter::create_with(root, rel, &batch.schema(), props)?;
     w.write_row_group(batch)?;
+    w.commit()
+}
+
+/// [`write_batch_with`] of the rows of `batches` (all of `schema`) as one row group, without
+/// first copying them into one batch ([`TableWriter::write_row_group_batches`]).
+pub fn write_batches_with(
+    root: &Root,
+    rel: &str,
+    schema: &std::sync::Arc<Schema>,
+    batches: &[RecordBatch],
+    props: WriterProperties,
+) -> Result<(u64, u64), WriteError> {
+    let mut w = TableWriter::create_with(root, rel, schema, props)?;
+    w.write_row_group_batches(batches)?;
     w.commit()
 }
 
@@ -312,33 +399,63 @@ impl TableWriter {
 
     /// Writes `batch` as one row group and closes it (an empty batch writes nothing).
     pub fn write_row_group(&mut self, batch: &RecordBatch) -> Result<(), WriteError> {
+        self.write_row_group_pieces(std::slice::from_ref(batch))
+    }
+
+    /// Writes the rows of `batches`, in order, as one row group, without first copying them
+    /// into one batch. Each column writer takes the rows in pieces cut on a fixed grid of
+    /// [`ROW_GROUP_PIECE_ROWS`] rows of the row group, so the file's bytes depend on the rows
+    /// alone, not on how the caller's batches split them (a query's batches do not split the
+    /// same way on every thread count). No rows writes nothing.
+    pub fn write_row_group_batches(&mut self, batches: &[RecordBatch]) -> Result<(), WriteError> {
+        let pieces = grid_pieces(&self.schema, batches, ROW_GROUP_PIECE_ROWS).map_err(|e| {
+            WriteError::Parquet {
+                path: self.rel.clone(),
+                source: ParquetError::ArrowError(e.to_string()),
+            }
+        })?;
+        self.write_row_group_pieces(&pieces)
+    }
+
+    /// One row group from `pieces`, each handed whole to every column writer in turn.
+    fn write_row_group_pieces(&mut self, pieces: &[RecordBatch]) -> Result<(), WriteError> {
         let err = |source| WriteError::Parquet {
             path: self.rel.clone(),
             source,
         };
-        if batch.num_rows() == 0 {
+        let rows: usize = pieces.iter().map(RecordBatch::num_rows).sum();
+        if rows == 0 {
             // As `ArrowWriter`: an empty batch adds no row group.
             return Ok(());
         }
         // The next row group's index: how many the file writer has closed.
         let index = self.writer.flushed_row_groups().len();
         let writers = self.columns.create_column_writers(index).map_err(err)?;
-        let mut leaves = Vec::with_capacity(writers.len());
-        for (field, column) in self.schema.fields().iter().zip(batch.columns()) {
-            leaves.extend(compute_leaves(field, column).map_err(err)?);
-        }
-        if leaves.len() != writers.len() {
-            return Err(err(ParquetError::General(format!(
-                "{} leaf columns for {} column writers",
-                leaves.len(),
-                writers.len()
-            ))));
+        // Leaves per piece, then regrouped per column writer (a struct field has several).
+        let mut per_writer: Vec<Vec<_>> = (0..writers.len()).map(|_| Vec::new()).collect();
+        for piece in pieces.iter().filter(|p| p.num_rows() > 0) {
+            let mut leaves = Vec::with_capacity(writers.len());
+            for (field, column) in self.schema.fields().iter().zip(piece.columns()) {
+                leaves.extend(compute_leaves(field, column).map_err(err)?);
+            }
+            if leaves.len() != writers.len() {
+                return Err(err(ParquetError::General(format!(
+                    "{} leaf columns for {} column writers",
+                    leaves.len(),
+                    writers.len()
+                ))));
+            }
+            for (w, leaf) in per_writer.iter_mut().zip(leaves) {
+                w.push(leaf);
+            }
         }
         let chunks: Vec<ArrowColumnChunk> = writers
             .into_par_iter()
-            .zip(leaves)
-            .map(|(mut w, leaf)| {
-                w.write(&leaf)?;
+            .zip(per_writer)
+            .map(|(mut w, leaves)| {
+                for leaf in &leaves {
+                    w.write(leaf)?;
+                }
                 w.close()
             })
             .collect::<Result<_, ParquetError>>()
@@ -348,7 +465,7 @@ impl TableWriter {
             chunk.append_to_row_group(&mut row_group).map_err(err)?;
         }
         row_group.close().map_err(err)?;
-        self.rows += batch.num_rows() as u64;
+        self.rows += rows as u64;
         Ok(())
     }
 
@@ -449,6 +566,74 @@ mod tests {
         aw.close().unwrap();
         assert_eq!(ours.len(), reference.len());
         assert!(ours[..] == reference[..], "the files differ");
+    }
+
+    #[test]
+    fn a_row_group_from_batches_has_the_same_bytes_however_its_rows_are_batched() {
+        use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+        let rows = 2 * ROW_GROUP_PIECE_ROWS + 1234;
+        let schema = Arc::new(Schema::new(vec![
+            Field::new("episode_id", DataType::Utf8, true),
+            Field::new("step", DataType::UInt32, true),
+        ]));
+        let all = RecordBatch::try_new(
+            schema.clone(),
+            vec![
+                Arc::new(StringArray::from_iter(
+                    (0..rows).map(|i| (i % 13 != 5).then(|| format!("ep-{}", i / 97))),
+                )),
+                // NULLs only in the last piece: the levels of the others are uniform.
+                Arc::new(UInt32Array::from_iter(
+                    (0..rows as u32).map(|i| (i < rows as u32 - 7).then_some(i % 100)),
+                )),
+            ],
+        )
+        .unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let root = Root::open(&dir.path().display().to_string()).unwrap();
+        let write = |name: &str, cuts: &[usize]| {
+            let mut batches = Vec::new();
+            let mut at = 0;
+            for &end in cuts.iter().chain([rows].iter()) {
+                batches.push(all.slice(at, end - at));
+                at = end;
+            }
+            let mut w = TableWriter::create(&root, name, &schema).unwrap();
+            w.write_row_group_batches(&batches).unwrap();
+            assert_eq!(w.commit().unwrap().0, rows as u64);
+            root.read(name).unwrap().unwrap()
+        };
+        let whole = write("whole.parquet", &[]);
+        for (i, cuts) in [
+            vec![ROW_GROUP_PIECE_ROWS, 2 * ROW_GROUP_PIECE_ROWS],
+            vec![1, 2, 40_000],
+            vec![ROW_GROUP_PIECE_ROWS - 1, ROW_GROUP_PIECE_ROWS, rows - 1],
+            vec![10, 10, 10, 50_000],
+        ]
+        .iter()
+        .enumerate()
+        {
+            let cut = write(&format!("cut-{i}.parquet"), cuts);
+            assert!(cut[..] == whole[..], "cuts {cuts:?} change the bytes");
+        }
+        let read: Vec<RecordBatch> = ParquetRecordBatchReaderBuilder::try_new(whole)
+            .unwrap()
+            .build()
+            .unwrap()
+            .collect::<Result<_, _>>()
+            .unwrap();
+        let read = arrow::compute::concat_batches(&read[0].schema(), &read).unwrap();
+        assert_eq!(read.columns(), all.columns());
+        // A single batch of at most one piece is what `write_row_group` writes.
+        let small = all.slice(0, 5000);
+        let mut w = TableWriter::create(&root, "one.parquet", &schema).unwrap();
+        w.write_row_group(&small).unwrap();
+        w.commit().unwrap();
+        let mut w = TableWriter::create(&root, "pieces.parquet", &schema).unwrap();
+        w.write_row_group_batches(&[small.slice(0, 10), small.slice(10, 4990)])
+            .unwrap();
+        w.commit().unwrap();
+        assert!(root.read("one.parquet").unwrap() == root.read("pieces.parquet").unwrap());
     }
 
     #[test]
