@@ -857,8 +857,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 println!("{}", serde_json::to_string_pretty(&r)?);
             } else {
                 println!(
-                    "retrieve n = {} x m = {}, d = {}, delta {}: {} retrieved; bare kernel {:.2}s, whole run {:.2}s (query {:.2}s): {:.2}x the kernel",
-                    r.n, r.m, r.d, r.delta, r.retrieved, r.kernel_seconds, r.retrieve_seconds, r.query_seconds, r.overhead
+                    "retrieve n = {} x m = {}, d = {}, delta {}: {} retrieved; bare kernel {:.2}s, whole run {:.2}s (query {:.2}s): {:.2}x the kernel (best against best; median of adjacent pairs {:.2}x)",
+                    r.n, r.m, r.d, r.delta, r.retrieved, r.kernel_seconds, r.retrieve_seconds, r.query_seconds, r.overhead, r.paired_overhead_median
                 );
             }
         }

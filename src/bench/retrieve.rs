@@ -63,6 +63,10 @@ pub struct RetrieveBenchReport {
     pub query_seconds: f64,
     /// `retrieve_seconds / kernel_seconds`.
     pub overhead: f64,
+    /// The median over the repeats of each whole run's time over the bare kernel's just before
+    /// it: the two sides of one pair run seconds apart, so a machine whose speed drifts over
+    /// the benchmark (where the two bests may come from different spells) moves both alike.
+    pub paired_overhead_median: f64,
 }
 
 fn failed(e: impl std::fmt::Display) -> BenchError {
@@ -240,12 +244,14 @@ pub fn run(o: &RetrieveBenchOptions) -> Result<RetrieveBenchReport, BenchError> 
     // The two sides alternate, each keeping its best, so a machine whose speed drifts between
     // runs (as shared VMs do) slows both alike instead of only the side timed in its slow spell.
     let mut kernel_seconds = f64::INFINITY;
+    let mut paired = Vec::with_capacity(o.repeat.max(1));
     for _ in 0..o.repeat.max(1) {
         let t = Instant::now();
         let set = TargetSet::new(&target, d).map_err(failed)?;
         let r = kernel::nearest(&prior, &set).map_err(failed)?;
         std::hint::black_box(r);
-        kernel_seconds = kernel_seconds.min(t.elapsed().as_secs_f64());
+        let kernel_run = t.elapsed().as_secs_f64();
+        kernel_seconds = kernel_seconds.min(kernel_run);
         let _ = std::fs::remove_dir_all(dir.join(layout::RETRIEVALS));
         let _ =
             std::fs::remove_dir_all(dir.join(layout::JOBS).join(crate::stages::retrieve::STAGE));
@@ -256,7 +262,9 @@ pub fn run(o: &RetrieveBenchOptions) -> Result<RetrieveBenchReport, BenchError> 
             &crate::app::JobSettings::default(),
         )
         .map_err(failed)?;
-        retrieve_seconds = retrieve_seconds.min(t.elapsed().as_secs_f64());
+        let retrieve_run = t.elapsed().as_secs_f64();
+        retrieve_seconds = retrieve_seconds.min(retrieve_run);
+        paired.push(retrieve_run / kernel_run);
         let s = report
             .summary
             .ok_or_else(|| failed("the run wrote no summary"))?;
@@ -273,5 +281,30 @@ pub fn run(o: &RetrieveBenchOptions) -> Result<RetrieveBenchReport, BenchError> 
         retrieve_seconds,
         query_seconds,
         overhead: retrieve_seconds / kernel_seconds,
+        paired_overhead_median: median(&mut paired),
     })
+}
+
+/// The median of `v` (the mean of the middle two for an even count; NaN when empty).
+fn median(v: &mut [f64]) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    let mid = v.len() / 2;
+    if v.len() % 2 == 1 {
+        v[mid]
+    } else {
+        (v[mid - 1] + v[mid]) / 2.0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn median_of_odd_and_even_counts() {
+        assert_eq!(super::median(&mut [3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(super::median(&mut [4.0, 1.0, 3.0, 2.0]), 2.5);
+        assert!(super::median(&mut []).is_nan());
+    }
 }
