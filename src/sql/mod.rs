@@ -22,6 +22,7 @@ use datafusion::datasource::listing::{
 use datafusion::datasource::MemTable;
 use datafusion::prelude::{SessionConfig, SessionContext};
 use futures::{StreamExt, TryStreamExt};
+use object_store::local::LocalFileSystem;
 use object_store::path::Path as ObjectPath;
 use object_store::ObjectStore;
 use object_store::ObjectStoreExt;
@@ -267,12 +268,17 @@ async fn table_schemas(
                     .trim_start_matches('/')
             );
             let store = Arc::clone(&store);
+            // A local root's object paths are file-system paths under its store's root.
+            let local = root
+                .local_path()
+                .and_then(|_| LocalFileSystem::new().path_to_filesystem(&path).ok());
             async move {
                 let (metadata, schema) =
                     footer_schema(store, path.clone(), size, display.clone()).await?;
                 Ok::<_, SqlError>(vector_table::TableFile {
                     path,
                     display,
+                    local,
                     size,
                     partition_values,
                     metadata,

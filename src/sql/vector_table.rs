@@ -47,6 +47,7 @@ use parquet::arrow::arrow_reader::{
 use parquet::arrow::ProjectionMask;
 use parquet::file::metadata::ParquetMetaData;
 
+use crate::store::chunk_pool::ChunkPool;
 use crate::store::fixed_list::{self, FetchedRanges};
 
 /// One Parquet file of the table, with its footer (read once, when the session opens).
@@ -56,6 +57,9 @@ pub struct TableFile {
     pub path: ObjectPath,
     /// How errors name it.
     pub display: String,
+    /// Its path on the local file system, when the root is local: vector chunks are then read
+    /// into the scan's [`ChunkPool`] rather than fetched through the object store.
+    pub local: Option<std::path::PathBuf>,
     pub size: u64,
     /// Values of the table's partition columns, outermost first.
     pub partition_values: Vec<String>,
@@ -264,6 +268,7 @@ impl TableProvider for VectorTable {
             batch_size: state.config().batch_size(),
             predicate,
             output: out_schema.clone(),
+            pool: ChunkPool::new(),
         });
         // What the optimizer needs to choose join sides: rows and the projected columns' bytes
         // per partition, from the footers.
@@ -412,6 +417,8 @@ struct Scan {
     predicate: Option<Arc<dyn PhysicalExpr>>,
     /// The scan's output: `schema`'s first columns, the projection's.
     output: SchemaRef,
+    /// Buffers for the vector chunks of local files, used again once their arrays are dropped.
+    pool: Arc<ChunkPool>,
 }
 
 impl Scan {
@@ -614,19 +621,36 @@ impl Scan {
             return Ok(None);
         }
         let (start, len) = chunk.byte_range();
-        let bytes = self
-            .store
-            .get_range(&file.path, start..start + len)
-            .await
-            .map_err(|e| failed(file, e))?;
+        let bytes = match &file.local {
+            Some(path) => {
+                let (pool, path) = (Arc::clone(&self.pool), path.clone());
+                let len = usize::try_from(len).map_err(|e| failed(file, e))?;
+                tokio::task::spawn_blocking(move || pool.read(&path, start, len))
+                    .await
+                    .map_err(|e| failed(file, e))?
+                    .map_err(|e| failed(file, format!("row group {rg}: {e}")))?
+            }
+            None => self
+                .store
+                .get_range(&file.path, start..start + len)
+                .await
+                .map_err(|e| failed(file, e))?,
+        };
         let rows = meta.num_rows() as usize;
-        let Some(values) = fixed_list::decode(&column, chunk, bytes, rows, *width as usize)
-            .map_err(|e| {
-                failed(
-                    file,
-                    format!("column {:?}, row group {rg}: {e}", field.name()),
-                )
-            })?
+        let Some(values) = fixed_list::decode_with(
+            &column,
+            chunk,
+            bytes,
+            rows,
+            *width as usize,
+            Some(&self.pool),
+        )
+        .map_err(|e| {
+            failed(
+                file,
+                format!("column {:?}, row group {rg}: {e}", field.name()),
+            )
+        })?
         else {
             return Ok(None);
         };

@@ -29,6 +29,8 @@ use parquet::file::reader::{ChunkReader, Length};
 use parquet::file::serialized_reader::SerializedPageReader;
 use parquet::schema::types::ColumnDescriptor;
 
+use super::chunk_pool::ChunkPool;
+
 /// Bytes of one PLAIN-encoded f32.
 const F32_BYTES: usize = 4;
 /// Bytes of the length prefix before each level section of a v1 data page (the Parquet
@@ -116,6 +118,19 @@ pub fn decode(
     rows: usize,
     width: usize,
 ) -> Result<Option<ScalarBuffer<f32>>, ParquetError> {
+    decode_with(descr, meta, chunk, rows, width, None)
+}
+
+/// [`decode`]; values returned in the chunk's own memory go back to `pool` (when given) once
+/// the last array over them is dropped, for the next chunk read from it.
+pub fn decode_with(
+    descr: &ColumnDescriptor,
+    meta: &ColumnChunkMetaData,
+    chunk: Bytes,
+    rows: usize,
+    width: usize,
+    pool: Option<&Arc<ChunkPool>>,
+) -> Result<Option<ScalarBuffer<f32>>, ParquetError> {
     if !may_decode(descr, meta) || width == 0 {
         return Ok(None);
     }
@@ -194,7 +209,7 @@ pub fn decode(
         return Ok(None);
     }
     drop(pages);
-    Ok(Some(values.finish(whole, total)))
+    Ok(Some(values.finish(whole, total, pool)))
 }
 
 /// A chunk's values as its pages are read: where they lie in the chunk (uncompressed pages
@@ -237,7 +252,12 @@ impl Gathered {
     /// The `total` values as one buffer: the pages' values moved down to the start of
     /// `chunk`'s own memory when nothing else holds it (each page's values start after its
     /// header and levels, so a move never overwrites values not yet moved), else a copy.
-    fn finish(self, chunk: Bytes, total: usize) -> ScalarBuffer<f32> {
+    fn finish(
+        self,
+        chunk: Bytes,
+        total: usize,
+        pool: Option<&Arc<ChunkPool>>,
+    ) -> ScalarBuffer<f32> {
         let pages = match self {
             Gathered::Copied(out) => return ScalarBuffer::from(out),
             Gathered::InChunk(pages) => pages,
@@ -262,7 +282,10 @@ impl Gathered {
             to += len;
         }
         bytes.truncate(to);
-        let buffer = Buffer::from(bytes.freeze());
+        let buffer = match pool {
+            Some(pool) => pool.lend(bytes),
+            None => Buffer::from(bytes.freeze()),
+        };
         if buffer.as_ptr().align_offset(std::mem::align_of::<f32>()) != 0 {
             let mut out = Vec::with_capacity(total);
             extend_f32(&mut out, buffer.as_slice());

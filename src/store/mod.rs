@@ -7,6 +7,7 @@
 //! request on an object store. A reader therefore sees a finished file or none, whatever
 //! instant a process is killed at.
 
+pub mod chunk_pool;
 pub mod fixed_list;
 pub mod layout;
 pub mod parquet;
