@@ -35,6 +35,10 @@ pub const RETRIEVE_OUTPUT_VERSION: u32 = 1;
 /// larger blocks and the sorts merge fewer runs (measured on `flowret bench retrieve`'s query:
 /// 2.95 s at 32,768 rows against 3.1 - 3.2 s at 8,192 and 3.1 s at 65,536).
 pub const RETRIEVE_BATCH_ROWS: usize = 32_768;
+// The manifest writer cuts the rows on its grid; the query's full batches fill pieces whole and
+// are written as they are, not copied.
+const _: () =
+    assert!(RETRIEVE_BATCH_ROWS.is_multiple_of(crate::store::parquet::ROW_GROUP_PIECE_ROWS));
 /// Delta is bound in parts per million so `ceil(delta * N)` is exact integer arithmetic.
 pub const DELTA_SCALE: f64 = 1e6;
 /// Manifest columns written without a dictionary: one rank per retrieved row, and distances
