@@ -637,7 +637,7 @@ impl Scan {
                 .map_err(|e| failed(file, e))?,
         };
         let rows = meta.num_rows() as usize;
-        let Some(values) = fixed_list::decode_with(
+        let Some(values) = fixed_list::decode(
             &column,
             chunk,
             bytes,

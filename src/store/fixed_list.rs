@@ -110,20 +110,9 @@ pub fn may_decode(descr: &ColumnDescriptor, meta: &ColumnChunkMetaData) -> bool 
 /// The values of a column chunk of `rows` lists of exactly `width` non-null f32 each, or
 /// `None` when the chunk is anything else. `chunk` holds the bytes of
 /// `meta.byte_range()`, fetched by the caller; when it is the only reference to them (and
-/// the pages are uncompressed), the values are returned in its memory.
+/// the pages are uncompressed), the values are returned in its memory, which goes back to
+/// `pool` (when given) once the last array over them is dropped, for the next chunk read.
 pub fn decode(
-    descr: &ColumnDescriptor,
-    meta: &ColumnChunkMetaData,
-    chunk: Bytes,
-    rows: usize,
-    width: usize,
-) -> Result<Option<ScalarBuffer<f32>>, ParquetError> {
-    decode_with(descr, meta, chunk, rows, width, None)
-}
-
-/// [`decode`]; values returned in the chunk's own memory go back to `pool` (when given) once
-/// the last array over them is dropped, for the next chunk read from it.
-pub fn decode_with(
     descr: &ColumnDescriptor,
     meta: &ColumnChunkMetaData,
     chunk: Bytes,
@@ -554,13 +543,18 @@ mod tests {
     /// The fast path's values for every row group of `file`'s first column, concatenated, or
     /// `None` if any row group declined.
     fn fast(file: &Bytes, width: usize) -> Option<Vec<f32>> {
-        fast_chunks(file, width, false).map(|(values, _)| values)
+        fast_chunks(file, width, false, None).map(|(values, _)| values)
     }
 
     /// [`fast`], each chunk handed over as a slice of `file` or (`own`) as a buffer of its own,
     /// as a fetch from the store returns it; also whether each chunk's values came back in the
-    /// chunk's own memory.
-    fn fast_chunks(file: &Bytes, width: usize, own: bool) -> Option<(Vec<f32>, Vec<bool>)> {
+    /// chunk's own memory (handed to `pool` when given).
+    fn fast_chunks(
+        file: &Bytes,
+        width: usize,
+        own: bool,
+        pool: Option<&Arc<ChunkPool>>,
+    ) -> Option<(Vec<f32>, Vec<bool>)> {
         let builder = ParquetRecordBatchReaderBuilder::try_new(file.clone()).unwrap();
         let meta = builder.metadata().clone();
         let descr = meta.file_metadata().schema_descr().column(0);
@@ -575,7 +569,7 @@ mod tests {
                 file.slice(range)
             };
             let at = chunk.as_ptr();
-            let v = decode(&descr, col, chunk, rg.num_rows() as usize, width).unwrap()?;
+            let v = decode(&descr, col, chunk, rg.num_rows() as usize, width, pool).unwrap()?;
             in_place.push(std::ptr::eq(v.as_ptr().cast::<u8>(), at));
             all.extend_from_slice(&v);
         }
@@ -617,17 +611,21 @@ mod tests {
         for version in [WriterVersion::PARQUET_1_0, WriterVersion::PARQUET_2_0] {
             for compression in [Compression::UNCOMPRESSED, Compression::SNAPPY] {
                 let (file, _) = write(7_001, 64, false, None, props(version, compression, 333));
-                let (values, in_place) = fast_chunks(&file, 64, true).unwrap();
+                let pool = ChunkPool::new();
+                let (values, in_place) = fast_chunks(&file, 64, true, Some(&pool)).unwrap();
                 assert_eq!(values, reference(&file), "{version:?} {compression:?}");
-                // Uncompressed pages are slices of the chunk, so their values move within it;
-                // decompressed ones are copied out.
+                // Uncompressed pages are slices of the chunk, so their values move within it
+                // and the chunk goes to the pool once they are dropped (here, at once: the
+                // helper copies them out); decompressed ones are copied out.
                 let want = compression == Compression::UNCOMPRESSED;
                 assert!(
                     in_place.iter().all(|&p| p == want),
                     "{version:?} {compression:?}: {in_place:?}"
                 );
+                let lent = if want { in_place.len() } else { 0 };
+                assert_eq!(pool.kept(), lent, "{version:?} {compression:?}");
                 // A chunk the caller still shares is never written to.
-                let (_, in_place) = fast_chunks(&file, 64, false).unwrap();
+                let (_, in_place) = fast_chunks(&file, 64, false, None).unwrap();
                 assert!(in_place.iter().all(|&p| !p));
             }
         }
