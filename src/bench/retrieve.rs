@@ -203,8 +203,9 @@ fn write_dataset(
 
 /// Builds the synthetic root in `dir` once (an unfinished one is rebuilt); returns its model id.
 fn build_root(dir: &Path, prior: &[f32], target: &[f32], d: usize) -> Result<String, BenchError> {
-    // Named for the root's layout: a root of an older layout (without `episodes`) is rebuilt.
-    let done = dir.join("_bench_root_complete_v2");
+    // Named for the root's layout: a root of an older layout (without `episodes`, or without
+    // the model's `model.json`) is rebuilt.
+    let done = dir.join("_bench_root_complete_v3");
     let vae = crate::model::vae::Vae::new(super::vae::config(64, d), 0).map_err(failed)?;
     let model = crate::model::store::model_id(&vae).map_err(failed)?;
     if done.exists() {
@@ -213,6 +214,12 @@ fn build_root(dir: &Path, prior: &[f32], target: &[f32], d: usize) -> Result<Str
     let _ = std::fs::remove_dir_all(dir);
     let root = Root::open(&dir.display().to_string()).map_err(failed)?;
     crate::model::store::write_weights(&root, &vae).map_err(failed)?;
+    // The model's info and the latest pointer, as `train-vae` leaves them: a run reads the
+    // model's kind from `model.json` (without it, it would load and hash the weights to learn
+    // it, a cost no trained root has).
+    let info = serde_json::json!({ "model_id": model, "config": vae.config, "synthetic": "bench" });
+    crate::model::store::write_info(&root, &model, &info).map_err(failed)?;
+    crate::model::store::set_latest(&root, &model, vae.config.input.kind()).map_err(failed)?;
     write_dataset(&root, &model, "bench_prior", prior, d)?;
     write_dataset(&root, &model, "bench_target", target, d)?;
     std::fs::write(&done, b"").map_err(|e| failed(format!("{}: {e}", done.display())))?;
