@@ -582,7 +582,12 @@ async fn session(
         .options_mut()
         .execution
         .listing_table_ignore_subdirectory = false;
-    let ctx = SessionContext::new_with_config(config);
+    let state = datafusion::execution::SessionStateBuilder::new()
+        .with_config(config)
+        .with_default_features()
+        .with_physical_optimizer_rule(Arc::new(crate::retrieval::terse::TerseVectorSets))
+        .build();
+    let ctx = SessionContext::new_with_state(state);
     crate::retrieval::udf::register(&ctx);
     if root.local_path().is_none() {
         let mut base = root.url().clone();
