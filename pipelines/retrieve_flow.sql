@@ -43,6 +43,11 @@ FROM prior_frames;
 -- planner's row estimates for the ranked rows are far too low, and by them it would build from
 -- them instead (measured: 5x the join's time, the output gathered out of order).
 SET datafusion.optimizer.join_reordering = false;
+-- And the numbered rows stay in the one partition their window gives them: spread round-robin
+-- so the joins run in parallel, they would need a merge back into order at the end, which costs
+-- more than the joins gain (measured on `flowret bench retrieve`, two cores: the last statement
+-- 24 ms faster, ten alternating runs, each faster).
+SET datafusion.optimizer.enable_round_robin_repartition = false;
 
 WITH
 -- N, and how many are kept: ceil(delta * N), in integers.
@@ -67,7 +72,7 @@ candidates AS (
 ),
 -- One numbering in manifest order: the targets first in key order (their distance is NULL),
 -- then the prior frames by distance, ties broken by the frame key, so the cut is deterministic.
--- A single window whose order the joins below keep, so the final ORDER BY is only a merge: no
+-- A single window whose order the joins below keep, so the final ORDER BY costs nothing: no
 -- second sort of the manifest's rows. (Numbers are cast to BIGINT where they meet signed ones:
 -- row_number() is unsigned, and arithmetic mixing the two runs in DECIMAL.)
 numbered AS (

@@ -41,6 +41,16 @@ pub const RETRIEVE_BATCH_ROWS: usize = 32_768;
 const _: () =
     assert!(RETRIEVE_BATCH_ROWS.is_multiple_of(crate::store::parquet::ROW_GROUP_PIECE_ROWS));
 
+/// Below this many bytes of buffered rows, a sort in the retrieval's SQL concatenates its
+/// partition's batches and sorts them at once instead of sorting each batch and merging the
+/// runs (DataFusion's `sort_in_place_threshold_bytes`, default 1 MiB). The methods' sorts lead
+/// with a distance, a key that almost never ties, where one comparator sort beats the
+/// row-format merge DataFusion prefers for multi-column keys: measured on `flowret bench
+/// retrieve`'s last statement (350,000 ranked rows), mean 0.370 s against 0.395 s at the
+/// default, eight alternating runs. The rows are held in memory either way; the bound only
+/// keeps a much larger sort on DataFusion's own path.
+pub const SORT_IN_PLACE_BYTES: usize = 256 << 20;
+
 /// Batches of the last statement that the query may produce ahead of the manifest's encoding:
 /// enough that neither side waits on the other's step, each batch held until written.
 const LAST_STATEMENT_BATCHES_AHEAD: usize = 2;
@@ -516,6 +526,7 @@ impl RetrieveStage {
         for setting in [
             format!("datafusion.execution.target_partitions = {threads}"),
             format!("datafusion.execution.batch_size = {RETRIEVE_BATCH_ROWS}"),
+            format!("datafusion.execution.sort_in_place_threshold_bytes = {SORT_IN_PLACE_BYTES}"),
         ] {
             ctx.sql(&format!("SET {setting}"))
                 .await
