@@ -60,6 +60,11 @@ pub const DELTA_SCALE: f64 = 1e6;
 /// in the embedding space, which almost never repeat (see
 /// [`crate::store::parquet::writer_properties_without_dictionary`]).
 pub const MANIFEST_DISTINCT_COLUMNS: &[&str] = &["rank", "distance"];
+/// The manifest's zstd level, below the tables' [`crate::store::parquet::ZSTD_LEVEL`]: its
+/// pages are mostly dictionary indices, which level 1 packs as tightly in less time (the
+/// bench's 352,000-row manifest: 2,980,631 bytes against 2,991,553 at level 3; its last
+/// statement, write included, mean 0.295 s against 0.302 s, ten alternating runs).
+pub const MANIFEST_ZSTD_LEVEL: i32 = 1;
 /// The paper's small-motion threshold (the research code's 1 px on the largest flow).
 pub const DEFAULT_MIN_FLOW: f32 = 1.0;
 /// The FlowRetrieval SQL.
@@ -783,7 +788,12 @@ impl Stage for RetrieveStage {
         let props = crate::store::parquet::writer_properties_without_dictionary(
             &schema,
             MANIFEST_DISTINCT_COLUMNS,
-        );
+        )
+        .into_builder()
+        .set_compression(parquet::basic::Compression::ZSTD(
+            parquet::basic::ZstdLevel::try_new(MANIFEST_ZSTD_LEVEL).expect("valid zstd level"),
+        ))
+        .build();
         // The manifest is one row group, encoded as the query's rows come (its staged file is
         // dropped, and nothing written, if the query or a row fails).
         let mut writer = TableWriter::create_with(&self.root, &rel, &schema, props)
