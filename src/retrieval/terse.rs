@@ -1,4 +1,4 @@
-//! Vector sets named by their size, not their values, in plans.
+//! List-valued scalar subqueries (target sets) shown in plans by their length, not their items.
 //!
 //! A target set reaches the kernel as an uncorrelated scalar subquery
 //! (`nearest_l2_match(z, (SELECT array_agg(z ...) FROM target_frames))`), and DataFusion
@@ -7,8 +7,8 @@
 //! per-expression metrics), so 2,000 targets of 64 floats were formatted four times before
 //! the kernel could start, 50 ms of CPU on `flowret bench retrieve` (perf, `ryu::format32`
 //! under `Projector::with_metrics`), and `EXPLAIN` printed pages of digits.
-//! [`TerseVectorSets`] wraps such subqueries, once planned, in [`VectorSetSubquery`]: the same
-//! value, read the same way, displayed as `scalar_subquery(<2000 vectors>)`.
+//! [`TerseListSubqueries`] wraps such subqueries, once planned, in [`ListSubquery`]: the same
+//! value, read the same way, displayed as `scalar_subquery(<list of 2000>)`.
 
 use std::fmt;
 use std::sync::Arc;
@@ -28,12 +28,12 @@ use datafusion::physical_plan::projection::ProjectionExec;
 use datafusion::physical_plan::ExecutionPlan;
 
 /// A physical optimizer rule: in every projection, each scalar subquery whose value is a list
-/// (a vector set, or any list) becomes a [`VectorSetSubquery`] over it. Nothing else changes:
+/// (a vector set, or any other list) becomes a [`ListSubquery`] over it. Nothing else changes:
 /// the plan's schema, its partitioning and the values it computes are the same.
 #[derive(Debug, Default)]
-pub struct TerseVectorSets;
+pub struct TerseListSubqueries;
 
-impl PhysicalOptimizerRule for TerseVectorSets {
+impl PhysicalOptimizerRule for TerseListSubqueries {
     fn optimize(
         &self,
         plan: Arc<dyn ExecutionPlan>,
@@ -69,7 +69,7 @@ impl PhysicalOptimizerRule for TerseVectorSets {
     }
 
     fn name(&self) -> &str {
-        "terse_vector_sets"
+        "terse_list_subqueries"
     }
 
     fn schema_check(&self) -> bool {
@@ -87,7 +87,7 @@ fn wrap(
     }
     match e.data_type(input_schema)? {
         DataType::List(_) | DataType::LargeList(_) | DataType::FixedSizeList(..) => Ok(
-            Transformed::yes(Arc::new(VectorSetSubquery { inner: e }) as Arc<dyn PhysicalExpr>),
+            Transformed::yes(Arc::new(ListSubquery { inner: e }) as Arc<dyn PhysicalExpr>),
         ),
         _ => Ok(Transformed::no(e)),
     }
@@ -96,24 +96,24 @@ fn wrap(
 /// A list-valued scalar subquery ([`ScalarSubqueryExpr`]) that displays its length instead of
 /// its items; it evaluates to exactly the inner subquery's value.
 #[derive(Debug, Eq, Hash)]
-pub struct VectorSetSubquery {
+pub struct ListSubquery {
     inner: Arc<dyn PhysicalExpr>,
 }
 
-impl PartialEq for VectorSetSubquery {
+impl PartialEq for ListSubquery {
     fn eq(&self, other: &Self) -> bool {
         self.inner.as_ref() == other.inner.as_ref()
     }
 }
 
-impl fmt::Display for VectorSetSubquery {
+impl fmt::Display for ListSubquery {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         // A scalar subquery reads its value from the results its plan's ScalarSubqueryExec
         // filled in, whatever batch it is given; before that it is an error.
         let empty = RecordBatch::new_empty(Arc::new(Schema::empty()));
         match self.inner.evaluate(&empty) {
             Ok(ColumnarValue::Scalar(v)) => match list_len(&v) {
-                Some(n) => write!(f, "scalar_subquery(<{n} vectors>)"),
+                Some(n) => write!(f, "scalar_subquery(<list of {n}>)"),
                 None => write!(f, "scalar_subquery(NULL)"),
             },
             _ => write!(f, "scalar_subquery(<pending>)"),
@@ -132,7 +132,7 @@ fn list_len(v: &ScalarValue) -> Option<usize> {
     }
 }
 
-impl PhysicalExpr for VectorSetSubquery {
+impl PhysicalExpr for ListSubquery {
     fn return_field(&self, input_schema: &Schema) -> Result<FieldRef> {
         self.inner.return_field(input_schema)
     }
@@ -175,7 +175,7 @@ mod tests {
     fn session(with_rule: bool) -> SessionContext {
         let mut b = SessionStateBuilder::new().with_default_features();
         if with_rule {
-            b = b.with_physical_optimizer_rule(Arc::new(TerseVectorSets));
+            b = b.with_physical_optimizer_rule(Arc::new(TerseListSubqueries));
         }
         let ctx = SessionContext::new_with_state(b.build());
         let schema = Arc::new(Schema::new(vec![Field::new("x", DataType::Int64, false)]));
@@ -218,7 +218,7 @@ mod tests {
         // a number-valued subquery still shows its value.
         assert!(plain_plan.contains("2, 3, 123456789"), "{plain_plan}");
         assert!(
-            terse_plan.contains("scalar_subquery(<3 vectors>)"),
+            terse_plan.contains("scalar_subquery(<list of 3>)"),
             "{terse_plan}"
         );
         assert!(!terse_plan.contains("2, 3, 123456789"), "{terse_plan}");

@@ -585,7 +585,7 @@ async fn session(
     let state = datafusion::execution::SessionStateBuilder::new()
         .with_config(config)
         .with_default_features()
-        .with_physical_optimizer_rule(Arc::new(crate::retrieval::terse::TerseVectorSets))
+        .with_physical_optimizer_rule(Arc::new(crate::retrieval::terse::TerseListSubqueries))
         .build();
     let ctx = SessionContext::new_with_state(state);
     crate::retrieval::udf::register(&ctx);
