@@ -790,9 +790,7 @@ impl Stage for RetrieveStage {
             MANIFEST_DISTINCT_COLUMNS,
         )
         .into_builder()
-        .set_compression(parquet::basic::Compression::ZSTD(
-            parquet::basic::ZstdLevel::try_new(MANIFEST_ZSTD_LEVEL).expect("valid zstd level"),
-        ))
+        .set_compression(crate::store::parquet::zstd(MANIFEST_ZSTD_LEVEL))
         .build();
         // The manifest is one row group, encoded as the query's rows come (its staged file is
         // dropped, and nothing written, if the query or a row fails).

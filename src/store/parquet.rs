@@ -137,11 +137,15 @@ pub fn writer_properties_without_dictionary(schema: &Schema, columns: &[&str]) -
         .build()
 }
 
+/// zstd at `level`, one of flowret's constant levels ([`ZSTD_LEVEL`] and the like), which
+/// zstd accepts (1 - 22).
+pub fn zstd(level: i32) -> Compression {
+    Compression::ZSTD(ZstdLevel::try_new(level).expect("flowret's zstd levels are valid"))
+}
+
 fn properties_builder(schema: &Schema) -> WriterPropertiesBuilder {
     let mut b = WriterProperties::builder()
-        .set_compression(Compression::ZSTD(
-            ZstdLevel::try_new(ZSTD_LEVEL).expect("valid zstd level"),
-        ))
+        .set_compression(zstd(ZSTD_LEVEL))
         // Row groups are closed by the writer's caller at episode boundaries.
         .set_max_row_group_row_count(None);
     for f in schema.fields() {
