@@ -76,8 +76,27 @@ impl ShardSpec {
             ),
         ];
         for (idx_var, count_var, min_var) in pairs {
-            let (Some(i), Some(n)) = (env(idx_var), env(count_var)) else {
-                continue;
+            let (i, n) = match (env(idx_var), env(count_var)) {
+                (Some(i), Some(n)) => (i, n),
+                (None, None) => continue,
+                // A worker that knows its index but not how many there are cannot tell which
+                // units are its own; running every unit would redo the other workers' work.
+                (Some(i), None) => {
+                    return Err(ShardError {
+                        value: i,
+                        origin: idx_var.into(),
+                        problem: format!(
+                            "{count_var} is not set, so this worker cannot tell its share; set it to the number of workers (a Kubernetes Indexed Job's `completions`) or pass --shard i/n"
+                        ),
+                    })
+                }
+                (None, Some(n)) => {
+                    return Err(ShardError {
+                        value: n,
+                        origin: count_var.into(),
+                        problem: format!("{idx_var} is not set, so this worker does not know which worker it is"),
+                    })
+                }
             };
             let origin = format!("{idx_var}/{count_var}");
             let err = |problem: String| ShardError {
@@ -159,5 +178,21 @@ mod tests {
             .filter(|p| ShardSpec { index: 1, count: 3 }.owns(*p))
             .collect();
         assert_eq!(owned, vec![1, 4]);
+    }
+
+    #[test]
+    fn an_index_without_a_count_is_an_error_not_the_whole_job() {
+        // Kubernetes sets only JOB_COMPLETION_INDEX; the count must be passed explicitly.
+        let err = ShardSpec::resolve(None, env(&[("JOB_COMPLETION_INDEX", "3")])).unwrap_err();
+        let msg = err.to_string();
+        assert!(msg.contains("JOB_COMPLETION_COUNT is not set"), "{msg}");
+        assert!(msg.contains("--shard"), "{msg}");
+        let err = ShardSpec::resolve(None, env(&[("SLURM_ARRAY_TASK_COUNT", "4")])).unwrap_err();
+        assert!(err.to_string().contains("SLURM_ARRAY_TASK_ID is not set"), "{err}");
+        // The flag still wins over a half-set environment.
+        assert_eq!(
+            ShardSpec::resolve(Some("0/2"), env(&[("JOB_COMPLETION_INDEX", "3")])).unwrap(),
+            ShardSpec { index: 0, count: 2 }
+        );
     }
 }
