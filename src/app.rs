@@ -85,17 +85,18 @@ pub fn demo_data(
     scale: Scale,
     size: u32,
 ) -> Result<crate::sim::scenario::ScenarioReport, AppError> {
-    demo_data_counts(out, seed, scale, size, [None, None, None])
+    demo_data_counts(out, seed, scale, size, [None, None, None], None)
 }
 
-/// `flowret demo-data` with the role counts (target, useful, adversarial) overridden where
-/// given.
+/// `flowret demo-data` with the role counts (target, useful, adversarial) and the prior's
+/// shard count overridden where given.
 pub fn demo_data_counts(
     out: &std::path::Path,
     seed: u64,
     scale: Scale,
     size: u32,
     counts: [Option<usize>; 3],
+    prior_shards: Option<usize>,
 ) -> Result<crate::sim::scenario::ScenarioReport, AppError> {
     let mut o = match scale {
         Scale::Small => crate::sim::scenario::ScenarioOptions::small(seed),
@@ -106,6 +107,7 @@ pub fn demo_data_counts(
     o.target = t.unwrap_or(o.target);
     o.useful = u.unwrap_or(o.useful);
     o.adversarial = a.unwrap_or(o.adversarial);
+    o.prior_shards = prior_shards.unwrap_or(o.prior_shards).max(1);
     Ok(crate::sim::scenario::write(out, &o)?)
 }
 

@@ -65,8 +65,12 @@ enum Command {
         /// Flow resolution: N (N x N) or WxH.
         #[arg(long, default_value_t = flowret::stages::flow::DEFAULT_SIZE.to_string())]
         size: String,
+        /// Block-mean factor from the estimated field to the stored one (default: down to
+        /// 64 px, the motion VAE's input side; 1 stores the field whole).
+        #[arg(long)]
+        store_pool: Option<u32>,
         /// Number format of the stored field.
-        #[arg(long, value_enum, default_value_t = flowret::stages::flow::Precision::F32)]
+        #[arg(long, value_enum, default_value_t = flowret::stages::flow::Precision::F16)]
         precision: flowret::stages::flow::Precision,
         #[command(flatten)]
         dis: app::DisArgs,
@@ -221,6 +225,10 @@ enum Command {
         /// Adversarial prior demos (overrides the scale's count).
         #[arg(long)]
         adversarial: Option<usize>,
+        /// TFRecord shards of the prior set (overrides the scale's 4 / 8; one ingest unit
+        /// each, so a large prior wants more).
+        #[arg(long)]
+        prior_shards: Option<usize>,
     },
     /// Optical flow of one image pair (DIS), as .flo and optionally a Middlebury-coloured PNG.
     FlowPair {
@@ -348,6 +356,42 @@ impl JobArgs {
 
 #[derive(Subcommand)]
 enum Bench {
+    /// Every stage through the job engine on a generated peg-world prior of about N frames:
+    /// wall and CPU time, frames/s, peak memory per stage and bytes per frame per table; with
+    /// several sizes, checks the largest against the smallest.
+    Pipeline {
+        /// Prior sizes in frames, comma-separated (e.g. 100000,1000000).
+        #[arg(long, value_delimiter = ',', default_value = "100000")]
+        frames: Vec<u64>,
+        /// Folder the roots are made under.
+        #[arg(long, default_value = "target/bench/pipeline")]
+        root: PathBuf,
+        /// Keep each size's root.
+        #[arg(long)]
+        keep: bool,
+        /// Training steps of the motion VAE (fixed whatever N).
+        #[arg(long, default_value_t = 300)]
+        vae_steps: u64,
+        #[arg(long)]
+        threads: Option<usize>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Bytes per frame of a flows table under each encoding (grid, number format, byte-split
+    /// or plain), with the error each adds; the root's flows must be stored whole in f32.
+    FlowStorage {
+        /// Dataset root whose flows were written with `--store-pool 1 --precision f32`.
+        #[arg(long)]
+        root: String,
+        /// Datasets to measure (repeatable; default: every dataset with flows).
+        #[arg(long)]
+        dataset: Vec<String>,
+        /// Folder the variants are written to (emptied first, removed after).
+        #[arg(long, default_value = "target/bench/flow-storage")]
+        scratch: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
     /// Ingest throughput on a generated RLDS set beside `cat` of the same files.
     Ingest {
         /// Folder for the generated set (reused across runs).
@@ -506,18 +550,22 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             camera,
             k,
             size,
+            store_pool,
             precision,
             dis,
             job,
         } => {
             let json = job.json;
+            let size = app::parse_flow_size(&size)?;
             let args = app::FlowArgs {
                 root,
                 options: flowret::stages::flow::FlowOptions {
                     datasets: dataset,
                     camera,
                     k,
-                    size: app::parse_flow_size(&size)?,
+                    size,
+                    store_pool: store_pool
+                        .unwrap_or_else(|| flowret::stages::flow::default_store_pool(size)),
                     precision,
                 },
                 dis,
@@ -709,8 +757,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             target,
             useful,
             adversarial,
+            prior_shards,
         } => {
-            let r = app::demo_data_counts(&out, seed, scale, size, [target, useful, adversarial])?;
+            let r = app::demo_data_counts(
+                &out,
+                seed,
+                scale,
+                size,
+                [target, useful, adversarial],
+                prior_shards,
+            )?;
             println!("{}", serde_json::to_string_pretty(&r)?);
         }
         Command::FlowPair {
@@ -774,6 +830,47 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             };
             let report = flowret::bench::ingest::run(&exe, &o).map_err(app::AppError::from)?;
             println!("{}", serde_json::to_string_pretty(&report)?);
+        }
+        Command::Bench(Bench::Pipeline {
+            frames,
+            root,
+            keep,
+            vae_steps,
+            threads,
+            json,
+        }) => {
+            let exe = std::env::current_exe().context("locating the flowret binary")?;
+            let o = flowret::bench::pipeline::PipelineBenchOptions {
+                frames,
+                root,
+                keep,
+                vae_steps,
+                threads,
+            };
+            let report = flowret::bench::pipeline::run(&exe, &o).map_err(app::AppError::from)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                print!("{}", flowret::bench::pipeline::format(&report));
+            }
+        }
+        Command::Bench(Bench::FlowStorage {
+            root,
+            dataset,
+            scratch,
+            json,
+        }) => {
+            let o = flowret::bench::flow_storage::FlowStorageOptions {
+                root,
+                datasets: dataset,
+                scratch,
+            };
+            let report = flowret::bench::flow_storage::run(&o).map_err(app::AppError::from)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                print!("{}", flowret::bench::flow_storage::format(&report));
+            }
         }
         Command::Bench(Bench::Flow {
             pairs,

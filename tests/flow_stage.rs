@@ -71,8 +71,8 @@ fn every_bridge_frame_gets_one_flow_with_the_clipped_gap() {
     let Some(root) = bridge_root(tmp.path()) else {
         return;
     };
-    // Half precision here (the default is f32, used by the other tests).
-    let s = flow_json(&root, &["--precision", "f16"]);
+    // The defaults: half precision on a 64x64 grid (the 128x128 estimate block-averaged).
+    let s = flow_json(&root, &[]);
     assert_eq!(s["units_run"], 2, "{s}");
     assert_eq!(s["rows_written"], 500);
     // One flow row per frame, joined on the frame key, with k_effective = min(k, T-1-t).
@@ -88,7 +88,7 @@ fn every_bridge_frame_gets_one_flow_with_the_clipped_gap() {
     );
     assert_eq!(
         csv.lines().nth(1).unwrap(),
-        "500,500,500,50,50,image_0,128,128",
+        "500,500,500,50,50,image_0,64,64",
         "{csv}"
     );
     assert_eq!(
@@ -111,44 +111,94 @@ fn every_bridge_frame_gets_one_flow_with_the_clipped_gap() {
     assert!(row[1].parse::<u64>().unwrap() >= 90, "{csv}");
     assert_eq!(&row[2..], ["true", "true"], "{csv}");
 
-    // The stored field is f16, as asked.
-    let batch = read_table(&root, "flows", "bridge");
-    let flow = batch.column_by_name("flow").unwrap().as_fixed_size_list();
-    assert_eq!(flow.value_length(), 2 * 128 * 128);
-    assert_eq!(
-        flow.values().data_type(),
-        &arrow::datatypes::DataType::Float16
-    );
+    // The stored field is f16 on the 64x64 grid, plain (DuckDB reads no byte-split f16).
+    check_stored_flows(&root, 64, arrow::datatypes::DataType::Float16, false);
+    read_with_pyarrow_and_duckdb(&root, "halffloat", 64);
 
-    let again = flow_json(&root, &["--precision", "f16"]);
+    let again = flow_json(&root, &[]);
     assert_eq!(again["units_run"], 0);
     assert_eq!(again["units_skipped"], 2);
 
-    if let Some(py) = python_with_readers() {
-        let dir = root.join("flows");
-        let script = format!(
-            "import pyarrow.dataset as ds, duckdb\n\
-             t = ds.dataset('{d}', format='parquet', partitioning='hive').to_table()\n\
-             assert t.num_rows == 500, t.num_rows\n\
-             assert str(t.schema.field('flow').type) == 'fixed_size_list<item: halffloat>[32768]', t.schema.field('flow').type\n\
-             n = duckdb.sql(\"SELECT count(*) FROM read_parquet('{d}/*/*.parquet', hive_partitioning=true) WHERE len(flow) = 32768\").fetchall()[0][0]\n\
-             assert n == 500, n\n\
-             print('ok')\n",
-            d = dir.display()
-        );
-        let out = std::process::Command::new(py)
-            .args(["-c", &script])
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "pyarrow/duckdb read the flows: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-    }
-    // Another precision is another configuration: every unit runs again.
-    let f32 = flow_json(&root, &[]);
+    // Another precision or grid is another configuration: every unit runs again. The whole
+    // field in f32, its values byte-split.
+    let f32 = flow_json(&root, &["--precision", "f32", "--store-pool", "1"]);
     assert_eq!(f32["units_run"], 2);
+    check_stored_flows(&root, 128, arrow::datatypes::DataType::Float32, true);
+    read_with_pyarrow_and_duckdb(&root, "float", 128);
+}
+
+/// Every flows file of `root` stores `side x side` fields of `item`, carries flows version
+/// 1.1, and writes its values in BYTE_STREAM_SPLIT exactly when `split`.
+fn check_stored_flows(root: &Path, side: usize, item: arrow::datatypes::DataType, split: bool) {
+    use parquet::file::reader::FileReader;
+    let batch = read_table(root, "flows", "bridge");
+    let flow = batch.column_by_name("flow").unwrap().as_fixed_size_list();
+    assert_eq!(flow.value_length() as usize, 2 * side * side);
+    assert_eq!(flow.values().data_type(), &item);
+    for path in flowret::store::local_files(&root.join("flows")) {
+        let arrow_meta = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(
+            std::fs::File::open(&path).unwrap(),
+        )
+        .unwrap()
+        .schema()
+        .metadata()
+        .clone();
+        assert_eq!(
+            arrow_meta.get("flowret.schema_version").map(String::as_str),
+            Some("1.1"),
+            "flows files carry their own minor version"
+        );
+        let reader = parquet::file::serialized_reader::SerializedFileReader::new(
+            std::fs::File::open(&path).unwrap(),
+        )
+        .unwrap();
+        let md = reader.metadata();
+        let leaf = md
+            .file_metadata()
+            .schema_descr()
+            .columns()
+            .iter()
+            .position(|c| c.path().string() == "flow.list.item")
+            .expect("flow leaf");
+        for rg in md.row_groups() {
+            let encodings = rg.column(leaf).encodings().collect::<Vec<_>>();
+            assert_eq!(
+                encodings.contains(&parquet::basic::Encoding::BYTE_STREAM_SPLIT),
+                split,
+                "{}: {encodings:?}",
+                path.display()
+            );
+        }
+    }
+}
+
+/// pyarrow and DuckDB read all 500 flows rows of the Bridge root, with the item type and
+/// field size expected.
+fn read_with_pyarrow_and_duckdb(root: &Path, item: &str, side: usize) {
+    let Some(py) = python_with_readers() else {
+        return;
+    };
+    let dir = root.join("flows");
+    let n = 2 * side * side;
+    let script = format!(
+        "import pyarrow.dataset as ds, duckdb\n\
+         t = ds.dataset('{d}', format='parquet', partitioning='hive').to_table()\n\
+         assert t.num_rows == 500, t.num_rows\n\
+         assert str(t.schema.field('flow').type) == 'fixed_size_list<item: {item}>[{n}]', t.schema.field('flow').type\n\
+         n = duckdb.sql(\"SELECT count(*) FROM read_parquet('{d}/*/*.parquet', hive_partitioning=true) WHERE len(flow) = {n} AND flow[1] IS NOT NULL\").fetchall()[0][0]\n\
+         assert n == 500, n\n\
+         print('ok')\n",
+        d = dir.display()
+    );
+    let out = std::process::Command::new(py)
+        .args(["-c", &script])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "pyarrow/duckdb read the {item} flows: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 }
 
 #[test]
@@ -356,7 +406,7 @@ fn flow_vis_draws_fields_of_any_stored_size_and_precision() {
     flow_json(&root, &["--dataset", "bridge", "--precision", "f16"]);
     flow_json(&root, &["--dataset", "small", "--size", "64x48"]);
     // Two field sizes in one root: SQL shows the column as a variable-size list.
-    for (dataset, (w, h)) in [("bridge", (128, 128)), ("small", (64, 48))] {
+    for (dataset, (w, h)) in [("bridge", (64, 64)), ("small", (64, 48))] {
         let png = tmp.path().join(format!("{dataset}.png"));
         run_ok(&[
             "flow-vis",

@@ -1,8 +1,10 @@
 //! Benchmarks, each run beside a peer in the same run and reported as a ratio.
 
 pub mod flow;
+pub mod flow_storage;
 pub mod ingest;
 pub mod knn;
+pub mod pipeline;
 pub mod retrieve;
 pub mod vae;
 

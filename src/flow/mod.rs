@@ -4,6 +4,7 @@
 pub mod dis;
 pub mod eval;
 pub mod flo;
+pub mod pool;
 pub mod variational;
 pub mod vis;
 

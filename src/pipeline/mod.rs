@@ -90,6 +90,9 @@ pub struct Flow {
     /// `N` or `WxH`.
     #[serde(default = "default_flow_size")]
     pub size: String,
+    /// Block-mean factor to the stored grid (default: down to 64 px).
+    #[serde(default)]
+    pub store_pool: Option<u32>,
     #[serde(default = "default_precision")]
     pub precision: Precision,
     #[serde(default = "default_preset")]
@@ -105,7 +108,7 @@ fn default_flow_size() -> String {
 }
 
 fn default_precision() -> Precision {
-    Precision::F32
+    Precision::F16
 }
 
 fn default_preset() -> Preset {
@@ -268,13 +271,17 @@ pub fn run(pipeline: &Pipeline, file: &Path, root: Option<&str>) -> Result<Strin
         out.push_str(&app::format_ingest(&app::ingest(&args)?));
     }
     for f in &pipeline.flow {
+        let size = app::parse_flow_size(&f.size)?;
         let args = app::FlowArgs {
             root: root.clone(),
             options: crate::stages::flow::FlowOptions {
                 datasets: f.datasets.clone(),
                 camera: f.camera.clone(),
                 k: f.k,
-                size: app::parse_flow_size(&f.size)?,
+                size,
+                store_pool: f
+                    .store_pool
+                    .unwrap_or_else(|| crate::stages::flow::default_store_pool(size)),
                 precision: f.precision,
             },
             dis: app::DisArgs::preset(f.preset),

@@ -3,7 +3,9 @@
 //!
 //! Every Parquet file flowret writes carries `flowret.schema` (the table name) and
 //! `flowret.schema_version` (`MAJOR.MINOR`) in its key-value metadata. A minor bump only adds
-//! columns; a reader refuses a file whose major version is newer than its own.
+//! columns or widens what a column may hold, so every file of an older minor version is still
+//! a valid file of the newer one; a reader refuses a file whose major version is newer than
+//! its own.
 
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -68,8 +70,23 @@ pub fn check_version(path: &str, metadata: &HashMap<String, String>) -> Result<(
 pub fn table_metadata(table: &str) -> HashMap<String, String> {
     HashMap::from([
         (META_TABLE.to_string(), table.to_string()),
-        (META_VERSION.to_string(), SCHEMA_VERSION.to_string()),
+        (META_VERSION.to_string(), table_version(table).to_string()),
     ])
+}
+
+/// Version of the `flows` table: 1.1 stores the field on a grid coarser than the one it was
+/// estimated at (block means, still in pixels of the estimation resolution) and records that
+/// resolution; a 1.0 file is a 1.1 file whose two grids are the same.
+pub const FLOWS_SCHEMA_VERSION: &str = "1.1";
+
+/// The schema version files of `table` are written with: [`SCHEMA_VERSION`], or a later minor
+/// version of it for a table that has gained one (same major version, so every reader of
+/// major version 1 reads them).
+pub fn table_version(table: &str) -> &'static str {
+    match table {
+        "flows" => FLOWS_SCHEMA_VERSION,
+        _ => SCHEMA_VERSION,
+    }
 }
 
 /// `FixedSizeList<Float32, n>`, the type of every canonical vector column.

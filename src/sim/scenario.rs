@@ -335,8 +335,16 @@ fn contact_sheet(path: &Path, rows: &[&Episode], size: u32) -> Result<(), Scenar
         .map_err(|e| ScenarioError::Image(e.to_string()))
 }
 
+/// Episodes rolled out and encoded at once while a shard is written: enough to keep every
+/// core busy, few enough that memory does not grow with the dataset (an episode of 66 frames
+/// at 128x128 holds ~3 MB of raw frames and ~1 MB of PNG).
+const EPISODES_PER_BATCH: usize = 64;
+
 /// Writes `<out>/peg_world_target/1.0.0/` and `<out>/peg_world_prior/1.0.0/` (useful and
 /// adversarial demos interleaved, so every prior shard holds both) and `<out>/contact_sheet.png`.
+///
+/// Episodes are rolled out, encoded and written a batch at a time, so memory stays bounded
+/// whatever the counts; the bytes are the same as writing them all at once.
 pub fn write(out: &Path, o: &ScenarioOptions) -> Result<ScenarioReport, ScenarioError> {
     // Seeds are fixed per (role, index), so the data do not depend on thread count or order.
     let seed_of = |role: u64, i: usize| {
@@ -344,9 +352,11 @@ pub fn write(out: &Path, o: &ScenarioOptions) -> Result<ScenarioReport, Scenario
             .wrapping_mul(1_000_003)
             .wrapping_add(role * 100_000 + i as u64)
     };
-    let specs: Vec<(Role, u64)> = (0..o.target)
+    let target_specs: Vec<(Role, u64)> = (0..o.target)
         .map(|i| (Role::Target, seed_of(0, i)))
-        .chain((0..o.useful.max(o.adversarial)).flat_map(|i| {
+        .collect();
+    let prior_specs: Vec<(Role, u64)> = (0..o.useful.max(o.adversarial))
+        .flat_map(|i| {
             let mut v = vec![];
             if i < o.useful {
                 v.push((Role::Useful, seed_of(1, i)));
@@ -355,51 +365,95 @@ pub fn write(out: &Path, o: &ScenarioOptions) -> Result<ScenarioReport, Scenario
                 v.push((Role::Adversarial, seed_of(2, i)));
             }
             v
-        }))
+        })
         .collect();
-    let episodes: Vec<Episode> = specs
+    // The target set is small (its episodes also go to the LIBERO file): kept whole.
+    let target_eps: Vec<Episode> = target_specs
         .par_iter()
         .map(|(role, seed)| record(*role, *seed, o.size))
         .collect();
-    let encoded: Vec<Vec<u8>> = episodes
+    let target_records: Vec<Vec<u8>> = target_eps
         .par_iter()
         .map(|e| example(e, o.size))
         .collect::<Result<_, _>>()?;
-    let (target, prior): (Vec<_>, Vec<_>) = encoded
-        .into_iter()
-        .zip(&episodes)
-        .partition(|(_, e)| e.role == Role::Target);
-    let target: Vec<Vec<u8>> = target.into_iter().map(|(r, _)| r).collect();
-    let prior: Vec<Vec<u8>> = prior.into_iter().map(|(r, _)| r).collect();
-    let per = prior.len().div_ceil(o.prior_shards.max(1)).max(1);
-    let prior_shards: Vec<Vec<Vec<u8>>> = prior.chunks(per).map(|c| c.to_vec()).collect();
+    let mut frames: usize = target_eps.iter().map(|e| e.frames.len()).sum();
+
     let target_dir = out.join("peg_world_target/1.0.0");
     let prior_dir = out.join("peg_world_prior/1.0.0");
-    write_tfds(&target_dir, "peg_world_target", &[target], o.size)?;
-    write_tfds(&prior_dir, "peg_world_prior", &prior_shards, o.size)?;
-    let pick = |role: Role| episodes.iter().find(|e| e.role == role);
-    let rows: Vec<&Episode> = [Role::Target, Role::Useful, Role::Adversarial]
+    write_tfds(&target_dir, "peg_world_target", &[target_records], o.size)?;
+
+    let per = prior_specs.len().div_ceil(o.prior_shards.max(1)).max(1);
+    let shards: Vec<&[(Role, u64)]> = prior_specs.chunks(per).collect();
+    let mut prior = VersionDirWriter::create(&prior_dir, "peg_world_prior", shards.len())?;
+    for shard in &shards {
+        let mut failure = None;
+        let mut shard_frames = 0usize;
+        let records = shard.chunks(EPISODES_PER_BATCH).flat_map(|batch| {
+            let encoded: Vec<Result<(usize, Vec<u8>), ScenarioError>> = batch
+                .par_iter()
+                .map(|(role, seed)| {
+                    let ep = record(*role, *seed, o.size);
+                    Ok((ep.frames.len(), example(&ep, o.size)?))
+                })
+                .collect();
+            let mut ok = Vec::with_capacity(encoded.len());
+            for r in encoded {
+                match r {
+                    Ok((n, rec)) if failure.is_none() => {
+                        shard_frames += n;
+                        ok.push(rec);
+                    }
+                    Ok(_) => {}
+                    Err(e) => {
+                        failure.get_or_insert(e);
+                    }
+                }
+            }
+            ok
+        });
+        prior.write_shard(records)?;
+        if let Some(e) = failure {
+            return Err(e);
+        }
+        frames += shard_frames;
+    }
+    prior.finish(
+        &features_json(o.size),
+        "flowret.sim.scenario",
+        "flowret peg world",
+    )?;
+
+    // The contact sheet's rows: the first episode of each role, rolled out again (an episode
+    // is a pure function of its role, seed and size).
+    let first = |role: Role| {
+        target_specs
+            .iter()
+            .chain(&prior_specs)
+            .find(|(r, _)| *r == role)
+            .map(|(r, seed)| record(*r, *seed, o.size))
+    };
+    let sheet_eps: Vec<Episode> = [Role::Target, Role::Useful, Role::Adversarial]
         .into_iter()
-        .filter_map(pick)
+        .filter_map(first)
         .collect();
     let libero_dir = out.join("libero");
     std::fs::create_dir_all(&libero_dir).map_err(|source| ScenarioError::Io {
         path: libero_dir.clone(),
         source,
     })?;
-    let target_eps: Vec<&Episode> = episodes.iter().filter(|e| e.role == Role::Target).collect();
+    let target_refs: Vec<&Episode> = target_eps.iter().collect();
     let libero_file = libero_dir.join(LIBERO_TARGET_FILE);
-    super::libero::write(&libero_file, &target_eps, o.size, Role::Target.setup().3)?;
+    super::libero::write(&libero_file, &target_refs, o.size, Role::Target.setup().3)?;
     let contact = out.join("contact_sheet.png");
-    if !rows.is_empty() {
-        contact_sheet(&contact, &rows, o.size)?;
+    if !sheet_eps.is_empty() {
+        contact_sheet(&contact, &sheet_eps.iter().collect::<Vec<_>>(), o.size)?;
     }
     Ok(ScenarioReport {
         target_dir,
         prior_dir,
         target_libero: libero_file,
-        episodes: episodes.len(),
-        frames: episodes.iter().map(|e| e.frames.len()).sum(),
+        episodes: target_specs.len() + prior_specs.len(),
+        frames,
         contact_sheet: contact,
     })
 }

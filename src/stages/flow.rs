@@ -26,7 +26,11 @@ use crate::job::{
     UnitOutcome, UnitSpec,
 };
 use crate::schema;
-use crate::store::parquet::{ParquetInput, TableWriter, ROW_GROUP_TARGET_BYTES};
+use crate::flow::pool::pool_fields;
+use crate::store::parquet::{
+    writer_properties, writer_properties_byte_stream_split, ParquetInput, TableWriter,
+    ROW_GROUP_TARGET_BYTES,
+};
 use crate::store::{layout, Root};
 
 /// Stage name, the ledger folder.
@@ -37,6 +41,11 @@ pub const FLOW_OUTPUT_VERSION: u32 = 1;
 pub const DEFAULT_K: usize = 8;
 /// Flow resolution of FlowRetrieval (fields stored at 128x128, method.md stage 1).
 pub const DEFAULT_SIZE: u32 = 128;
+/// Side the field is stored at by default: the motion VAE's input side (`train-vae` pools
+/// flows to 64x64 on the CPU, the JAX peer's size), which is also a multiple of the policy's
+/// 32x32 flow target. Storing the 128x128 estimate at full size costs four times the bytes for
+/// values no consumer reads.
+pub const DEFAULT_STORED_SIDE: u32 = 64;
 /// Memory the Parquet writer holds per pending f16 value (a `ByteArray` of 2 bytes with its
 /// shared-buffer handle), for sizing row groups.
 const F16_WRITER_BYTES_PER_VALUE: usize = 32;
@@ -71,6 +80,8 @@ pub enum FlowStageError {
     Gap(usize),
     #[error("--size {0}x{1}: the flow resolution must be at least 8x8")]
     Size(u32, u32),
+    #[error("--store-pool {pool}: must be at least 1 and divide both sides of the {width}x{height} flow resolution")]
+    StorePool { pool: u32, width: u32, height: u32 },
 }
 
 /// What the stage is asked to do.
@@ -82,9 +93,23 @@ pub struct FlowOptions {
     pub camera: Option<String>,
     /// Frame gap `k`.
     pub k: usize,
-    /// Flow resolution, width x height.
+    /// Flow resolution, width x height: the frames are resized to it and the field is
+    /// estimated on it.
     pub size: (u32, u32),
+    /// Block-mean factor from the estimated field to the stored one: the stored grid is
+    /// `size / store_pool`, its values still in pixels of `size` (1 stores the field whole).
+    pub store_pool: u32,
     pub precision: Precision,
+}
+
+/// The default `store_pool` for a flow resolution: the largest factor that divides both sides
+/// and keeps the longer stored side at least [`DEFAULT_STORED_SIDE`] (1 below that size).
+pub fn default_store_pool(size: (u32, u32)) -> u32 {
+    let most = (size.0.max(size.1) / DEFAULT_STORED_SIDE).max(1);
+    (1..=most)
+        .rev()
+        .find(|p| size.0 % p == 0 && size.1 % p == 0)
+        .unwrap_or(1)
 }
 
 struct FramesPart {
@@ -124,6 +149,14 @@ impl<E: FlowEstimator> FlowStage<E> {
         }
         if opts.size.0 < 8 || opts.size.1 < 8 {
             return Err(FlowStageError::Size(opts.size.0, opts.size.1));
+        }
+        let pool = opts.store_pool;
+        if pool == 0 || opts.size.0 % pool != 0 || opts.size.1 % pool != 0 {
+            return Err(FlowStageError::StorePool {
+                pool,
+                width: opts.size.0,
+                height: opts.size.1,
+            });
         }
         let mut parts: Vec<FramesPart> = root
             .list(layout::FRAMES)?
@@ -171,15 +204,24 @@ impl<E: FlowEstimator> FlowStage<E> {
     fn config(&self) -> serde_json::Value {
         serde_json::json!({
             "flow_output_version": FLOW_OUTPUT_VERSION,
-            "schema_version": schema::SCHEMA_VERSION,
+            "schema_version": schema::table_version(layout::FLOWS),
             "estimator": self.estimator.name(),
             "estimator_config": self.estimator.config(),
             "camera": self.opts.camera,
             "k": self.opts.k,
             "width": self.opts.size.0,
             "height": self.opts.size.1,
+            "store_pool": self.opts.store_pool,
+            "stored_width": self.stored().0,
+            "stored_height": self.stored().1,
             "precision": self.opts.precision,
         })
+    }
+
+    /// The stored grid, width x height.
+    fn stored(&self) -> (u32, u32) {
+        let (w, h) = self.opts.size;
+        (w / self.opts.store_pool, h / self.opts.store_pool)
     }
 
     /// The frames file as the user sees it, for messages.
@@ -223,12 +265,24 @@ impl<E: FlowEstimator> FlowStage<E> {
             .build()
             .map_err(|e| fail(format!("{display}: {e}")))?;
 
-        let (w, h) = self.opts.size;
         let out_schema = self.out_schema(&camera);
         let rel = layout::table_part(layout::FLOWS, &p.dataset, &p.unit);
-        let mut writer =
-            TableWriter::create(&self.root, &rel, &out_schema).map_err(|e| fail(e.to_string()))?;
-        let mut rows = RowsBuilder::new(out_schema, self.opts.precision, &camera, w, h);
+        // f32 values are byte-split (a fifth smaller on both the Bridge fixture and peg
+        // world); f16 is stored plain, since DuckDB reads byte-split only for 4- and 8-byte
+        // types and every flows file must stay readable by it.
+        let props = match self.opts.precision {
+            Precision::F32 => writer_properties_byte_stream_split(&out_schema, &["flow"]),
+            Precision::F16 => writer_properties(&out_schema),
+        };
+        let mut writer = TableWriter::create_with(&self.root, &rel, &out_schema, props)
+            .map_err(|e| fail(e.to_string()))?;
+        let mut rows = RowsBuilder::new(
+            out_schema,
+            self.opts.precision,
+            &camera,
+            self.opts.size,
+            self.opts.store_pool,
+        );
         let mut quarantined = Vec::new();
         let mut episodes = EpisodeReader::new(reader, &display, &camera);
         while let Some(ep) = episodes.next_episode().map_err(fail)? {
@@ -272,10 +326,9 @@ impl<E: FlowEstimator> FlowStage<E> {
         let mut meta = schema::table_metadata(layout::FLOWS);
         let mut config = self.config();
         config["camera"] = serde_json::Value::String(camera.to_string());
-        config["layout"] =
-            "row-major (y, x), interleaved (u, v), pixels of the flow resolution".into();
+        config["layout"] = "row-major (y, x) over the stored grid, interleaved (u, v), each value the mean of a store_pool x store_pool block of the field estimated at width x height, in pixels of width x height".into();
         meta.insert(META_FLOW.to_string(), config.to_string());
-        let (w, h) = self.opts.size;
+        let (w, h) = self.stored();
         Arc::new(Schema::new_with_metadata(
             schema::flow_fields(self.opts.precision.data_type(), w, h),
             meta,
@@ -456,8 +509,9 @@ struct RowsBuilder {
     schema: SchemaRef,
     precision: Precision,
     camera: String,
-    width: u32,
-    height: u32,
+    /// The estimated field's size, width x height.
+    size: (u32, u32),
+    store_pool: u32,
     split: Vec<String>,
     episode_id: Vec<String>,
     step: Vec<u32>,
@@ -468,13 +522,19 @@ struct RowsBuilder {
 }
 
 impl RowsBuilder {
-    fn new(schema: SchemaRef, precision: Precision, camera: &str, width: u32, height: u32) -> Self {
+    fn new(
+        schema: SchemaRef,
+        precision: Precision,
+        camera: &str,
+        size: (u32, u32),
+        store_pool: u32,
+    ) -> Self {
         RowsBuilder {
             schema,
             precision,
             camera: camera.to_string(),
-            width,
-            height,
+            size,
+            store_pool,
             split: vec![],
             episode_id: vec![],
             step: vec![],
@@ -513,10 +573,18 @@ impl RowsBuilder {
                 max = max.max(m);
                 sum += m as f64;
             }
+            // The magnitudes are of the estimated field, before pooling, so the small-motion
+            // filter means the same whatever grid the field is stored at.
             self.max_mag.push(max);
             self.mean_mag
                 .push((sum / (f.uv.len() / 2).max(1) as f64) as f32);
-            self.values.extend_from_slice(&f.uv);
+            let pool = self.store_pool as usize;
+            if pool == 1 {
+                self.values.extend_from_slice(&f.uv);
+            } else {
+                self.values
+                    .extend(pool_fields(&f.uv, 1, f.height, f.width, pool));
+            }
         }
     }
 
@@ -530,7 +598,11 @@ impl RowsBuilder {
             Ok(DataType::FixedSizeList(f, _)) => f,
             _ => return Err("internal: flows schema has no fixed-size flow column".into()),
         };
-        let width = 2 * self.width as i32 * self.height as i32;
+        let (width, height) = (
+            self.size.0 / self.store_pool,
+            self.size.1 / self.store_pool,
+        );
+        let len = 2 * width as i32 * height as i32;
         let values: ArrayRef = match self.precision {
             Precision::F32 => Arc::new(Float32Array::from(std::mem::take(&mut self.values))),
             Precision::F16 => Arc::new(Float16Array::from(
@@ -540,7 +612,7 @@ impl RowsBuilder {
                     .collect::<Vec<_>>(),
             )),
         };
-        let flow = FixedSizeListArray::try_new(item_field, width, values, None)
+        let flow = FixedSizeListArray::try_new(item_field, len, values, None)
             .map_err(|e| format!("internal: flow column: {e}"))?;
         let columns: Vec<ArrayRef> = vec![
             Arc::new(StringArray::from(std::mem::take(&mut self.split))),
@@ -548,8 +620,8 @@ impl RowsBuilder {
             Arc::new(UInt32Array::from(std::mem::take(&mut self.step))),
             Arc::new(StringArray::from(vec![self.camera.as_str(); n])),
             Arc::new(UInt32Array::from(std::mem::take(&mut self.k_effective))),
-            Arc::new(UInt32Array::from(vec![self.height; n])),
-            Arc::new(UInt32Array::from(vec![self.width; n])),
+            Arc::new(UInt32Array::from(vec![height; n])),
+            Arc::new(UInt32Array::from(vec![width; n])),
             Arc::new(flow),
             Arc::new(Float32Array::from(std::mem::take(&mut self.max_mag))),
             Arc::new(Float32Array::from(std::mem::take(&mut self.mean_mag))),
@@ -614,5 +686,17 @@ mod tests {
             None
         );
         assert_eq!(dataset_of("episodes/dataset=bridge/part-x.parquet"), None);
+    }
+
+    #[test]
+    fn the_default_store_pool_keeps_the_stored_grid_at_the_vae_side() {
+        assert_eq!(default_store_pool((128, 128)), 2);
+        assert_eq!(default_store_pool((256, 256)), 4);
+        assert_eq!(default_store_pool((128, 96)), 2);
+        assert_eq!(default_store_pool((64, 64)), 1);
+        assert_eq!(default_store_pool((32, 32)), 1);
+        // 200 / 64 = 3 does not divide 200: the next smaller factor that does.
+        assert_eq!(default_store_pool((200, 200)), 2);
+        assert_eq!(default_store_pool((210, 210)), 3);
     }
 }

@@ -426,9 +426,14 @@ pub fn flow_files(root: &Root, datasets: &[String]) -> Result<Vec<InputFile>, Va
             .get(crate::stages::flow::META_FLOW)
             .and_then(|m| {
                 let v: serde_json::Value = serde_json::from_str(m).ok()?;
+                // The stored grid (flows 1.1); a 1.0 file stores the field at its estimation
+                // size.
+                let side = |stored: &str, estimated: &str| {
+                    v.get(stored).unwrap_or(&v[estimated]).as_u64()
+                };
                 Some((
-                    v["height"].as_u64()? as usize,
-                    v["width"].as_u64()? as usize,
+                    side("stored_height", "height")? as usize,
+                    side("stored_width", "width")? as usize,
                 ))
             });
         (f.height, f.width) = size.ok_or_else(|| {
@@ -443,7 +448,8 @@ pub fn flow_files(root: &Root, datasets: &[String]) -> Result<Vec<InputFile>, Va
 }
 
 /// The `flow` column of a batch as f32 model inputs: each `pool x pool` block of the
-/// `height x width x 2` field averaged (values stay in pixels of the stored resolution).
+/// `height x width x 2` stored field averaged (values stay in pixels of the resolution the
+/// flow was estimated at).
 pub fn field_inputs(
     batch: &RecordBatch,
     display: &str,
@@ -504,32 +510,7 @@ pub fn field_inputs(
     Ok(pool_fields(&raw, n, height, width, pool))
 }
 
-/// Averages `pool x pool` blocks of `n` interleaved `(u, v)` fields.
-pub fn pool_fields(raw: &[f32], n: usize, height: usize, width: usize, pool: usize) -> Vec<f32> {
-    if pool == 1 {
-        return raw.to_vec();
-    }
-    let (ph, pw) = (height / pool, width / pool);
-    let norm = 1.0 / (pool * pool) as f32;
-    let mut out = vec![0.0f32; n * ph * pw * 2];
-    for (field, dst) in raw
-        .chunks_exact(2 * height * width)
-        .zip(out.chunks_exact_mut(2 * ph * pw))
-    {
-        for y in 0..ph * pool {
-            let row = &field[y * width * 2..][..pw * pool * 2];
-            let drow = &mut dst[(y / pool) * pw * 2..][..pw * 2];
-            for (x, uv) in row.chunks_exact(2).enumerate() {
-                drow[(x / pool) * 2] += uv[0];
-                drow[(x / pool) * 2 + 1] += uv[1];
-            }
-        }
-        for v in dst.iter_mut() {
-            *v *= norm;
-        }
-    }
-    out
-}
+pub use crate::flow::pool::pool_fields;
 
 /// True when the episode belongs to the validation split: a hash of its key, independent of
 /// the seed and of where the episode sits in the files.
@@ -851,19 +832,6 @@ pub(crate) fn string_column<'a>(
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn pooling_averages_blocks_per_channel() {
-        // 4x2 field (w=4, h=2), u = x, v = 10 y.
-        let mut raw = vec![];
-        for y in 0..2 {
-            for x in 0..4 {
-                raw.extend([x as f32, 10.0 * y as f32]);
-            }
-        }
-        let p = pool_fields(&raw, 1, 2, 4, 2);
-        assert_eq!(p, vec![0.5, 5.0, 2.5, 5.0]);
-    }
 
     fn png(w: u32, h: u32, rgb: [u8; 3]) -> Vec<u8> {
         let img = image::RgbImage::from_pixel(w, h, image::Rgb(rgb));

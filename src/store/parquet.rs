@@ -14,7 +14,7 @@ use parquet::arrow::arrow_writer::{
     compute_leaves, ArrowColumnChunk, ArrowColumnWriter, ArrowRowGroupWriterFactory,
 };
 use parquet::arrow::ArrowWriter;
-use parquet::basic::{Compression, ZstdLevel};
+use parquet::basic::{Compression, Encoding, ZstdLevel};
 use parquet::errors::ParquetError;
 use parquet::file::properties::{EnabledStatistics, WriterProperties, WriterPropertiesBuilder};
 use parquet::file::writer::SerializedFileWriter;
@@ -135,6 +135,31 @@ pub fn writer_properties_without_dictionary(schema: &Schema, columns: &[&str]) -
             b.set_column_dictionary_enabled(ColumnPath::new(vec![c.to_string()]), false)
         })
         .build()
+}
+
+/// [`writer_properties`], with the values of the top-level list `columns` written in
+/// Parquet's BYTE_STREAM_SPLIT encoding: the k-th bytes of all values are stored together, so
+/// the sign and exponent bytes of a smooth float field, nearly constant, compress to little,
+/// where zstd over whole floats finds few repeats. arrow-rs and pyarrow read it for every
+/// type; DuckDB (2.0) only for 4- and 8-byte values (f32, f64, i32, i64), not for f16's
+/// 2-byte fixed-length byte arrays.
+pub fn writer_properties_byte_stream_split(schema: &Schema, columns: &[&str]) -> WriterProperties {
+    let mut b = properties_builder(schema);
+    for name in columns {
+        let Ok(field) = schema.field_with_name(name) else {
+            continue;
+        };
+        let path = match field.data_type() {
+            DataType::FixedSizeList(item, _) | DataType::List(item) => {
+                vec![field.name().clone(), "list".into(), item.name().clone()]
+            }
+            _ => vec![field.name().clone()],
+        };
+        b = b
+            .set_column_dictionary_enabled(ColumnPath::new(path.clone()), false)
+            .set_column_encoding(ColumnPath::new(path), Encoding::BYTE_STREAM_SPLIT);
+    }
+    b.build()
 }
 
 /// zstd at `level`, one of flowret's constant levels ([`ZSTD_LEVEL`] and the like), which
