@@ -71,6 +71,197 @@ fn ok(out: std::process::Output) -> String {
     String::from_utf8(out.stdout).unwrap()
 }
 
+/// Starts moto on a free loopback port with the bucket `flowret-ci`.
+fn start_moto(exe: &str) -> (Server, u16) {
+    let port = TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let server = Server(
+        Command::new(exe)
+            .args(["-H", "127.0.0.1", "-p", &port.to_string()])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while http(port, "GET", "/").is_err() {
+        assert!(Instant::now() < deadline, "moto_server did not start");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    assert!(
+        http(port, "PUT", "/flowret-ci").unwrap().contains("200"),
+        "bucket created"
+    );
+    (server, port)
+}
+
+fn s3_env(cmd: &mut Command, port: u16) -> &mut Command {
+    cmd.env("AWS_ENDPOINT", format!("http://127.0.0.1:{port}"))
+        .env("AWS_ALLOW_HTTP", "true")
+        .env("AWS_ACCESS_KEY_ID", "flowret-test")
+        .env("AWS_SECRET_ACCESS_KEY", "flowret-test")
+        .env("AWS_REGION", "us-east-1")
+}
+
+/// A worker that knows only its Kubernetes Indexed Job environment.
+fn spawn_worker(port: u16, args: &[String], index: usize, count: usize) -> Child {
+    let mut cmd = flowret();
+    s3_env(&mut cmd, port)
+        .args(args)
+        .env("JOB_COMPLETION_INDEX", index.to_string())
+        .env("JOB_COMPLETION_COUNT", count.to_string())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    cmd.spawn().unwrap()
+}
+
+fn finish(child: Child, what: &str) -> serde_json::Value {
+    let out = child.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "{what}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// Every object under `prefix` of an object-store root, by path relative to the root, with
+/// its bytes.
+fn objects(root: &flowret::store::Root, prefix: &str) -> std::collections::BTreeMap<String, Vec<u8>> {
+    root.list(prefix)
+        .unwrap()
+        .into_iter()
+        .filter(|o| !o.rel.rsplit('/').next().unwrap_or("").starts_with('.'))
+        .map(|o| (o.rel.clone(), root.read(&o.rel).unwrap().unwrap().to_vec()))
+        .collect()
+}
+
+#[test]
+fn four_workers_a_kill_and_a_twin_on_one_s3_root_equal_one_local_worker() {
+    let Some(exe) = moto() else { return };
+    let (_server, port) = start_moto(&exe);
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    const SHARDS: usize = 8;
+    synth_rlds(&data, SHARDS, 4, 40, 5);
+    let data = data.to_str().unwrap().to_string();
+
+    // The reference: one worker on a local root.
+    let local = tmp.path().join("local");
+    let l = local.to_str().unwrap().to_string();
+    run_ok(&["ingest", "--root", &l, "--dataset", "ds", "--format", "rlds", "--mapping", "droid", &data]);
+    run_ok(&["flow", "--root", &l, "--size", "64", "--k", "2"]);
+
+    let root = "s3://flowret-ci/workers/root";
+    let stages: Vec<(&str, Vec<String>)> = vec![
+        (
+            "ingest",
+            ["ingest", "--root", root, "--dataset", "ds", "--format", "rlds", "--mapping", "droid", "--threads", "1", "--json", &data]
+                .map(String::from)
+                .to_vec(),
+        ),
+        (
+            "flow",
+            ["flow", "--root", root, "--size", "64", "--k", "2", "--threads", "1", "--json"]
+                .map(String::from)
+                .to_vec(),
+        ),
+    ];
+    // The test process reads the bucket with the same credentials the workers get.
+    for (k, v) in [
+        ("AWS_ENDPOINT", format!("http://127.0.0.1:{port}")),
+        ("AWS_ALLOW_HTTP", "true".into()),
+        ("AWS_ACCESS_KEY_ID", "flowret-test".into()),
+        ("AWS_SECRET_ACCESS_KEY", "flowret-test".into()),
+        ("AWS_REGION", "us-east-1".into()),
+    ] {
+        std::env::set_var(k, v);
+    }
+    let bucket = flowret::store::Root::open(root).unwrap();
+    for (stage, args) in &stages {
+        let ledger = format!("_jobs/{stage}/ds");
+        // Four workers, and a twin of worker 1 (a restarted pod beside its predecessor).
+        let mut workers: Vec<Option<Child>> =
+            (0..4).map(|i| Some(spawn_worker(port, args, i, 4))).collect();
+        let twin = spawn_worker(port, args, 1, 4);
+        // Worker 2 owns units 2 and 6: killed once its first is recorded, mid-way through
+        // its second.
+        let deadline = Instant::now() + Duration::from_secs(120);
+        loop {
+            let records = bucket.list(&ledger).unwrap();
+            if records.iter().any(|r| r.rel.contains("-00002-of-")) {
+                break;
+            }
+            assert!(Instant::now() < deadline, "worker 2 recorded no unit");
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        let mut killed = workers[2].take().unwrap();
+        killed.kill().unwrap(); // SIGKILL
+        killed.wait().unwrap();
+        let mut summaries = Vec::new();
+        for (i, w) in workers.into_iter().enumerate() {
+            if let Some(w) = w {
+                summaries.push(finish(w, &format!("{stage} worker {i}")));
+            }
+        }
+        let twin = finish(twin, &format!("{stage} twin of worker 1"));
+        // Restarted as a Job controller would: it redoes only what it had not recorded.
+        let restarted = finish(spawn_worker(port, args, 2, 4), &format!("{stage} worker 2 restarted"));
+        assert_eq!(restarted["units_owned"], 2, "{restarted}");
+        for s in summaries.iter().chain([&twin, &restarted]) {
+            assert_eq!(s["units_failed"], 0, "{s}");
+            eprintln!(
+                "{stage}: shard {} ran {} skipped {} done by others {}",
+                s["shard"], s["units_run"], s["units_skipped"], s["units_done_by_others"]
+            );
+        }
+        // The twin owns worker 1's two units and accounts for both: run here, or found done
+        // by worker 1 (skipped at planning, before starting, or its record kept).
+        let accounted = |s: &serde_json::Value| {
+            s["units_run"].as_u64().unwrap()
+                + s["units_skipped"].as_u64().unwrap()
+                + s["units_done_by_others"].as_u64().unwrap()
+        };
+        assert_eq!(twin["units_owned"], 2, "{twin}");
+        assert!(accounted(&twin) >= 2, "{twin}");
+        // The restarted worker skipped what its killed predecessor had recorded.
+        assert!(restarted["units_skipped"].as_u64().unwrap() >= 1, "{restarted}");
+        // One record per unit, each naming outputs that exist with their recorded size.
+        let records = objects(&bucket, &format!("_jobs/{stage}"));
+        let units: Vec<_> = records
+            .iter()
+            .filter(|(k, _)| k.starts_with(&ledger) && k.ends_with(".json"))
+            .collect();
+        assert_eq!(units.len(), SHARDS, "{:?}", records.keys().collect::<Vec<_>>());
+        for (k, v) in units {
+            let rec: serde_json::Value = serde_json::from_slice(v).unwrap();
+            assert_eq!(rec["status"], "done", "{k}");
+            for o in rec["outputs"].as_array().unwrap() {
+                let path = o["path"].as_str().unwrap();
+                let bytes = bucket.read(path).unwrap().unwrap_or_else(|| panic!("{k}: {path} missing"));
+                assert_eq!(bytes.len() as u64, o["bytes"].as_u64().unwrap(), "{k}: {path}");
+            }
+        }
+    }
+    // The tables equal the one local worker's, file for file, byte for byte.
+    let local_root = flowret::store::Root::open(&l).unwrap();
+    for table in ["frames", "episodes", "flows"] {
+        let want = objects(&local_root, table);
+        let got = objects(&bucket, table);
+        assert_eq!(
+            got.keys().collect::<Vec<_>>(),
+            want.keys().collect::<Vec<_>>(),
+            "{table}: the same files"
+        );
+        for (k, v) in &want {
+            assert!(got[k] == *v, "{table}: {k} differs from the local worker's");
+        }
+    }
+}
+
 #[test]
 fn s3_root_ingests_queries_and_resumes() {
     let Some(exe) = moto() else { return };

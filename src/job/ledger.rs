@@ -102,18 +102,24 @@ pub enum LedgerError {
 /// Reads every unit record of `stage`, sorted by unit.
 pub fn read_records(root: &Root, stage: &str) -> Result<Vec<LedgerRecord>, LedgerError> {
     let dir = format!("{}/{stage}", layout::JOBS);
+    let rels: Vec<String> = root
+        .list(&dir)?
+        .into_iter()
+        .map(|obj| obj.rel)
+        .filter(|rel| {
+            let name = rel.rsplit('/').next().unwrap_or("");
+            rel.ends_with(".json") && !name.starts_with('_') && !rel.contains("/_plans/")
+        })
+        .collect();
     let mut out = Vec::new();
-    for obj in root.list(&dir)? {
-        let name = obj.rel.rsplit('/').next().unwrap_or("");
-        if !obj.rel.ends_with(".json") || name.starts_with('_') || obj.rel.contains("/_plans/") {
-            continue;
-        }
-        let Some(bytes) = root.read(&obj.rel)? else {
+    for (rel, bytes) in rels.iter().zip(root.read_many(&rels)?) {
+        // Deleted between the listing and the read (a gc, another worker's rewrite).
+        let Some(bytes) = bytes else {
             continue;
         };
         let rec: LedgerRecord =
             serde_json::from_slice(&bytes).map_err(|source| LedgerError::Malformed {
-                path: obj.rel.clone(),
+                path: rel.clone(),
                 source,
             })?;
         out.push(rec);
@@ -122,10 +128,63 @@ pub fn read_records(root: &Root, stage: &str) -> Result<Vec<LedgerRecord>, Ledge
     Ok(out)
 }
 
-/// Writes a unit's record atomically.
+/// Writes a unit's record atomically, replacing any record already there.
 pub fn write_record(root: &Root, rec: &LedgerRecord) -> Result<(), StoreError> {
     let json = serde_json::to_vec_pretty(rec).expect("ledger records serialize");
     root.write(&layout::ledger_record(&rec.stage, &rec.unit), json.into())
+}
+
+/// Reads one unit's record, `None` when it has none.
+pub fn read_record(
+    root: &Root,
+    stage: &str,
+    unit: &str,
+) -> Result<Option<LedgerRecord>, LedgerError> {
+    let rel = layout::ledger_record(stage, unit);
+    let Some(bytes) = root.read(&rel)? else {
+        return Ok(None);
+    };
+    serde_json::from_slice(&bytes)
+        .map(Some)
+        .map_err(|source| LedgerError::Malformed { path: rel, source })
+}
+
+/// How [`commit_record`] left a unit's record.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Committed {
+    /// There was no record: this one is it.
+    Created,
+    /// Another worker had already recorded the same unit done, for the same inputs and
+    /// configuration (the same outputs, which are deterministic): its record stays.
+    KeptOther,
+    /// The record there was of other inputs or configuration, or a failure: replaced.
+    Replaced,
+}
+
+/// True when `rec` records the unit done for the same inputs and configuration as `other`.
+pub fn same_work_done(rec: &LedgerRecord, other: &LedgerRecord) -> bool {
+    rec.status == UnitStatus::Done
+        && rec.inputs == other.inputs
+        && rec.config_hash == other.config_hash
+}
+
+/// Commits a unit's record once its outputs are committed. The first worker to record a unit
+/// wins (a conditional put), so two workers that ran the same unit at once (a restarted pod
+/// beside its still-running predecessor) leave one record; a stale record (other inputs or
+/// configuration, or a failure) is replaced.
+pub fn commit_record(root: &Root, rec: &LedgerRecord) -> Result<Committed, LedgerError> {
+    let json = serde_json::to_vec_pretty(rec).expect("ledger records serialize");
+    let rel = layout::ledger_record(&rec.stage, &rec.unit);
+    if root.write_new(&rel, json.clone().into())? {
+        return Ok(Committed::Created);
+    }
+    match read_record(root, &rec.stage, &rec.unit)? {
+        Some(existing) if same_work_done(&existing, rec) => Ok(Committed::KeptOther),
+        _ => {
+            root.write(&rel, json.into())?;
+            Ok(Committed::Replaced)
+        }
+    }
 }
 
 /// The plan of one scope: every unit a run listed, so `status` can count pending units.
@@ -203,4 +262,50 @@ pub fn rebuild_errors(
         root.write(&path, text.into())?;
     }
     Ok(lines.len())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn record(config_hash: &str, status: UnitStatus, rows: u64) -> LedgerRecord {
+        LedgerRecord {
+            stage: "flow".into(),
+            unit: "ds/part-0".into(),
+            status,
+            inputs: vec![],
+            config_hash: config_hash.into(),
+            outputs: vec![],
+            rows,
+            quarantined: vec![],
+            error: None,
+            flowret_version: "test".into(),
+            finished_unix_ms: rows,
+        }
+    }
+
+    #[test]
+    fn the_first_record_of_the_same_work_wins_and_a_stale_one_is_replaced() {
+        let tmp = tempfile::tempdir().unwrap();
+        let root = Root::open(tmp.path().to_str().unwrap()).unwrap();
+        let first = record("a", UnitStatus::Done, 1);
+        assert_eq!(commit_record(&root, &first).unwrap(), Committed::Created);
+        // A twin that ran the same unit: its record does not replace the first.
+        let twin = record("a", UnitStatus::Done, 2);
+        assert_eq!(commit_record(&root, &twin).unwrap(), Committed::KeptOther);
+        assert_eq!(read_record(&root, "flow", "ds/part-0").unwrap(), Some(first));
+        // A failure never replaces the same work done.
+        let failed = record("a", UnitStatus::Failed, 3);
+        assert_eq!(commit_record(&root, &failed).unwrap(), Committed::KeptOther);
+        // Another configuration's record is stale: replaced.
+        let other = record("b", UnitStatus::Done, 4);
+        assert_eq!(commit_record(&root, &other).unwrap(), Committed::Replaced);
+        assert_eq!(read_record(&root, "flow", "ds/part-0").unwrap(), Some(other));
+        // No staged file is left beside the record.
+        let names: Vec<_> = crate::store::local_files(tmp.path())
+            .iter()
+            .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
+            .collect();
+        assert_eq!(names, ["part-0.json"]);
+    }
 }

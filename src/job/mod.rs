@@ -125,6 +125,9 @@ pub struct RunSummary {
     /// Units run now.
     pub units_run: usize,
     pub units_failed: usize,
+    /// Owned units another worker finished while this one ran: skipped before starting, or
+    /// run here too with that worker's record kept (their outputs are the same bytes).
+    pub units_done_by_others: usize,
     /// Rows written by the units run now.
     pub rows_written: u64,
     /// Records quarantined by the units run now.
@@ -267,12 +270,27 @@ pub fn run(root: &Root, stage: &dyn Stage, opts: &RunOptions) -> Result<RunSumma
     let abort = AtomicBool::new(false);
     let bar = progress::Progress::new(&name, pending.len() as u64, opts.progress);
     let results: Mutex<Vec<(String, Result<UnitOutcome, UnitFailure>)>> = Mutex::new(Vec::new());
-    let write_errors: Mutex<Vec<StoreError>> = Mutex::new(Vec::new());
+    let write_errors: Mutex<Vec<ledger::LedgerError>> = Mutex::new(Vec::new());
+    let done_elsewhere = std::sync::atomic::AtomicUsize::new(0);
     pool.install(|| {
         use rayon::prelude::*;
         pending.par_iter().with_max_len(1).for_each(|unit| {
             if abort.load(Ordering::Relaxed) {
                 return;
+            }
+            // Another worker on the same shard (a restarted pod beside its predecessor) may
+            // have finished the unit since this run read the ledger: one small read per unit
+            // saves redoing it.
+            if let Ok(Some(rec)) = ledger::read_record(root, &name, &unit.id) {
+                let planned = by_unit.get(unit.id.as_str());
+                let newer = planned.is_none_or(|p| p.finished_unix_ms != rec.finished_unix_ms);
+                if newer && rec.status == UnitStatus::Done && rec.inputs == unit.inputs
+                    && rec.config_hash == unit.config_hash
+                {
+                    done_elsewhere.fetch_add(1, Ordering::Relaxed);
+                    bar.unit_done();
+                    return;
+                }
             }
             let ctx = UnitContext {
                 on_error: opts.on_error,
@@ -287,8 +305,12 @@ pub fn run(root: &Root, stage: &dyn Stage, opts: &RunOptions) -> Result<RunSumma
             }
             let record = LedgerRecord::for_outcome(&name, unit, &outcome);
             if let Some(rec) = record {
-                if let Err(e) = ledger::write_record(root, &rec) {
-                    write_errors.lock().expect("no poisoned lock").push(e);
+                match ledger::commit_record(root, &rec) {
+                    Ok(ledger::Committed::KeptOther) => {
+                        done_elsewhere.fetch_add(1, Ordering::Relaxed);
+                    }
+                    Ok(_) => {}
+                    Err(e) => write_errors.lock().expect("no poisoned lock").push(e),
                 }
             }
             bar.unit_done();
@@ -321,6 +343,7 @@ pub fn run(root: &Root, stage: &dyn Stage, opts: &RunOptions) -> Result<RunSumma
         units_skipped: owned.len() - pending.len(),
         units_run: 0,
         units_failed: 0,
+        units_done_by_others: done_elsewhere.load(Ordering::Relaxed),
         rows_written: 0,
         quarantined: 0,
         ran: vec![],

@@ -17,7 +17,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, OnceLock};
 
 use bytes::Bytes;
-use futures::TryStreamExt;
+use futures::{StreamExt, TryStreamExt};
 use object_store::local::LocalFileSystem;
 use object_store::path::Path as ObjectPath;
 use object_store::{ObjectStore, ObjectStoreExt, PutPayload, WriteMultipart};
@@ -232,6 +232,27 @@ impl Root {
         })
     }
 
+    /// Reads many whole objects, [`READ_MANY_CONCURRENCY`] requests in flight at a time
+    /// (local roots read them in turn); `None` for each that does not exist. In `rels`' order.
+    pub fn read_many(&self, rels: &[String]) -> Result<Vec<Option<Bytes>>, StoreError> {
+        if self.local.is_some() {
+            return rels.iter().map(|r| self.read(r)).collect();
+        }
+        runtime().block_on(async {
+            futures::stream::iter(rels.iter().map(|rel| async move {
+                let path = self.path(rel);
+                match self.store.get(&path).await {
+                    Ok(r) => r.bytes().await.map(Some).map_err(self.obj_err(rel)),
+                    Err(object_store::Error::NotFound { .. }) => Ok(None),
+                    Err(e) => Err(self.obj_err(rel)(e)),
+                }
+            }))
+            .buffered(READ_MANY_CONCURRENCY)
+            .try_collect()
+            .await
+        })
+    }
+
     /// Writes a small object atomically (a single put).
     pub fn write(&self, rel: &str, data: Bytes) -> Result<(), StoreError> {
         if self.local.is_some() && self.fsync {
@@ -247,6 +268,65 @@ impl Root {
             .block_on(self.store.put(&path, PutPayload::from(data)))
             .map_err(self.obj_err(rel))?;
         Ok(())
+    }
+
+    /// Writes a small object only if none exists under `rel` yet, atomically: `Ok(true)` when
+    /// this call created it, `Ok(false)` when one was already there (left untouched). Object
+    /// stores get a conditional put (`If-None-Match: *` on S3); a local root links a staged
+    /// file into place, which fails where the name exists. A store that cannot put
+    /// conditionally is written unconditionally when the object is absent (the check and the
+    /// put are then two steps).
+    pub fn write_new(&self, rel: &str, data: Bytes) -> Result<bool, StoreError> {
+        if let Some(local) = &self.local {
+            let final_path = local.join(rel);
+            let staged = self.stage(rel)?;
+            let io_err = |path: &Path| {
+                let path = path.display().to_string();
+                move |source| StoreError::Io {
+                    path: path.clone(),
+                    source,
+                }
+            };
+            std::fs::write(staged.path(), &data).map_err(io_err(staged.path()))?;
+            if self.fsync {
+                std::fs::File::open(staged.path())
+                    .and_then(|f| f.sync_all())
+                    .map_err(io_err(staged.path()))?;
+            }
+            // Dropping `staged` removes the staged name; the link keeps the bytes.
+            return match std::fs::hard_link(staged.path(), &final_path) {
+                Ok(()) => {
+                    if self.fsync {
+                        if let Some(dir) = final_path.parent() {
+                            std::fs::File::open(dir)
+                                .and_then(|d| d.sync_all())
+                                .map_err(io_err(dir))?;
+                        }
+                    }
+                    Ok(true)
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => Ok(false),
+                Err(e) => Err(io_err(&final_path)(e)),
+            };
+        }
+        let path = self.path(rel);
+        let opts = object_store::PutOptions {
+            mode: object_store::PutMode::Create,
+            ..Default::default()
+        };
+        let put = runtime().block_on(self.store.put_opts(&path, PutPayload::from(data.clone()), opts));
+        match put {
+            Ok(_) => Ok(true),
+            Err(object_store::Error::AlreadyExists { .. }) => Ok(false),
+            Err(object_store::Error::NotImplemented { .. }) => {
+                if self.read(rel)?.is_some() {
+                    return Ok(false);
+                }
+                self.write(rel, data)?;
+                Ok(true)
+            }
+            Err(e) => Err(self.obj_err(rel)(e)),
+        }
     }
 
     /// Deletes an object; a missing object is not an error.
@@ -358,6 +438,11 @@ pub fn local_files(dir: &Path) -> Vec<PathBuf> {
     out.sort();
     out
 }
+
+/// Object reads [`Root::read_many`] keeps in flight: a ledger of 10^4 records is read in
+/// about 10^4 / 32 round trips instead of 10^4 (object stores serve far more parallel GETs;
+/// 32 stays well under S3's per-prefix request rate and a client's connection pool).
+pub const READ_MANY_CONCURRENCY: usize = 32;
 
 /// Size of each part when uploading a staged file to an object store.
 const UPLOAD_PART_BYTES: usize = 16 << 20;
