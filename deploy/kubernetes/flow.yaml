@@ -1,0 +1,54 @@
+# Optical flow: one unit per frames file.
+# An Indexed Job: pod i runs the units at positions i, i + 64, i + 128, ... of the sorted
+# unit list. A pod that is killed and restarted redoes only its unfinished units; a restarted
+# pod beside its still-running predecessor finds the units the other finished and skips them
+# (ledger records are committed with a conditional put). Apply with `kubectl apply -f`.
+apiVersion: batch/v1
+kind: Job
+metadata:
+  name: flowret-flow
+  labels:
+    app.kubernetes.io/name: flowret
+    flowret/stage: flow
+spec:
+  completionMode: Indexed
+  completions: 64
+  parallelism: 64
+  backoffLimitPerIndex: 3
+  maxFailedIndexes: 0
+  template:
+    metadata:
+      labels:
+        app.kubernetes.io/name: flowret
+        flowret/stage: flow
+    spec:
+      restartPolicy: Never
+      containers:
+      - name: flowret
+        image: flowret:latest
+        command: ["flowret"]
+        args:
+        - "flow"
+        - "--root"
+        - "s3://flowret-data/droid"
+        - "--dataset"
+        - "droid"
+        - "--k"
+        - "8"
+        - "--threads"
+        - "2"
+        - "--json"
+        env:
+        # Kubernetes sets JOB_COMPLETION_INDEX only; flowret needs the count too and stops
+        # with an error without it. Keep it equal to spec.completions.
+        - name: JOB_COMPLETION_COUNT
+          value: "64"
+        envFrom:
+        - secretRef:
+            name: flowret-object-store   # AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY, AWS_REGION, ...
+        resources:
+          requests:
+            cpu: "2"
+            memory: 1Gi
+          limits:
+            memory: 2Gi

@@ -1,0 +1,49 @@
+# Retrieval: one SQL run over the target and prior embeddings into retrievals/<run>/.
+# A single-process Job: it checkpoints as it goes, so a restarted pod resumes where the last
+# one stopped. Apply with `kubectl apply -f` once the stages before it have completed.
+apiVersion: batch/v1
+kind: Job
+metadata:
+  name: flowret-retrieve
+  labels:
+    app.kubernetes.io/name: flowret
+    flowret/stage: retrieve
+spec:
+  completions: 1
+  parallelism: 1
+  backoffLimit: 3
+  template:
+    metadata:
+      labels:
+        app.kubernetes.io/name: flowret
+        flowret/stage: retrieve
+    spec:
+      restartPolicy: Never
+      containers:
+      - name: flowret
+        image: flowret:latest
+        command: ["flowret"]
+        args:
+        - "retrieve"
+        - "--root"
+        - "s3://flowret-data/droid"
+        - "--target"
+        - "target"
+        - "--prior"
+        - "droid"
+        - "--delta"
+        - "0.1"
+        - "--method"
+        - "flow"
+        - "--threads"
+        - "8"
+        - "--json"
+        envFrom:
+        - secretRef:
+            name: flowret-object-store   # AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY, AWS_REGION, ...
+        resources:
+          requests:
+            cpu: "8"
+            memory: 4Gi
+          limits:
+            memory: 8Gi

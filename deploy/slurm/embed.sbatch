@@ -1,0 +1,17 @@
+#!/usr/bin/env bash
+# Embeddings with the latest motion VAE: one unit per flows file.
+# A job array: task i runs the units at positions i, i + n, ... (flowret reads
+# SLURM_ARRAY_TASK_ID, SLURM_ARRAY_TASK_COUNT and SLURM_ARRAY_TASK_MIN). A requeued or rerun
+# task redoes only its unfinished units. Submit: sbatch deploy/slurm/embed.sbatch
+#SBATCH --job-name=flowret-embed
+#SBATCH --array=0-63
+#SBATCH --cpus-per-task=2
+#SBATCH --mem=2G
+#SBATCH --time=24:00:00
+#SBATCH --requeue
+#SBATCH --output=flowret-embed-%A_%a.out
+set -euo pipefail
+# sbatch runs a spooled copy of this script: common.sh is found from the submit folder.
+source "${FLOWRET_DEPLOY:-${SLURM_SUBMIT_DIR:-.}/deploy/slurm}/common.sh"
+srun "$FLOWRET" embed --root "$FLOWRET_ROOT" --dataset "$FLOWRET_DATASET" \
+    --threads "$SLURM_CPUS_PER_TASK" --json
