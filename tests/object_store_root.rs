@@ -51,15 +51,8 @@ fn http(port: u16, method: &str, path: &str) -> std::io::Result<String> {
 }
 
 fn flowret_s3(port: u16, args: &[&str]) -> std::process::Output {
-    flowret()
-        .args(args)
-        .env("AWS_ENDPOINT", format!("http://127.0.0.1:{port}"))
-        .env("AWS_ALLOW_HTTP", "true")
-        .env("AWS_ACCESS_KEY_ID", "flowret-test")
-        .env("AWS_SECRET_ACCESS_KEY", "flowret-test")
-        .env("AWS_REGION", "us-east-1")
-        .output()
-        .unwrap()
+    let mut cmd = flowret();
+    s3_env(&mut cmd, port).args(args).output().unwrap()
 }
 
 fn ok(out: std::process::Output) -> String {
@@ -265,28 +258,7 @@ fn four_workers_a_kill_and_a_twin_on_one_s3_root_equal_one_local_worker() {
 #[test]
 fn s3_root_ingests_queries_and_resumes() {
     let Some(exe) = moto() else { return };
-    let port = TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
-    let _server = Server(
-        Command::new(exe)
-            .args(["-H", "127.0.0.1", "-p", &port.to_string()])
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
-    let deadline = Instant::now() + Duration::from_secs(30);
-    while http(port, "GET", "/").is_err() {
-        assert!(Instant::now() < deadline, "moto_server did not start");
-        std::thread::sleep(Duration::from_millis(100));
-    }
-    assert!(
-        http(port, "PUT", "/flowret-ci").unwrap().contains("200"),
-        "bucket created"
-    );
+    let (_server, port) = start_moto(&exe);
 
     let root = "s3://flowret-ci/datasets/root";
     let droid = data_fixture("droid/1.0.0");

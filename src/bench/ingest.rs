@@ -160,7 +160,7 @@ pub fn run(exe: &Path, o: &IngestBenchOptions) -> Result<IngestBenchReport, Benc
     } else {
         None
     };
-    let output_bytes: u64 = walk_bytes(&o.root_dir);
+    let output_bytes: u64 = super::dir_bytes(&o.root_dir);
     let mib = input_bytes as f64 / MIB;
     Ok(IngestBenchReport {
         files: files.len(),
@@ -266,10 +266,3 @@ fn time_ingest(
     })
 }
 
-fn walk_bytes(dir: &Path) -> u64 {
-    crate::store::local_files(dir)
-        .iter()
-        .filter_map(|p| std::fs::metadata(p).ok())
-        .map(|m| m.len())
-        .sum()
-}

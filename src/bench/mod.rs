@@ -35,6 +35,15 @@ fn peer_json(
     })
 }
 
+/// Bytes of every file under a local folder (none for a missing one).
+fn dir_bytes(dir: &std::path::Path) -> u64 {
+    crate::store::local_files(dir)
+        .iter()
+        .filter_map(|p| std::fs::metadata(p).ok())
+        .map(|m| m.len())
+        .sum()
+}
+
 /// Errors of a benchmark.
 #[derive(Debug, thiserror::Error)]
 pub enum BenchError {

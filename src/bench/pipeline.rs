@@ -195,13 +195,6 @@ fn run_flowret(exe: &Path, args: &[String], logs: &Path, name: &str) -> Result<R
     })
 }
 
-fn dir_bytes(dir: &Path) -> u64 {
-    crate::store::local_files(dir)
-        .iter()
-        .filter_map(|p| std::fs::metadata(p).ok())
-        .map(|m| m.len())
-        .sum()
-}
 
 fn json_u64(stdout: &str, key: &str) -> Option<u64> {
     let v: serde_json::Value = serde_json::from_str(stdout.trim()).ok()?;
@@ -377,7 +370,7 @@ fn run_size(
         let tables = tables
             .iter()
             .map(|name| {
-                let bytes = dir_bytes(&root.join(name));
+                let bytes = super::dir_bytes(&root.join(name));
                 TableBytes {
                     table: name.to_string(),
                     bytes,
