@@ -335,12 +335,17 @@ fn transport_flow_follows_the_nut() {
     demo_data(&src, "small", "0");
     let root = tmp.path().join("root");
     ingest_json(&root, "target", &[], &[&src.join("peg_world_target/1.0.0")]);
+    // The estimator's field pixel by pixel: stored whole and exact.
     run_ok(&[
         "flow",
         "--root",
         root.to_str().unwrap(),
         "--k",
         &K.to_string(),
+        "--store-pool",
+        "1",
+        "--precision",
+        "f32",
     ]);
     assert_eq!(
         sql_csv(
