@@ -49,12 +49,14 @@ spec:
         envFrom:
         - secretRef:
             name: flowret-object-store   # AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY, AWS_REGION, ...
+        # Sized from `flowret bench pipeline` at 10^6 frames: peak 332 MiB with 2 threads,
+        # the same at 10^5 (a unit's memory follows the unit, not the dataset).
         resources:
           requests:
             cpu: "2"
-            memory: 1Gi
+            memory: 512Mi
           limits:
-            memory: 2Gi
+            memory: 1Gi
         volumeMounts:
         - name: sources
           mountPath: /sources
