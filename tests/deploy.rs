@@ -180,7 +180,10 @@ fn the_ray_driver_lists_real_commands_one_per_shard() {
         String::from_utf8_lossy(&out.stderr)
     );
     let stages: Vec<serde_json::Value> = serde_json::from_slice(&out.stdout).unwrap();
-    let names: Vec<&str> = stages.iter().map(|s| s["stage"].as_str().unwrap()).collect();
+    let names: Vec<&str> = stages
+        .iter()
+        .map(|s| s["stage"].as_str().unwrap())
+        .collect();
     assert_eq!(names, ["ingest", "flow", "train-vae", "embed", "retrieve"]);
     let mut help = BTreeMap::new();
     for s in &stages {
@@ -208,13 +211,23 @@ fn the_ray_driver_lists_real_commands_one_per_shard() {
 fn the_dockerfile_builds_in_two_stages_from_files_that_exist() {
     let text = std::fs::read_to_string(repo().join("deploy/Dockerfile")).unwrap();
     let froms: Vec<&str> = text.lines().filter(|l| l.starts_with("FROM ")).collect();
-    assert_eq!(froms.len(), 2, "a build stage and a runtime stage: {froms:?}");
+    assert_eq!(
+        froms.len(),
+        2,
+        "a build stage and a runtime stage: {froms:?}"
+    );
     assert!(froms[0].ends_with(" AS build") && froms[1].contains("slim"));
     assert!(text.contains("cargo build --release --locked"));
-    for l in text.lines().filter(|l| l.starts_with("COPY ") && !l.contains("--from")) {
+    for l in text
+        .lines()
+        .filter(|l| l.starts_with("COPY ") && !l.contains("--from"))
+    {
         let parts: Vec<&str> = l.split_whitespace().collect();
         for src in &parts[1..parts.len() - 1] {
-            assert!(repo().join(src).exists(), "Dockerfile copies {src}, which is missing");
+            assert!(
+                repo().join(src).exists(),
+                "Dockerfile copies {src}, which is missing"
+            );
         }
     }
     assert!(text.contains("ENTRYPOINT [\"flowret\"]"));

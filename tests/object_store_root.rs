@@ -123,7 +123,10 @@ fn finish(child: Child, what: &str) -> serde_json::Value {
 
 /// Every object under `prefix` of an object-store root, by path relative to the root, with
 /// its bytes.
-fn objects(root: &flowret::store::Root, prefix: &str) -> std::collections::BTreeMap<String, Vec<u8>> {
+fn objects(
+    root: &flowret::store::Root,
+    prefix: &str,
+) -> std::collections::BTreeMap<String, Vec<u8>> {
     root.list(prefix)
         .unwrap()
         .into_iter()
@@ -145,22 +148,58 @@ fn four_workers_a_kill_and_a_twin_on_one_s3_root_equal_one_local_worker() {
     // The reference: one worker on a local root.
     let local = tmp.path().join("local");
     let l = local.to_str().unwrap().to_string();
-    run_ok(&["ingest", "--root", &l, "--dataset", "ds", "--format", "rlds", "--mapping", "droid", &data]);
+    run_ok(&[
+        "ingest",
+        "--root",
+        &l,
+        "--dataset",
+        "ds",
+        "--format",
+        "rlds",
+        "--mapping",
+        "droid",
+        &data,
+    ]);
     run_ok(&["flow", "--root", &l, "--size", "64", "--k", "2"]);
 
     let root = "s3://flowret-ci/workers/root";
     let stages: Vec<(&str, Vec<String>)> = vec![
         (
             "ingest",
-            ["ingest", "--root", root, "--dataset", "ds", "--format", "rlds", "--mapping", "droid", "--threads", "1", "--json", &data]
-                .map(String::from)
-                .to_vec(),
+            [
+                "ingest",
+                "--root",
+                root,
+                "--dataset",
+                "ds",
+                "--format",
+                "rlds",
+                "--mapping",
+                "droid",
+                "--threads",
+                "1",
+                "--json",
+                &data,
+            ]
+            .map(String::from)
+            .to_vec(),
         ),
         (
             "flow",
-            ["flow", "--root", root, "--size", "64", "--k", "2", "--threads", "1", "--json"]
-                .map(String::from)
-                .to_vec(),
+            [
+                "flow",
+                "--root",
+                root,
+                "--size",
+                "64",
+                "--k",
+                "2",
+                "--threads",
+                "1",
+                "--json",
+            ]
+            .map(String::from)
+            .to_vec(),
         ),
     ];
     // The test process reads the bucket with the same credentials the workers get.
@@ -177,8 +216,9 @@ fn four_workers_a_kill_and_a_twin_on_one_s3_root_equal_one_local_worker() {
     for (stage, args) in &stages {
         let ledger = format!("_jobs/{stage}/ds");
         // Four workers, and a twin of worker 1 (a restarted pod beside its predecessor).
-        let mut workers: Vec<Option<Child>> =
-            (0..4).map(|i| Some(spawn_worker(port, args, i, 4))).collect();
+        let mut workers: Vec<Option<Child>> = (0..4)
+            .map(|i| Some(spawn_worker(port, args, i, 4)))
+            .collect();
         let twin = spawn_worker(port, args, 1, 4);
         // Worker 2 owns units 2 and 6: killed once its first is recorded, mid-way through
         // its second.
@@ -202,7 +242,10 @@ fn four_workers_a_kill_and_a_twin_on_one_s3_root_equal_one_local_worker() {
         }
         let twin = finish(twin, &format!("{stage} twin of worker 1"));
         // Restarted as a Job controller would: it redoes only what it had not recorded.
-        let restarted = finish(spawn_worker(port, args, 2, 4), &format!("{stage} worker 2 restarted"));
+        let restarted = finish(
+            spawn_worker(port, args, 2, 4),
+            &format!("{stage} worker 2 restarted"),
+        );
         assert_eq!(restarted["units_owned"], 2, "{restarted}");
         for s in summaries.iter().chain([&twin, &restarted]) {
             assert_eq!(s["units_failed"], 0, "{s}");
@@ -221,21 +264,36 @@ fn four_workers_a_kill_and_a_twin_on_one_s3_root_equal_one_local_worker() {
         assert_eq!(twin["units_owned"], 2, "{twin}");
         assert!(accounted(&twin) >= 2, "{twin}");
         // The restarted worker skipped what its killed predecessor had recorded.
-        assert!(restarted["units_skipped"].as_u64().unwrap() >= 1, "{restarted}");
+        assert!(
+            restarted["units_skipped"].as_u64().unwrap() >= 1,
+            "{restarted}"
+        );
         // One record per unit, each naming outputs that exist with their recorded size.
         let records = objects(&bucket, &format!("_jobs/{stage}"));
         let units: Vec<_> = records
             .iter()
             .filter(|(k, _)| k.starts_with(&ledger) && k.ends_with(".json"))
             .collect();
-        assert_eq!(units.len(), SHARDS, "{:?}", records.keys().collect::<Vec<_>>());
+        assert_eq!(
+            units.len(),
+            SHARDS,
+            "{:?}",
+            records.keys().collect::<Vec<_>>()
+        );
         for (k, v) in units {
             let rec: serde_json::Value = serde_json::from_slice(v).unwrap();
             assert_eq!(rec["status"], "done", "{k}");
             for o in rec["outputs"].as_array().unwrap() {
                 let path = o["path"].as_str().unwrap();
-                let bytes = bucket.read(path).unwrap().unwrap_or_else(|| panic!("{k}: {path} missing"));
-                assert_eq!(bytes.len() as u64, o["bytes"].as_u64().unwrap(), "{k}: {path}");
+                let bytes = bucket
+                    .read(path)
+                    .unwrap()
+                    .unwrap_or_else(|| panic!("{k}: {path} missing"));
+                assert_eq!(
+                    bytes.len() as u64,
+                    o["bytes"].as_u64().unwrap(),
+                    "{k}: {path}"
+                );
             }
         }
     }

@@ -163,7 +163,9 @@ fn read_dataset(root: &Root, dataset: &str) -> Result<DatasetFlows, BenchError> 
                 "{display}: {w}x{h} flows beside flows of another size"
             )));
         }
-        let reader = builder.build().map_err(|e| failed(format!("{display}: {e}")))?;
+        let reader = builder
+            .build()
+            .map_err(|e| failed(format!("{display}: {e}")))?;
         for b in reader {
             let b = b.map_err(|e| failed(format!("{display}: {e}")))?;
             frames += b.num_rows() as u64;
@@ -248,7 +250,11 @@ fn measure(
     } else {
         writer_properties(&schema)
     };
-    let encoding = if v.split { "byte_stream_split" } else { "plain" };
+    let encoding = if v.split {
+        "byte_stream_split"
+    } else {
+        "plain"
+    };
     let item = match v.item {
         Item::F32 => "f32",
         Item::F16 => "f16",
@@ -277,9 +283,12 @@ fn measure(
             pool_se += pse;
             pool_count += pc;
             let (values, decoded): (ArrayRef, Vec<f32>) = match v.item {
-                Item::F32 | Item::None => (Arc::new(Float32Array::from(pooled.clone())), pooled.clone()),
+                Item::F32 | Item::None => {
+                    (Arc::new(Float32Array::from(pooled.clone())), pooled.clone())
+                }
                 Item::F16 => {
-                    let h16: Vec<half::f16> = pooled.iter().map(|&x| half::f16::from_f32(x)).collect();
+                    let h16: Vec<half::f16> =
+                        pooled.iter().map(|&x| half::f16::from_f32(x)).collect();
                     let back = h16.iter().map(|x| x.to_f32()).collect();
                     (Arc::new(Float16Array::from(h16)), back)
                 }
@@ -289,10 +298,14 @@ fn measure(
                         .map(|&x| {
                             (x * FIXED_POINT_STEPS_PER_PX)
                                 .round()
-                                .clamp(i16::MIN as f32, i16::MAX as f32) as i16
+                                .clamp(i16::MIN as f32, i16::MAX as f32)
+                                as i16
                         })
                         .collect();
-                    let back = q.iter().map(|&x| x as f32 / FIXED_POINT_STEPS_PER_PX).collect();
+                    let back = q
+                        .iter()
+                        .map(|&x| x as f32 / FIXED_POINT_STEPS_PER_PX)
+                        .collect();
                     (Arc::new(Int16Array::from(q)), back)
                 }
             };
@@ -360,7 +373,8 @@ pub fn run(opts: &FlowStorageOptions) -> Result<FlowStorageReport, BenchError> {
         what: opts.scratch.display().to_string(),
         source,
     })?;
-    let scratch = Root::open(&opts.scratch.display().to_string()).map_err(|e| failed(e.to_string()))?;
+    let scratch =
+        Root::open(&opts.scratch.display().to_string()).map_err(|e| failed(e.to_string()))?;
     let mut rows = Vec::new();
     for d in &datasets {
         let flows = read_dataset(&root, d)?;

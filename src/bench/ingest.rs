@@ -265,4 +265,3 @@ fn time_ingest(
         peak_kib,
     })
 }
-

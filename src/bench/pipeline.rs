@@ -195,7 +195,6 @@ fn run_flowret(exe: &Path, args: &[String], logs: &Path, name: &str) -> Result<R
     })
 }
 
-
 fn json_u64(stdout: &str, key: &str) -> Option<u64> {
     let v: serde_json::Value = serde_json::from_str(stdout.trim()).ok()?;
     v.get(key)?.as_u64()
@@ -203,7 +202,9 @@ fn json_u64(stdout: &str, key: &str) -> Option<u64> {
 
 /// Demo counts for a prior of about `frames` frames, half useful, half adversarial.
 fn demo_counts(frames: u64) -> (usize, usize, usize) {
-    let prior_demos = (frames as f64 / PEG_WORLD_FRAMES_PER_EPISODE).round().max(2.0) as usize;
+    let prior_demos = (frames as f64 / PEG_WORLD_FRAMES_PER_EPISODE)
+        .round()
+        .max(2.0) as usize;
     let useful = prior_demos / 2;
     let shards = (frames as f64 / FRAMES_PER_SHARD).ceil().max(1.0) as usize;
     (useful, prior_demos - useful, shards)
@@ -453,7 +454,9 @@ fn checks(runs: &[SizeRun]) -> Vec<Check> {
 /// Runs every size in order, smallest first.
 pub fn run(exe: &Path, o: &PipelineBenchOptions) -> Result<PipelineBenchReport, BenchError> {
     if o.frames.is_empty() {
-        return Err(BenchError::Failed("--frames: give at least one size".into()));
+        return Err(BenchError::Failed(
+            "--frames: give at least one size".into(),
+        ));
     }
     let threads = o.threads.unwrap_or_else(|| {
         std::thread::available_parallelism()

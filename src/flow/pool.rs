@@ -53,7 +53,9 @@ mod tests {
 
     #[test]
     fn pooling_twice_by_two_is_close_to_pooling_once_by_four() {
-        let raw: Vec<f32> = (0..2 * 8 * 8).map(|i| ((i * 37) % 11) as f32 * 0.3).collect();
+        let raw: Vec<f32> = (0..2 * 8 * 8)
+            .map(|i| ((i * 37) % 11) as f32 * 0.3)
+            .collect();
         let once = pool_fields(&raw, 1, 8, 8, 4);
         let twice = pool_fields(&pool_fields(&raw, 1, 8, 8, 2), 1, 4, 4, 2);
         for (a, b) in once.iter().zip(&twice) {

@@ -293,14 +293,20 @@ mod tests {
         // A twin that ran the same unit: its record does not replace the first.
         let twin = record("a", UnitStatus::Done, 2);
         assert_eq!(commit_record(&root, &twin).unwrap(), Committed::KeptOther);
-        assert_eq!(read_record(&root, "flow", "ds/part-0").unwrap(), Some(first));
+        assert_eq!(
+            read_record(&root, "flow", "ds/part-0").unwrap(),
+            Some(first)
+        );
         // A failure never replaces the same work done.
         let failed = record("a", UnitStatus::Failed, 3);
         assert_eq!(commit_record(&root, &failed).unwrap(), Committed::KeptOther);
         // Another configuration's record is stale: replaced.
         let other = record("b", UnitStatus::Done, 4);
         assert_eq!(commit_record(&root, &other).unwrap(), Committed::Replaced);
-        assert_eq!(read_record(&root, "flow", "ds/part-0").unwrap(), Some(other));
+        assert_eq!(
+            read_record(&root, "flow", "ds/part-0").unwrap(),
+            Some(other)
+        );
         // No staged file is left beside the record.
         let names: Vec<_> = crate::store::local_files(tmp.path())
             .iter()

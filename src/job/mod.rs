@@ -284,7 +284,9 @@ pub fn run(root: &Root, stage: &dyn Stage, opts: &RunOptions) -> Result<RunSumma
             if let Ok(Some(rec)) = ledger::read_record(root, &name, &unit.id) {
                 let planned = by_unit.get(unit.id.as_str());
                 let newer = planned.is_none_or(|p| p.finished_unix_ms != rec.finished_unix_ms);
-                if newer && rec.status == UnitStatus::Done && rec.inputs == unit.inputs
+                if newer
+                    && rec.status == UnitStatus::Done
+                    && rec.inputs == unit.inputs
                     && rec.config_hash == unit.config_hash
                 {
                     done_elsewhere.fetch_add(1, Ordering::Relaxed);

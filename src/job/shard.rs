@@ -188,7 +188,10 @@ mod tests {
         assert!(msg.contains("JOB_COMPLETION_COUNT is not set"), "{msg}");
         assert!(msg.contains("--shard"), "{msg}");
         let err = ShardSpec::resolve(None, env(&[("SLURM_ARRAY_TASK_COUNT", "4")])).unwrap_err();
-        assert!(err.to_string().contains("SLURM_ARRAY_TASK_ID is not set"), "{err}");
+        assert!(
+            err.to_string().contains("SLURM_ARRAY_TASK_ID is not set"),
+            "{err}"
+        );
         // The flag still wins over a half-set environment.
         assert_eq!(
             ShardSpec::resolve(Some("0/2"), env(&[("JOB_COMPLETION_INDEX", "3")])).unwrap(),

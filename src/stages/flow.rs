@@ -20,13 +20,13 @@ use rayon::prelude::*;
 use serde::Serialize;
 use sha2::{Digest, Sha256};
 
+use crate::flow::pool::pool_fields;
 use crate::flow::{FlowEstimator, FlowField, Gray};
 use crate::job::{
     InputFingerprint, JobError, OnError, OutputFile, Quarantined, Stage, UnitContext, UnitFailure,
     UnitOutcome, UnitSpec,
 };
 use crate::schema;
-use crate::flow::pool::pool_fields;
 use crate::store::parquet::{
     writer_properties, writer_properties_byte_stream_split, ParquetInput, TableWriter,
     ROW_GROUP_TARGET_BYTES,
@@ -598,10 +598,7 @@ impl RowsBuilder {
             Ok(DataType::FixedSizeList(f, _)) => f,
             _ => return Err("internal: flows schema has no fixed-size flow column".into()),
         };
-        let (width, height) = (
-            self.size.0 / self.store_pool,
-            self.size.1 / self.store_pool,
-        );
+        let (width, height) = (self.size.0 / self.store_pool, self.size.1 / self.store_pool);
         let len = 2 * width as i32 * height as i32;
         let values: ArrayRef = match self.precision {
             Precision::F32 => Arc::new(Float32Array::from(std::mem::take(&mut self.values))),

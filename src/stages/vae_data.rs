@@ -428,9 +428,8 @@ pub fn flow_files(root: &Root, datasets: &[String]) -> Result<Vec<InputFile>, Va
                 let v: serde_json::Value = serde_json::from_str(m).ok()?;
                 // The stored grid (flows 1.1); a 1.0 file stores the field at its estimation
                 // size.
-                let side = |stored: &str, estimated: &str| {
-                    v.get(stored).unwrap_or(&v[estimated]).as_u64()
-                };
+                let side =
+                    |stored: &str, estimated: &str| v.get(stored).unwrap_or(&v[estimated]).as_u64();
                 Some((
                     side("stored_height", "height")? as usize,
                     side("stored_width", "width")? as usize,

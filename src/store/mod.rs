@@ -314,7 +314,11 @@ impl Root {
             mode: object_store::PutMode::Create,
             ..Default::default()
         };
-        let put = runtime().block_on(self.store.put_opts(&path, PutPayload::from(data.clone()), opts));
+        let put = runtime().block_on(self.store.put_opts(
+            &path,
+            PutPayload::from(data.clone()),
+            opts,
+        ));
         match put {
             Ok(_) => Ok(true),
             Err(object_store::Error::AlreadyExists { .. }) => Ok(false),
