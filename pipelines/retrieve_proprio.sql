@@ -20,9 +20,12 @@ WHERE fl.max_magnitude >= CAST({{min_flow}} AS REAL);
 CREATE VIEW target_frames AS SELECT * FROM proprio WHERE dataset = {{target}};
 CREATE VIEW prior_frames AS SELECT * FROM proprio WHERE dataset IN ({{priors}});
 
--- Score every prior frame once (a table: the cut, the threshold and the ranking all read it).
+-- Score every prior frame once (a table: the cut, the threshold and the ranking all read it;
+-- its keys dictionary-encoded, as in retrieve_flow.sql).
 CREATE TABLE scored AS
-SELECT dataset, split, episode_id, step, k_effective,
+SELECT arrow_cast(dataset, 'Dictionary(Int32, Utf8)') AS dataset,
+       arrow_cast(split, 'Dictionary(Int32, Utf8)') AS split,
+       arrow_cast(episode_id, 'Dictionary(Int32, Utf8)') AS episode_id, step, k_effective,
        nearest_l2_match(z, (SELECT array_agg(z ORDER BY dataset, split, episode_id, step)
                             FROM target_frames)) AS m
 FROM prior_frames;

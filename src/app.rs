@@ -347,6 +347,21 @@ pub fn train_policy(
     })
 }
 
+/// Prepares this worker's share of the policy samples `train-policy` with `options` reads
+/// (the sharded half of training; the training run itself is one process).
+pub fn policy_samples(
+    root: &str,
+    options: &crate::stages::train_policy::TrainPolicyOptions,
+    job: &JobSettings,
+) -> Result<RunSummary, AppError> {
+    let root = Root::open(root)?.with_fsync(job.fsync);
+    Ok(crate::stages::train_policy::prepare_samples(
+        &root,
+        options,
+        &job.run_options()?,
+    )?)
+}
+
 /// Human-readable lines for a policy training report.
 pub fn format_policy(r: &PolicyReport) -> String {
     let mut out = format_run(&r.samples);
@@ -654,6 +669,26 @@ pub fn format_status(root: &str, stages: &[StageStatus]) -> String {
             "{:<12} {:>8} {:>8} {:>8} {:>8} {:>12} {:>12}\n",
             s.stage, s.units_planned, s.done, s.pending, s.failed, s.rows, s.quarantined
         ));
+    }
+    let indices = |v: &[u32]| {
+        if v.is_empty() {
+            "none".to_string()
+        } else {
+            v.iter().map(u32::to_string).collect::<Vec<_>>().join(",")
+        }
+    };
+    for s in stages {
+        for w in s.workers.iter().filter(|w| w.count > 1) {
+            out.push_str(&format!(
+                "{} {}: {} workers, {} finished, running or killed: {}, not started: {}\n",
+                s.stage,
+                w.scope,
+                w.count,
+                w.finished.len(),
+                indices(&w.running),
+                indices(&w.not_started)
+            ));
+        }
     }
     out
 }

@@ -93,6 +93,17 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Prepare the policy samples `train-policy` with the same flags reads, and only that:
+    /// sharded like ingest and flow, so a cluster prepares them as an array before one
+    /// training process.
+    PolicySamples {
+        #[arg(long)]
+        root: String,
+        #[command(flatten)]
+        options: flowret::stages::train_policy::TrainPolicyOptions,
+        #[command(flatten)]
+        job: JobArgs,
+    },
     /// Train a policy on a retrieval manifest (half target, half retrieved samples; action
     /// chunk + lambda x auxiliary flow loss), checkpointed: a killed run resumes.
     TrainPolicy {
@@ -602,6 +613,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 println!("{}", serde_json::to_string_pretty(&report)?);
             } else {
                 print!("{}", app::format_train(&report));
+            }
+        }
+        Command::PolicySamples { root, options, job } => {
+            let json = job.json;
+            let run = app::policy_samples(&root, &options, &job.settings())?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&run)?);
+            } else {
+                print!("{}", app::format_run(&run));
             }
         }
         Command::TrainPolicy {

@@ -129,7 +129,10 @@ print(json.dumps(out))
         check_command(j["path"].as_str().unwrap(), &args, &mut help);
     }
     indexed_stages.sort();
-    assert_eq!(indexed_stages, ["embed", "flow", "ingest"]);
+    assert_eq!(
+        indexed_stages,
+        ["embed", "flow", "ingest", "policy-samples"]
+    );
 }
 
 #[test]
@@ -150,7 +153,10 @@ fn slurm_scripts_parse_and_run_real_commands() {
             }
         }
     }
-    assert_eq!(arrays, 3, "ingest, flow and embed run as arrays");
+    assert_eq!(
+        arrays, 4,
+        "ingest, flow, embed and policy-samples run as arrays"
+    );
 }
 
 #[test]
@@ -184,11 +190,23 @@ fn the_ray_driver_lists_real_commands_one_per_shard() {
         .iter()
         .map(|s| s["stage"].as_str().unwrap())
         .collect();
-    assert_eq!(names, ["ingest", "flow", "train-vae", "embed", "retrieve"]);
+    assert_eq!(
+        names,
+        [
+            "ingest",
+            "flow",
+            "train-vae",
+            "embed",
+            "retrieve",
+            "policy-samples",
+            "train-policy"
+        ]
+    );
     let mut help = BTreeMap::new();
     for s in &stages {
         let cmds = s["commands"].as_array().unwrap();
-        let sharded = ["ingest", "flow", "embed"].contains(&s["stage"].as_str().unwrap());
+        let sharded =
+            ["ingest", "flow", "embed", "policy-samples"].contains(&s["stage"].as_str().unwrap());
         assert_eq!(cmds.len(), if sharded { 3 } else { 1 }, "{s}");
         for (i, c) in cmds.iter().enumerate() {
             let argv: Vec<String> = c

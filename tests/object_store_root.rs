@@ -135,73 +135,298 @@ fn objects(
         .collect()
 }
 
+/// Shards of the prior dataset `ds`: every sharded stage has one unit per shard (and one for
+/// the one-shard target `tgt`).
+const SHARDS: usize = 8;
+
+/// The arguments of one step of the pipeline, the same for every worker and root.
+fn stage_args(root: &str, data: &str, tgt: &str, step: &str) -> Vec<String> {
+    let args: Vec<&str> = match step {
+        "ingest" => vec![
+            "ingest",
+            "--root",
+            root,
+            "--dataset",
+            "ds",
+            "--format",
+            "rlds",
+            "--mapping",
+            "droid",
+            data,
+        ],
+        "ingest-target" => vec![
+            "ingest",
+            "--root",
+            root,
+            "--dataset",
+            "tgt",
+            "--format",
+            "rlds",
+            "--mapping",
+            "droid",
+            tgt,
+        ],
+        "flow" => vec!["flow", "--root", root, "--size", "64", "--k", "2"],
+        "train-vae" => vec![
+            "train-vae",
+            "--root",
+            root,
+            "--steps",
+            "4",
+            "--batch",
+            "4",
+            "--channels",
+            "4,8",
+            "--latent",
+            "4",
+            "--pool",
+            "2",
+            "--checkpoint-every",
+            "2",
+            "--val-fraction",
+            "0.5",
+        ],
+        "embed" => vec!["embed", "--root", root],
+        "retrieve" => vec![
+            "retrieve",
+            "--root",
+            root,
+            "--target",
+            "tgt",
+            "--prior",
+            "ds",
+            "--delta",
+            "0.5",
+            "--min-flow",
+            "0",
+            "--run",
+            "m",
+        ],
+        "policy-samples" => vec![
+            "policy-samples",
+            "--root",
+            root,
+            "--manifest",
+            "m",
+            "--image-side",
+            "32",
+            "--flow-side",
+            "16",
+            "--chunk",
+            "2",
+        ],
+        other => panic!("no step {other}"),
+    };
+    let mut args: Vec<String> = args.into_iter().map(String::from).collect();
+    if matches!(step, "ingest" | "flow" | "embed" | "policy-samples") {
+        args.extend(["--threads", "1"].map(String::from));
+    }
+    args.push("--json".into());
+    args
+}
+
+/// Runs one sharded stage as four workers that know only `JOB_COMPLETION_INDEX`/`COUNT`, a
+/// twin of worker 1 beside them, worker 2 SIGKILLed once its first unit is recorded and then
+/// restarted; checks that every unit has one record, done, naming outputs that exist.
+fn four_workers_kill_and_twin(
+    port: u16,
+    bucket: &flowret::store::Root,
+    stage: &str,
+    args: &[String],
+) {
+    let ledger = format!("_jobs/{stage}");
+    let of_shards = format!("-of-{SHARDS:05}");
+    let mut workers: Vec<Option<Child>> = (0..4)
+        .map(|i| Some(spawn_worker(port, args, i, 4)))
+        .collect();
+    let twin = spawn_worker(port, args, 1, 4);
+    // Worker 2 owns units 2 and 6 of the prior: killed once its first is recorded, mid-way
+    // through its second.
+    let deadline = Instant::now() + Duration::from_secs(180);
+    loop {
+        let records = bucket.list(&ledger).unwrap();
+        if records.iter().any(|r| r.rel.contains("-00002-of-")) {
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "{stage}: worker 2 recorded no unit"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let mut killed = workers[2].take().unwrap();
+    killed.kill().unwrap(); // SIGKILL
+    killed.wait().unwrap();
+    let mut summaries = Vec::new();
+    for (i, w) in workers.into_iter().enumerate() {
+        if let Some(w) = w {
+            summaries.push(finish(w, &format!("{stage} worker {i}")));
+        }
+    }
+    let twin = finish(twin, &format!("{stage} twin of worker 1"));
+    // While the killed worker is down, `status` names its index as started, not finished.
+    let status: serde_json::Value = serde_json::from_str(&ok(flowret_s3(
+        port,
+        &["status", "--root", &args[2], "--json"],
+    )))
+    .unwrap();
+    let workers = status["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["stage"] == stage)
+        .map(|s| s["workers"][0].clone())
+        .unwrap();
+    assert_eq!(workers["count"], 4, "{status}");
+    assert_eq!(workers["running"], serde_json::json!([2]), "{status}");
+    assert_eq!(workers["not_started"], serde_json::json!([]), "{status}");
+    // Restarted as a Job controller would: it redoes only what it had not recorded.
+    let restarted = finish(
+        spawn_worker(port, args, 2, 4),
+        &format!("{stage} worker 2 restarted"),
+    );
+    assert_eq!(restarted["units_owned"], 2, "{restarted}");
+    for s in summaries.iter().chain([&twin, &restarted]) {
+        assert_eq!(s["units_failed"], 0, "{s}");
+        eprintln!(
+            "{stage}: shard {} ran {} skipped {} done by others {}",
+            s["shard"], s["units_run"], s["units_skipped"], s["units_done_by_others"]
+        );
+    }
+    // The twin owns worker 1's units and accounts for both: run here, or found done by
+    // worker 1 (skipped at planning, before starting, or its record kept).
+    let accounted = |s: &serde_json::Value| {
+        s["units_run"].as_u64().unwrap()
+            + s["units_skipped"].as_u64().unwrap()
+            + s["units_done_by_others"].as_u64().unwrap()
+    };
+    assert_eq!(twin["units_owned"], 2, "{twin}");
+    assert!(accounted(&twin) >= 2, "{twin}");
+    // The restarted worker skipped what its killed predecessor had recorded.
+    assert!(
+        restarted["units_skipped"].as_u64().unwrap() >= 1,
+        "{restarted}"
+    );
+    // One record per unit of the prior, each naming outputs that exist with their size.
+    let records = objects(bucket, &ledger);
+    let units: Vec<_> = records
+        .iter()
+        .filter(|(k, _)| k.ends_with(".json") && k.contains(&of_shards) && !k.contains("/_"))
+        .collect();
+    assert_eq!(
+        units.len(),
+        SHARDS,
+        "{stage}: {:?}",
+        records.keys().collect::<Vec<_>>()
+    );
+    for (k, v) in units {
+        let rec: serde_json::Value = serde_json::from_slice(v).unwrap();
+        assert_eq!(rec["status"], "done", "{k}");
+        for o in rec["outputs"].as_array().unwrap() {
+            let path = o["path"].as_str().unwrap();
+            let bytes = bucket
+                .read(path)
+                .unwrap()
+                .unwrap_or_else(|| panic!("{k}: {path} missing"));
+            assert_eq!(
+                bytes.len() as u64,
+                o["bytes"].as_u64().unwrap(),
+                "{k}: {path}"
+            );
+        }
+    }
+    // After the restart every index has finished.
+    let status: serde_json::Value = serde_json::from_str(&ok(flowret_s3(
+        port,
+        &["status", "--root", &args[2], "--json"],
+    )))
+    .unwrap();
+    let stage_status = status["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["stage"] == stage)
+        .cloned()
+        .unwrap();
+    assert_eq!(
+        stage_status["workers"][0]["finished"],
+        serde_json::json!([0, 1, 2, 3]),
+        "{status}"
+    );
+    assert_eq!(stage_status["pending"], 0, "{status}");
+}
+
+/// A table's rows as CSV, ordered by every column but the model: one root's rows against
+/// another's, whatever their file names.
+fn table_csv(port: u16, root: &str, sql: &str) -> String {
+    let out = if root.starts_with("s3://") {
+        flowret_s3(port, &["sql", "--root", root, "--format", "csv", sql])
+    } else {
+        run(&["sql", "--root", root, "--format", "csv", sql])
+    };
+    ok(out)
+}
+
+/// Every object under `prefix`, by its path with the first component under `prefix` (a
+/// content id that names the root's own inputs' versions) dropped.
+fn objects_without_id(
+    root: &flowret::store::Root,
+    prefix: &str,
+) -> std::collections::BTreeMap<String, Vec<u8>> {
+    objects(root, prefix)
+        .into_iter()
+        .map(|(k, v)| {
+            let rest = k[prefix.len()..].trim_start_matches('/');
+            let rest = rest.split_once('/').map_or(rest, |(_, r)| r);
+            (rest.to_string(), v)
+        })
+        .collect()
+}
+
 #[test]
 fn four_workers_a_kill_and_a_twin_on_one_s3_root_equal_one_local_worker() {
     let Some(exe) = moto() else { return };
     let (_server, port) = start_moto(&exe);
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("data");
-    const SHARDS: usize = 8;
     synth_rlds(&data, SHARDS, 4, 40, 5);
-    let data = data.to_str().unwrap().to_string();
+    // One damaged record (a flipped byte in the first record's data, so its CRC fails) in
+    // shard 3: its worker quarantines it and keeps the rest.
+    let damaged = std::fs::read_dir(&data)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| {
+            p.to_string_lossy()
+                .ends_with(&format!("-00003-of-{SHARDS:05}"))
+        })
+        .unwrap();
+    let mut bytes = std::fs::read(&damaged).unwrap();
+    bytes[12 + 100] ^= 0x40;
+    std::fs::write(&damaged, &bytes).unwrap();
+    let tgt = tmp.path().join("tgt");
+    synth_rlds(&tgt, 1, 2, 40, 9);
+    let (data, tgt) = (
+        data.to_str().unwrap().to_string(),
+        tgt.to_str().unwrap().to_string(),
+    );
+    const PIPELINE: [&str; 7] = [
+        "ingest-target",
+        "ingest",
+        "flow",
+        "train-vae",
+        "embed",
+        "retrieve",
+        "policy-samples",
+    ];
 
     // The reference: one worker on a local root.
     let local = tmp.path().join("local");
     let l = local.to_str().unwrap().to_string();
-    run_ok(&[
-        "ingest",
-        "--root",
-        &l,
-        "--dataset",
-        "ds",
-        "--format",
-        "rlds",
-        "--mapping",
-        "droid",
-        &data,
-    ]);
-    run_ok(&["flow", "--root", &l, "--size", "64", "--k", "2"]);
+    for step in PIPELINE {
+        let args = stage_args(&l, &data, &tgt, step);
+        run_ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    }
 
-    let root = "s3://flowret-ci/workers/root";
-    let stages: Vec<(&str, Vec<String>)> = vec![
-        (
-            "ingest",
-            [
-                "ingest",
-                "--root",
-                root,
-                "--dataset",
-                "ds",
-                "--format",
-                "rlds",
-                "--mapping",
-                "droid",
-                "--threads",
-                "1",
-                "--json",
-                &data,
-            ]
-            .map(String::from)
-            .to_vec(),
-        ),
-        (
-            "flow",
-            [
-                "flow",
-                "--root",
-                root,
-                "--size",
-                "64",
-                "--k",
-                "2",
-                "--threads",
-                "1",
-                "--json",
-            ]
-            .map(String::from)
-            .to_vec(),
-        ),
-    ];
     // The test process reads the bucket with the same credentials the workers get.
     for (k, v) in [
         ("AWS_ENDPOINT", format!("http://127.0.0.1:{port}")),
@@ -212,94 +437,28 @@ fn four_workers_a_kill_and_a_twin_on_one_s3_root_equal_one_local_worker() {
     ] {
         std::env::set_var(k, v);
     }
+    let root = "s3://flowret-ci/workers/root";
     let bucket = flowret::store::Root::open(root).unwrap();
-    for (stage, args) in &stages {
-        let ledger = format!("_jobs/{stage}/ds");
-        // Four workers, and a twin of worker 1 (a restarted pod beside its predecessor).
-        let mut workers: Vec<Option<Child>> = (0..4)
-            .map(|i| Some(spawn_worker(port, args, i, 4)))
-            .collect();
-        let twin = spawn_worker(port, args, 1, 4);
-        // Worker 2 owns units 2 and 6: killed once its first is recorded, mid-way through
-        // its second.
-        let deadline = Instant::now() + Duration::from_secs(120);
-        loop {
-            let records = bucket.list(&ledger).unwrap();
-            if records.iter().any(|r| r.rel.contains("-00002-of-")) {
-                break;
+    for step in PIPELINE {
+        let args = stage_args(root, &data, &tgt, step);
+        match step {
+            // The sharded stages: four workers, a kill and a twin.
+            "ingest" | "flow" | "embed" | "policy-samples" => {
+                four_workers_kill_and_twin(port, &bucket, step, &args)
             }
-            assert!(Instant::now() < deadline, "worker 2 recorded no unit");
-            std::thread::sleep(Duration::from_millis(10));
-        }
-        let mut killed = workers[2].take().unwrap();
-        killed.kill().unwrap(); // SIGKILL
-        killed.wait().unwrap();
-        let mut summaries = Vec::new();
-        for (i, w) in workers.into_iter().enumerate() {
-            if let Some(w) = w {
-                summaries.push(finish(w, &format!("{stage} worker {i}")));
-            }
-        }
-        let twin = finish(twin, &format!("{stage} twin of worker 1"));
-        // Restarted as a Job controller would: it redoes only what it had not recorded.
-        let restarted = finish(
-            spawn_worker(port, args, 2, 4),
-            &format!("{stage} worker 2 restarted"),
-        );
-        assert_eq!(restarted["units_owned"], 2, "{restarted}");
-        for s in summaries.iter().chain([&twin, &restarted]) {
-            assert_eq!(s["units_failed"], 0, "{s}");
-            eprintln!(
-                "{stage}: shard {} ran {} skipped {} done by others {}",
-                s["shard"], s["units_run"], s["units_skipped"], s["units_done_by_others"]
-            );
-        }
-        // The twin owns worker 1's two units and accounts for both: run here, or found done
-        // by worker 1 (skipped at planning, before starting, or its record kept).
-        let accounted = |s: &serde_json::Value| {
-            s["units_run"].as_u64().unwrap()
-                + s["units_skipped"].as_u64().unwrap()
-                + s["units_done_by_others"].as_u64().unwrap()
-        };
-        assert_eq!(twin["units_owned"], 2, "{twin}");
-        assert!(accounted(&twin) >= 2, "{twin}");
-        // The restarted worker skipped what its killed predecessor had recorded.
-        assert!(
-            restarted["units_skipped"].as_u64().unwrap() >= 1,
-            "{restarted}"
-        );
-        // One record per unit, each naming outputs that exist with their recorded size.
-        let records = objects(&bucket, &format!("_jobs/{stage}"));
-        let units: Vec<_> = records
-            .iter()
-            .filter(|(k, _)| k.starts_with(&ledger) && k.ends_with(".json"))
-            .collect();
-        assert_eq!(
-            units.len(),
-            SHARDS,
-            "{:?}",
-            records.keys().collect::<Vec<_>>()
-        );
-        for (k, v) in units {
-            let rec: serde_json::Value = serde_json::from_slice(v).unwrap();
-            assert_eq!(rec["status"], "done", "{k}");
-            for o in rec["outputs"].as_array().unwrap() {
-                let path = o["path"].as_str().unwrap();
-                let bytes = bucket
-                    .read(path)
-                    .unwrap()
-                    .unwrap_or_else(|| panic!("{k}: {path} missing"));
-                assert_eq!(
-                    bytes.len() as u64,
-                    o["bytes"].as_u64().unwrap(),
-                    "{k}: {path}"
-                );
+            // One process each (a Kubernetes Job, not an Indexed Job).
+            _ => {
+                let a: Vec<&str> = args.iter().map(String::as_str).collect();
+                ok(flowret_s3(port, &a));
             }
         }
     }
+
     // The tables equal the one local worker's, file for file, byte for byte.
     let local_root = flowret::store::Root::open(&l).unwrap();
-    for table in ["frames", "episodes", "flows"] {
+    // (`models` holds the same weights under the same model id; its info names the training
+    // inputs' versions, which differ between the two stores, so only the weights compare.)
+    for table in ["frames", "episodes", "flows", "models", "embeddings"] {
         let want = objects(&local_root, table);
         let got = objects(&bucket, table);
         assert_eq!(
@@ -307,10 +466,52 @@ fn four_workers_a_kill_and_a_twin_on_one_s3_root_equal_one_local_worker() {
             want.keys().collect::<Vec<_>>(),
             "{table}: the same files"
         );
-        for (k, v) in &want {
+        for (k, v) in want
+            .iter()
+            .filter(|(k, _)| table != "models" || k.ends_with(".safetensors"))
+        {
             assert!(got[k] == *v, "{table}: {k} differs from the local worker's");
         }
     }
+    // The manifest and the policy samples row for row (their folders are named by a hash of
+    // the inputs' versions, which differ between the two stores).
+    let manifest = "SELECT role, dataset, split, episode_id, step, distance, rank FROM manifest ORDER BY role, dataset, split, episode_id, step";
+    assert_eq!(
+        table_csv(port, root, manifest),
+        table_csv(port, &l, manifest)
+    );
+    let want = objects_without_id(&local_root, "policy_samples");
+    let got = objects_without_id(&bucket, "policy_samples");
+    assert!(!want.is_empty());
+    assert_eq!(
+        got.keys().collect::<Vec<_>>(),
+        want.keys().collect::<Vec<_>>()
+    );
+    for (k, v) in &want {
+        assert!(
+            got[k] == *v,
+            "policy_samples: {k} differs from the local worker's"
+        );
+    }
+    // The quarantined record is in the error log whichever worker found it, once.
+    let errors = bucket.read("_jobs/ingest/errors.jsonl").unwrap().unwrap();
+    assert_eq!(
+        errors.to_vec(),
+        std::fs::read(local.join("_jobs/ingest/errors.jsonl")).unwrap()
+    );
+    let lines: Vec<serde_json::Value> = std::str::from_utf8(&errors)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 1, "{lines:?}");
+    assert_eq!(lines[0]["record"], 0, "{lines:?}");
+    assert!(lines[0]["file"]
+        .as_str()
+        .unwrap()
+        .ends_with(&format!("-00003-of-{SHARDS:05}")));
+    let job_errors = table_csv(port, root, "SELECT stage, record FROM job_errors");
+    assert_eq!(job_errors, "stage,record\ningest,0\n");
 }
 
 #[test]

@@ -133,9 +133,11 @@ fn killed_embedding_resumes_to_identical_files() {
         while let Some(d) = stack.pop() {
             for e in std::fs::read_dir(d).into_iter().flatten().flatten() {
                 let p = e.path();
-                if p.is_dir() && !p.ends_with("_plans") {
+                // The ledger's own folders and files (plans, worker markers) start with `_`.
+                let own = e.file_name().to_string_lossy().starts_with('_');
+                if p.is_dir() && !own {
                     stack.push(p);
-                } else if p.extension().is_some_and(|x| x == "json") {
+                } else if !own && p.extension().is_some_and(|x| x == "json") {
                     n += 1;
                 }
             }

@@ -1,6 +1,6 @@
 # Retrieval: one SQL run over the target and prior embeddings into retrievals/<run>/.
-# A single-process Job: it checkpoints as it goes, so a restarted pod resumes where the last
-# one stopped. Apply with `kubectl apply -f` once the stages before it have completed.
+# A single-process Job of one unit: a restarted pod runs it again, or finds it done (the same
+# inputs and SQL) and exits at once. Apply with `kubectl apply -f` once the stages before it have completed.
 apiVersion: batch/v1
 kind: Job
 metadata:
@@ -31,6 +31,8 @@ spec:
         - "target"
         - "--prior"
         - "droid"
+        - "--run"
+        - "droid-target"
         - "--delta"
         - "0.1"
         - "--method"

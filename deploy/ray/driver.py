@@ -34,7 +34,13 @@ def stage_commands(args):
                         "--threads", threads, "--json"]]),
         ("embed", sharded("embed", "--root", root, "--dataset", ds)),
         ("retrieve", [[f, "retrieve", "--root", root, "--target", args.target, "--prior", ds,
-                       "--delta", str(args.delta), "--method", "flow", "--threads", threads, "--json"]]),
+                       "--run", args.manifest, "--delta", str(args.delta), "--method", "flow",
+                       "--threads", threads, "--json"]]),
+        # The policy's samples, sharded; then one training run with the same sample flags,
+        # which finds them prepared.
+        ("policy-samples", sharded("policy-samples", "--root", root, "--manifest", args.manifest)),
+        ("train-policy", [[f, "train-policy", "--root", root, "--manifest", args.manifest,
+                           "--steps", str(args.policy_steps), "--threads", threads, "--json"]]),
     ]
 
 
@@ -57,6 +63,8 @@ def main(argv=None):
     p.add_argument("--k", type=int, default=8)
     p.add_argument("--vae-steps", type=int, default=20000)
     p.add_argument("--delta", type=float, default=0.1)
+    p.add_argument("--manifest", default="droid-target", help="the retrieval run's name")
+    p.add_argument("--policy-steps", type=int, default=20000)
     p.add_argument("--flowret", default="flowret")
     p.add_argument("--address", default=None, help="Ray cluster address (default: start or join locally)")
     p.add_argument("--print", action="store_true", help="print the commands as JSON and exit")

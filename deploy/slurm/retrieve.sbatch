@@ -10,4 +10,4 @@ set -euo pipefail
 # sbatch runs a spooled copy of this script: common.sh is found from the submit folder.
 source "${FLOWRET_DEPLOY:-${SLURM_SUBMIT_DIR:-.}/deploy/slurm}/common.sh"
 srun "$FLOWRET" retrieve --root "$FLOWRET_ROOT" --target target --prior "$FLOWRET_DATASET" \
-    --delta 0.1 --method flow --threads "$SLURM_CPUS_PER_TASK" --json
+    --run "$FLOWRET_MANIFEST" --delta 0.1 --method flow --threads "$SLURM_CPUS_PER_TASK" --json

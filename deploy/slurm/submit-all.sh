@@ -9,4 +9,6 @@ flow=$(sbatch --parsable --dependency=afterok:"$ingest" "$dir/flow.sbatch")
 train=$(sbatch --parsable --dependency=afterok:"$flow" "$dir/train-vae.sbatch")
 embed=$(sbatch --parsable --dependency=afterok:"$train" "$dir/embed.sbatch")
 retrieve=$(sbatch --parsable --dependency=afterok:"$embed" "$dir/retrieve.sbatch")
-echo "submitted: ingest $ingest, flow $flow, train-vae $train, embed $embed, retrieve $retrieve"
+samples=$(sbatch --parsable --dependency=afterok:"$retrieve" "$dir/policy-samples.sbatch")
+policy=$(sbatch --parsable --dependency=afterok:"$samples" "$dir/train-policy.sbatch")
+echo "submitted: ingest $ingest, flow $flow, train-vae $train, embed $embed, retrieve $retrieve, policy-samples $samples, train-policy $policy"

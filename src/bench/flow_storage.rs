@@ -18,14 +18,12 @@ use serde::Serialize;
 
 use super::BenchError;
 use crate::flow::pool::pool_fields;
+use crate::stages::flow::META_FLOW;
 use crate::store::parquet::{
     writer_properties, writer_properties_byte_stream_split, ParquetInput, TableWriter,
 };
 use crate::store::{layout, Root};
 
-/// Key of the flows files' metadata holding the flow stage's configuration (the flow stage's
-/// `META_FLOW`; a benchmark reads the table as any other reader does).
-const META_FLOW: &str = "flowret.flow";
 /// Steps per pixel of the fixed-point variant: 1/64 px, so the rounding error is at most
 /// 1/128 px, the order of f16's step near 16 px of motion, over +-512 px (i16's range).
 const FIXED_POINT_STEPS_PER_PX: f32 = 64.0;

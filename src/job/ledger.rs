@@ -99,20 +99,76 @@ pub enum LedgerError {
     },
 }
 
+/// The ledger digest of `stage`: every record as of its writing, with the version and size
+/// its object was listed with, so a reader lists the records and GETs only those written
+/// since (a stage of 10^4 units is one listing and one read, not 10^4 reads).
+pub fn ledger_digest(stage: &str) -> String {
+    format!("{}/{stage}/_digest.json", layout::JOBS)
+}
+
+/// Record reads past which a reader rewrites the digest: below it, refreshing the digest
+/// would cost more than the reads it saves the next reader.
+pub const DIGEST_REWRITE_MISSES: usize = 64;
+
+/// One record as the digest keeps it.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct DigestEntry {
+    rel: String,
+    size: u64,
+    version: String,
+    record: LedgerRecord,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct Digest {
+    records: Vec<DigestEntry>,
+}
+
+/// True for the path of a unit record under `_jobs/<stage>/` (not a plan, digest, worker
+/// marker or the error log: every name of the ledger's own starts with `_`, or is
+/// `errors.jsonl`).
+fn is_record_path(dir: &str, rel: &str) -> bool {
+    let Some(inner) = rel.strip_prefix(dir).and_then(|r| r.strip_prefix('/')) else {
+        return false;
+    };
+    inner.ends_with(".json") && !inner.split('/').any(|part| part.starts_with('_'))
+}
+
 /// Reads every unit record of `stage`, sorted by unit.
 pub fn read_records(root: &Root, stage: &str) -> Result<Vec<LedgerRecord>, LedgerError> {
+    Ok(read_records_counted(root, stage)?.0)
+}
+
+/// [`read_records`], and how many record objects it had to GET (those the digest did not
+/// hold at their listed version). The digest is a cache: a missing or unreadable one only
+/// means more reads, and it is rewritten once a reader needed [`DIGEST_REWRITE_MISSES`].
+pub fn read_records_counted(
+    root: &Root,
+    stage: &str,
+) -> Result<(Vec<LedgerRecord>, usize), LedgerError> {
     let dir = format!("{}/{stage}", layout::JOBS);
-    let rels: Vec<String> = root
+    let listed: Vec<_> = root
         .list(&dir)?
         .into_iter()
-        .map(|obj| obj.rel)
-        .filter(|rel| {
-            let name = rel.rsplit('/').next().unwrap_or("");
-            rel.ends_with(".json") && !name.starts_with('_') && !rel.contains("/_plans/")
-        })
+        .filter(|o| is_record_path(&dir, &o.rel))
         .collect();
-    let mut out = Vec::new();
-    for (rel, bytes) in rels.iter().zip(root.read_many(&rels)?) {
+    let digest_rel = ledger_digest(stage);
+    let mut cached: std::collections::HashMap<String, DigestEntry> = root
+        .read(&digest_rel)?
+        .and_then(|b| serde_json::from_slice::<Digest>(&b).ok())
+        .map(|d| d.records.into_iter().map(|e| (e.rel.clone(), e)).collect())
+        .unwrap_or_default();
+    let misses: Vec<String> = listed
+        .iter()
+        .filter(|o| {
+            cached
+                .get(&o.rel)
+                .is_none_or(|e| e.version != o.version || e.size != o.size)
+        })
+        .map(|o| o.rel.clone())
+        .collect();
+    let mut fresh = std::collections::HashMap::new();
+    for (rel, bytes) in misses.iter().zip(root.read_many(&misses)?) {
         // Deleted between the listing and the read (a gc, another worker's rewrite).
         let Some(bytes) = bytes else {
             continue;
@@ -122,10 +178,31 @@ pub fn read_records(root: &Root, stage: &str) -> Result<Vec<LedgerRecord>, Ledge
                 path: rel.clone(),
                 source,
             })?;
-        out.push(rec);
+        fresh.insert(rel.clone(), rec);
     }
+    let mut entries = Vec::with_capacity(listed.len());
+    for o in listed {
+        let record = match fresh.remove(&o.rel) {
+            Some(r) => r,
+            None => match cached.remove(&o.rel) {
+                Some(e) => e.record,
+                None => continue,
+            },
+        };
+        entries.push(DigestEntry {
+            rel: o.rel,
+            size: o.size,
+            version: o.version,
+            record,
+        });
+    }
+    let mut out: Vec<LedgerRecord> = entries.iter().map(|e| e.record.clone()).collect();
     out.sort_by(|a, b| a.unit.cmp(&b.unit));
-    Ok(out)
+    if misses.len() >= DIGEST_REWRITE_MISSES {
+        let json = serde_json::to_vec(&Digest { records: entries }).expect("digests serialize");
+        root.write(&digest_rel, json.into())?;
+    }
+    Ok((out, misses.len()))
 }
 
 /// Writes a unit's record atomically, replacing any record already there.
@@ -282,6 +359,56 @@ mod tests {
             flowret_version: "test".into(),
             finished_unix_ms: rows,
         }
+    }
+
+    #[test]
+    fn the_digest_serves_unchanged_records_and_never_a_stale_one() {
+        let tmp = tempfile::tempdir().unwrap();
+        let root = Root::open(tmp.path().to_str().unwrap()).unwrap();
+        let n = DIGEST_REWRITE_MISSES + 6;
+        let unit = |i: usize| {
+            let mut r = record("a", UnitStatus::Done, i as u64);
+            r.unit = format!("ds/part-{i:03}");
+            r
+        };
+        for i in 0..n {
+            write_record(&root, &unit(i)).unwrap();
+        }
+        let all: Vec<LedgerRecord> = (0..n).map(unit).collect();
+        // The first reader GETs every record and leaves the digest.
+        assert_eq!(
+            read_records_counted(&root, "flow").unwrap(),
+            (all.clone(), n)
+        );
+        assert!(root.read(&ledger_digest("flow")).unwrap().is_some());
+        // The next one GETs none.
+        assert_eq!(
+            read_records_counted(&root, "flow").unwrap(),
+            (all.clone(), 0)
+        );
+        // A rewritten record is read again, a deleted one is gone, a new one is read.
+        // (Local versions are modification times: wait out their resolution.)
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        let mut changed = unit(3);
+        changed.rows = 1000;
+        changed.config_hash = "b".into();
+        write_record(&root, &changed).unwrap();
+        root.delete(&layout::ledger_record("flow", &unit(5).unit))
+            .unwrap();
+        let mut extra = unit(n);
+        extra.unit = "ds/part-999".into();
+        write_record(&root, &extra).unwrap();
+        let mut want = all;
+        want[3] = changed;
+        want.remove(5);
+        want.push(extra);
+        assert_eq!(
+            read_records_counted(&root, "flow").unwrap(),
+            (want.clone(), 2)
+        );
+        // A digest that does not parse is only a cache miss.
+        root.write(&ledger_digest("flow"), "{".into()).unwrap();
+        assert_eq!(read_records(&root, "flow").unwrap(), want);
     }
 
     #[test]

@@ -111,7 +111,7 @@ pub struct RunOptions {
 }
 
 /// What a run did, printed by the CLI (`--json` for scripts).
-#[derive(Debug, Clone, Serialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, serde::Deserialize, PartialEq)]
 pub struct RunSummary {
     pub stage: String,
     pub scope: String,
@@ -137,6 +137,21 @@ pub struct RunSummary {
     pub seconds: f64,
 }
 
+/// What one worker of a sharded run last did, kept at
+/// `_jobs/<stage>/_workers/<scope>/<index>-of-<count>.json`: written when it starts and again
+/// when it finishes, so `status` tells finished, running (or killed) and unstarted shard
+/// indices apart from a few small objects. Ledger metadata, never part of a data row.
+#[derive(Debug, Clone, Serialize, serde::Deserialize, PartialEq)]
+pub struct WorkerMarker {
+    pub index: u32,
+    pub count: u32,
+    pub started_unix_ms: u64,
+    /// Units this worker found to do when it started.
+    pub units_pending: usize,
+    /// The run's summary once it finished; `None` while it runs (or if it was killed).
+    pub finished: Option<RunSummary>,
+}
+
 /// Errors of the engine itself.
 #[derive(Debug, thiserror::Error)]
 pub enum JobError {
@@ -155,6 +170,14 @@ pub enum JobError {
 }
 
 impl LedgerRecord {
+    /// True when this record says `unit` is done for its current inputs and configuration
+    /// (whether the outputs are still there is the caller's check).
+    fn is_done_for(&self, unit: &UnitSpec) -> bool {
+        self.status == UnitStatus::Done
+            && self.inputs == unit.inputs
+            && self.config_hash == unit.config_hash
+    }
+
     /// The record of a finished unit; `None` for a unit aborted before it finished, which
     /// leaves no trace and simply runs next time.
     fn for_outcome(
@@ -198,9 +221,7 @@ fn now_ms() -> u64 {
 /// it recorded is still there with the recorded size (an output lost to a power cut without
 /// `--fsync`, or deleted by hand, makes the unit run again).
 fn is_done(rec: Option<&LedgerRecord>, unit: &UnitSpec, present: &HashMap<String, u64>) -> bool {
-    matches!(rec, Some(r) if r.status == UnitStatus::Done
-        && r.inputs == unit.inputs
-        && r.config_hash == unit.config_hash
+    matches!(rec, Some(r) if r.is_done_for(unit)
         && r.outputs.iter().all(|o| present.get(&o.path) == Some(&o.bytes)))
 }
 
@@ -218,6 +239,11 @@ fn output_sizes(root: &Root, records: &[LedgerRecord]) -> Result<HashMap<String,
         sizes.extend(root.list(d)?.into_iter().map(|o| (o.rel, o.size)));
     }
     Ok(sizes)
+}
+
+fn write_marker(root: &Root, rel: &str, marker: &WorkerMarker) -> Result<(), StoreError> {
+    let json = serde_json::to_vec_pretty(marker).expect("worker markers serialize");
+    root.write(rel, json.into())
 }
 
 /// Runs `stage` to completion for this worker's shard.
@@ -238,6 +264,7 @@ pub fn run(root: &Root, stage: &dyn Stage, opts: &RunOptions) -> Result<RunSumma
             .into(),
     )?;
 
+    let started_unix_ms = now_ms();
     let existing = ledger::read_records(root, &name)?;
     let present = output_sizes(root, &existing)?;
     let by_unit: HashMap<&str, &LedgerRecord> =
@@ -253,6 +280,16 @@ pub fn run(root: &Root, stage: &dyn Stage, opts: &RunOptions) -> Result<RunSumma
         .copied()
         .filter(|u| !is_done(by_unit.get(u.id.as_str()).copied(), u, &present))
         .collect();
+
+    let marker_rel = layout::ledger_worker(&name, &plan.scope, opts.shard.index, opts.shard.count);
+    let mut marker = WorkerMarker {
+        index: opts.shard.index,
+        count: opts.shard.count,
+        started_unix_ms,
+        units_pending: pending.len(),
+        finished: None,
+    };
+    write_marker(root, &marker_rel, &marker)?;
 
     let threads = opts.threads.unwrap_or_else(|| {
         std::thread::available_parallelism()
@@ -284,11 +321,7 @@ pub fn run(root: &Root, stage: &dyn Stage, opts: &RunOptions) -> Result<RunSumma
             if let Ok(Some(rec)) = ledger::read_record(root, &name, &unit.id) {
                 let planned = by_unit.get(unit.id.as_str());
                 let newer = planned.is_none_or(|p| p.finished_unix_ms != rec.finished_unix_ms);
-                if newer
-                    && rec.status == UnitStatus::Done
-                    && rec.inputs == unit.inputs
-                    && rec.config_hash == unit.config_hash
-                {
+                if newer && rec.is_done_for(unit) {
                     done_elsewhere.fetch_add(1, Ordering::Relaxed);
                     bar.unit_done();
                     return;
@@ -370,6 +403,8 @@ pub fn run(root: &Root, stage: &dyn Stage, opts: &RunOptions) -> Result<RunSumma
         }
     }
     summary.seconds = started.elapsed().as_secs_f64();
+    marker.finished = Some(summary.clone());
+    write_marker(root, &marker_rel, &marker)?;
     if let (OnError::Fail, Some(message)) = (opts.on_error, first_failure) {
         return Err(JobError::UnitFailed {
             stage: name,
@@ -392,9 +427,80 @@ pub struct StageStatus {
     pub rows: u64,
     /// Records quarantined by done units.
     pub quarantined: usize,
+    /// The workers of each scope's latest sharded run.
+    pub workers: Vec<WorkerProgress>,
 }
 
-/// Reads the ledger of every stage under the root.
+/// Where the workers of one scope's latest sharded run are, by shard index.
+#[derive(Debug, Clone, Serialize, PartialEq, Eq)]
+pub struct WorkerProgress {
+    pub scope: String,
+    /// The shard count of the run (the latest started worker's).
+    pub count: u32,
+    /// Indices whose worker finished.
+    pub finished: Vec<u32>,
+    /// Indices whose worker started and has not finished: still running, or killed.
+    pub running: Vec<u32>,
+    /// Indices no worker has started.
+    pub not_started: Vec<u32>,
+}
+
+/// The worker markers of `stage`, by scope, each scope's latest run (the count of the most
+/// recently started worker) sorted into finished, running and unstarted indices.
+fn worker_progress(root: &Root, stage: &str) -> Result<Vec<WorkerProgress>, JobError> {
+    let dir = format!("{}/{stage}/_workers", layout::JOBS);
+    let rels: Vec<String> = root
+        .list(&dir)?
+        .into_iter()
+        .map(|o| o.rel)
+        .filter(|r| r.ends_with(".json"))
+        .collect();
+    let mut by_scope: std::collections::BTreeMap<String, Vec<WorkerMarker>> = Default::default();
+    for (rel, bytes) in rels.iter().zip(root.read_many(&rels)?) {
+        let (Some(bytes), Some(scope)) = (
+            bytes,
+            rel.strip_prefix(&format!("{dir}/"))
+                .and_then(|r| r.rsplit_once('/'))
+                .map(|(scope, _)| scope.to_string()),
+        ) else {
+            continue;
+        };
+        // A marker is advisory: one that does not parse (another version's) is skipped.
+        if let Ok(m) = serde_json::from_slice::<WorkerMarker>(&bytes) {
+            by_scope.entry(scope).or_default().push(m);
+        }
+    }
+    let mut out = Vec::new();
+    for (scope, markers) in by_scope {
+        let Some(latest) = markers.iter().max_by_key(|m| m.started_unix_ms) else {
+            continue;
+        };
+        let count = latest.count;
+        let mut p = WorkerProgress {
+            scope,
+            count,
+            finished: vec![],
+            running: vec![],
+            not_started: vec![],
+        };
+        for index in 0..count {
+            match markers
+                .iter()
+                .find(|m| m.count == count && m.index == index)
+            {
+                Some(m) if m.finished.is_some() => p.finished.push(index),
+                Some(_) => p.running.push(index),
+                None => p.not_started.push(index),
+            }
+        }
+        out.push(p);
+    }
+    Ok(out)
+}
+
+/// Reads the ledger of every stage under the root: each stage's plans, its records (through
+/// the ledger digest: a listing and the records written since the digest) and its worker
+/// markers.
 pub fn status(root: &Root) -> Result<Vec<StageStatus>, JobError> {
     let mut out = Vec::new();
     for stage in ledger::stages(root)? {
@@ -423,6 +529,7 @@ pub fn status(root: &Root) -> Result<Vec<StageStatus>, JobError> {
             failed,
             rows: done.iter().map(|r| r.rows).sum(),
             quarantined: done.iter().map(|r| r.quarantined.len()).sum(),
+            workers: worker_progress(root, &stage)?,
         });
     }
     Ok(out)

@@ -668,35 +668,13 @@ impl RetrieveStage {
         RecordBatch::try_new(schema.clone(), cols).map_err(|e| e.to_string())
     }
 
-    fn summarize(&self, manifest: &[RecordBatch], n_prior: Option<u64>) -> RetrievalSummary {
-        let mut per = BTreeMap::new();
-        let mut eta: Option<f32> = None;
-        let (mut retrieved, mut n_target) = (0, 0);
-        for m in manifest {
-            // The manifest's own schema (`conform`), so the columns are there.
-            let col = |name: &str| m.column_by_name(name).expect("manifest column");
-            let role = col("role").as_string::<i32>();
-            let dataset = col("dataset").as_string::<i32>();
-            let distance = col("distance").as_primitive::<arrow::datatypes::Float32Type>();
-            for i in 0..m.num_rows() {
-                if role.value(i) == "target" {
-                    n_target += 1;
-                }
-                if role.value(i) == "retrieved" {
-                    retrieved += 1;
-                    // Counted under a borrowed name; a dataset's first row allocates its own.
-                    match per.get_mut(dataset.value(i)) {
-                        Some(n) => *n += 1,
-                        None => {
-                            per.insert(dataset.value(i).to_string(), 1);
-                        }
-                    }
-                    if distance.is_valid(i) {
-                        eta = Some(eta.map_or(distance.value(i), |e| e.max(distance.value(i))));
-                    }
-                }
-            }
-        }
+    fn summarize(&self, tally: ManifestTally, n_prior: Option<u64>) -> RetrievalSummary {
+        let ManifestTally {
+            n_target,
+            retrieved,
+            eta,
+            per_dataset: per,
+        } = tally;
         RetrievalSummary {
             run: self.run.clone(),
             method: self.opts.method,
@@ -718,6 +696,46 @@ impl RetrieveStage {
             query_seconds: 0.0,
             write_seconds: 0.0,
             statement_seconds: Vec::new(),
+        }
+    }
+}
+
+/// The summary's counts over the manifest's rows, taken one conformed batch at a time.
+#[derive(Debug, Default)]
+struct ManifestTally {
+    n_target: u64,
+    retrieved: u64,
+    /// The largest retrieved distance.
+    eta: Option<f32>,
+    per_dataset: BTreeMap<String, u64>,
+}
+
+impl ManifestTally {
+    /// Counts one batch in the manifest's own schema (`conform_batch`'s output).
+    fn add(&mut self, batch: &RecordBatch) {
+        let col = |name: &str| batch.column_by_name(name).expect("manifest column");
+        let role = col("role").as_string::<i32>();
+        let dataset = col("dataset").as_string::<i32>();
+        let distance = col("distance").as_primitive::<arrow::datatypes::Float32Type>();
+        for i in 0..batch.num_rows() {
+            match role.value(i) {
+                "target" => self.n_target += 1,
+                "retrieved" => {
+                    self.retrieved += 1;
+                    // Counted under a borrowed name; a dataset's first row allocates its own.
+                    match self.per_dataset.get_mut(dataset.value(i)) {
+                        Some(n) => *n += 1,
+                        None => {
+                            self.per_dataset.insert(dataset.value(i).to_string(), 1);
+                        }
+                    }
+                    if distance.is_valid(i) {
+                        let d = distance.value(i);
+                        self.eta = Some(self.eta.map_or(d, |e| e.max(d)));
+                    }
+                }
+                _ => {}
+            }
         }
     }
 }
@@ -796,7 +814,8 @@ impl Stage for RetrieveStage {
         // dropped, and nothing written, if the query or a row fails).
         let mut writer = TableWriter::create_with(&self.root, &rel, &schema, props)
             .map_err(|e| e.to_string())?;
-        let mut manifest = Vec::new();
+        // The summary's counts are taken as the rows pass: the manifest is not held.
+        let mut tally = ManifestTally::default();
         let mut group = writer.row_group();
         let mut first_row = 0;
         let (n_prior, statement_seconds) =
@@ -804,7 +823,7 @@ impl Stage for RetrieveStage {
                 let rows = self.conform_batch(&schema, batch, first_row)?;
                 first_row += batch.num_rows();
                 group.push(&rows).map_err(|e| e.to_string())?;
-                manifest.push(rows);
+                tally.add(&rows);
                 Ok(())
             }))?;
         group.finish().map_err(|e| e.to_string())?;
@@ -814,7 +833,7 @@ impl Stage for RetrieveStage {
         }
         let t = Instant::now();
         let (rows, bytes) = writer.commit().map_err(|e| e.to_string())?;
-        let mut summary = self.summarize(&manifest, n_prior);
+        let mut summary = self.summarize(tally, n_prior);
         summary.query_seconds = query_seconds;
         summary.statement_seconds = statement_seconds;
         summary.write_seconds = t.elapsed().as_secs_f64();

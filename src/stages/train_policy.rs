@@ -277,13 +277,12 @@ pub struct TrainPolicyStage {
     progress: bool,
 }
 
-/// Checks the options, prepares (or finds prepared) samples, and returns the training stage
-/// with the samples job's summary.
-pub fn prepare(
+/// Checks the options and opens the sample-preparation job that a training run with them
+/// reads: the stage, and the batch's retrieved share (0 when it trains on the target alone).
+fn sample_stage(
     root: &Root,
-    opts: TrainPolicyOptions,
-    run: &crate::job::RunOptions,
-) -> Result<(TrainPolicyStage, crate::job::RunSummary), TrainPolicyError> {
+    opts: &TrainPolicyOptions,
+) -> Result<(SampleStage, usize), TrainPolicyError> {
     let bad = |m: String| Err(TrainPolicyError::Options(m));
     if opts.manifest.is_empty() {
         return bad("--manifest (a retrieval run) is required".into());
@@ -341,6 +340,30 @@ pub fn prepare(
     )
     .validate()
     .map_err(|e| TrainPolicyError::Options(e.to_string()))?;
+    Ok((samples, br))
+}
+
+/// Prepares this worker's share (`run.shard`) of the samples a `train-policy` run with `opts`
+/// reads, and nothing else: a cluster runs it as an array of workers, then one training run
+/// finds every unit done.
+pub fn prepare_samples(
+    root: &Root,
+    opts: &TrainPolicyOptions,
+    run: &crate::job::RunOptions,
+) -> Result<crate::job::RunSummary, TrainPolicyError> {
+    let (samples, _) = sample_stage(root, opts)?;
+    Ok(crate::job::run(root, &samples, run)?)
+}
+
+/// Checks the options, prepares (or finds prepared) samples, and returns the training stage
+/// with the samples job's summary.
+pub fn prepare(
+    root: &Root,
+    opts: TrainPolicyOptions,
+    run: &crate::job::RunOptions,
+) -> Result<(TrainPolicyStage, crate::job::RunSummary), TrainPolicyError> {
+    let bad = |m: String| Err(TrainPolicyError::Options(m));
+    let (samples, br) = sample_stage(root, &opts)?;
     let summary = crate::job::run(root, &samples, run)?;
     if summary.units_failed > 0 {
         return bad(format!(

@@ -93,6 +93,11 @@ pub fn ledger_plan(stage: &str, scope: &str) -> String {
     format!("{JOBS}/{stage}/_plans/{scope}.json")
 }
 
+/// What worker `index` of `count` last did in one scope of a stage (see `job::WorkerMarker`).
+pub fn ledger_worker(stage: &str, scope: &str, index: u32, count: u32) -> String {
+    format!("{JOBS}/{stage}/_workers/{scope}/{index}-of-{count}.json")
+}
+
 /// A stage's quarantine log.
 pub fn ledger_errors(stage: &str) -> String {
     format!("{JOBS}/{stage}/errors.jsonl")

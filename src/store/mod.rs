@@ -222,14 +222,16 @@ impl Root {
 
     /// Reads a whole object, `None` if it does not exist.
     pub fn read(&self, rel: &str) -> Result<Option<Bytes>, StoreError> {
-        let path = self.path(rel);
-        runtime().block_on(async {
-            match self.store.get(&path).await {
-                Ok(r) => r.bytes().await.map(Some).map_err(self.obj_err(rel)),
-                Err(object_store::Error::NotFound { .. }) => Ok(None),
-                Err(e) => Err(self.obj_err(rel)(e)),
-            }
-        })
+        runtime().block_on(self.get_opt(rel))
+    }
+
+    /// One whole-object GET: `None` for a missing object.
+    async fn get_opt(&self, rel: &str) -> Result<Option<Bytes>, StoreError> {
+        match self.store.get(&self.path(rel)).await {
+            Ok(r) => r.bytes().await.map(Some).map_err(self.obj_err(rel)),
+            Err(object_store::Error::NotFound { .. }) => Ok(None),
+            Err(e) => Err(self.obj_err(rel)(e)),
+        }
     }
 
     /// Reads many whole objects, [`READ_MANY_CONCURRENCY`] requests in flight at a time
@@ -239,17 +241,10 @@ impl Root {
             return rels.iter().map(|r| self.read(r)).collect();
         }
         runtime().block_on(async {
-            futures::stream::iter(rels.iter().map(|rel| async move {
-                let path = self.path(rel);
-                match self.store.get(&path).await {
-                    Ok(r) => r.bytes().await.map(Some).map_err(self.obj_err(rel)),
-                    Err(object_store::Error::NotFound { .. }) => Ok(None),
-                    Err(e) => Err(self.obj_err(rel)(e)),
-                }
-            }))
-            .buffered(READ_MANY_CONCURRENCY)
-            .try_collect()
-            .await
+            futures::stream::iter(rels.iter().map(|rel| self.get_opt(rel)))
+                .buffered(READ_MANY_CONCURRENCY)
+                .try_collect()
+                .await
         })
     }
 
@@ -280,33 +275,20 @@ impl Root {
         if let Some(local) = &self.local {
             let final_path = local.join(rel);
             let staged = self.stage(rel)?;
-            let io_err = |path: &Path| {
-                let path = path.display().to_string();
-                move |source| StoreError::Io {
-                    path: path.clone(),
-                    source,
-                }
-            };
-            std::fs::write(staged.path(), &data).map_err(io_err(staged.path()))?;
+            std::fs::write(staged.path(), &data).map_err(io_error_at(staged.path()))?;
             if self.fsync {
-                std::fs::File::open(staged.path())
-                    .and_then(|f| f.sync_all())
-                    .map_err(io_err(staged.path()))?;
+                sync_file(staged.path())?;
             }
             // Dropping `staged` removes the staged name; the link keeps the bytes.
             return match std::fs::hard_link(staged.path(), &final_path) {
                 Ok(()) => {
                     if self.fsync {
-                        if let Some(dir) = final_path.parent() {
-                            std::fs::File::open(dir)
-                                .and_then(|d| d.sync_all())
-                                .map_err(io_err(dir))?;
-                        }
+                        sync_parent_dir(&final_path)?;
                     }
                     Ok(true)
                 }
                 Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => Ok(false),
-                Err(e) => Err(io_err(&final_path)(e)),
+                Err(e) => Err(io_error_at(&final_path)(e)),
             };
         }
         let path = self.path(rel);
@@ -451,6 +433,30 @@ pub const READ_MANY_CONCURRENCY: usize = 32;
 /// Size of each part when uploading a staged file to an object store.
 const UPLOAD_PART_BYTES: usize = 16 << 20;
 
+/// Maps an I/O error to a [`StoreError`] naming `path`.
+fn io_error_at(path: &Path) -> impl Fn(std::io::Error) -> StoreError {
+    let path = path.display().to_string();
+    move |source| StoreError::Io {
+        path: path.clone(),
+        source,
+    }
+}
+
+/// Flushes a file's bytes to disk.
+fn sync_file(path: &Path) -> Result<(), StoreError> {
+    std::fs::File::open(path)
+        .and_then(|f| f.sync_all())
+        .map_err(io_error_at(path))
+}
+
+/// Flushes the directory entry of `path` (a new name is durable only once its directory is).
+fn sync_parent_dir(path: &Path) -> Result<(), StoreError> {
+    match path.parent() {
+        Some(dir) => sync_file(dir),
+        None => Ok(()),
+    }
+}
+
 /// A large output being written; see [`Root::stage`].
 pub struct StagedFile {
     root: Root,
@@ -467,28 +473,15 @@ impl StagedFile {
 
     /// Makes the written file visible under its final name, atomically.
     pub fn commit(mut self) -> Result<(), StoreError> {
-        let io_err = |path: &Path| {
-            let path = path.display().to_string();
-            move |source| StoreError::Io {
-                path: path.clone(),
-                source,
-            }
-        };
         match &self.root.local {
             Some(local) => {
                 let final_path = local.join(&self.rel);
                 if self.root.fsync {
-                    std::fs::File::open(&self.temp)
-                        .and_then(|f| f.sync_all())
-                        .map_err(io_err(&self.temp))?;
+                    sync_file(&self.temp)?;
                 }
-                std::fs::rename(&self.temp, &final_path).map_err(io_err(&final_path))?;
+                std::fs::rename(&self.temp, &final_path).map_err(io_error_at(&final_path))?;
                 if self.root.fsync {
-                    if let Some(dir) = final_path.parent() {
-                        std::fs::File::open(dir)
-                            .and_then(|d| d.sync_all())
-                            .map_err(io_err(dir))?;
-                    }
+                    sync_parent_dir(&final_path)?;
                 }
             }
             None => {
