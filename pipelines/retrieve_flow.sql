@@ -33,7 +33,8 @@ WHERE model = {{model}} AND dataset IN ({{priors}}) AND max_magnitude >= CAST({{
 -- rather than a view: the cut, the threshold and the ranking below all read the scores, and a
 -- view (or a CTE) would run the kernel again for each. The one table of a row per prior frame,
 -- so its keys are dictionary-encoded (each batch's few episodes stored once): 28 bytes a frame
--- instead of the decoded strings' ~78 (measured at 10^6 frames: 35 MB against 78 MB).
+-- instead of the decoded strings' ~78 (measured on `flowret bench retrieve`'s root at 10^6
+-- frames: 35 MB against 78 MB).
 CREATE TABLE scored AS
 SELECT arrow_cast(dataset, 'Dictionary(Int32, Utf8)') AS dataset,
        arrow_cast(split, 'Dictionary(Int32, Utf8)') AS split,

@@ -85,7 +85,15 @@ pub fn demo_data(
     scale: Scale,
     size: u32,
 ) -> Result<crate::sim::scenario::ScenarioReport, AppError> {
-    demo_data_counts(out, seed, scale, size, [None, None, None], None)
+    demo_data_counts(
+        out,
+        seed,
+        scale,
+        size,
+        [None, None, None],
+        None,
+        crate::sim::look::Scene::Peg,
+    )
 }
 
 /// `flowret demo-data` with the role counts (target, useful, adversarial) and the prior's
@@ -97,6 +105,7 @@ pub fn demo_data_counts(
     size: u32,
     counts: [Option<usize>; 3],
     prior_shards: Option<usize>,
+    scene: crate::sim::look::Scene,
 ) -> Result<crate::sim::scenario::ScenarioReport, AppError> {
     let mut o = match scale {
         Scale::Small => crate::sim::scenario::ScenarioOptions::small(seed),
@@ -108,6 +117,7 @@ pub fn demo_data_counts(
     o.useful = u.unwrap_or(o.useful);
     o.adversarial = a.unwrap_or(o.adversarial);
     o.prior_shards = prior_shards.unwrap_or(o.prior_shards).max(1);
+    o.scene = scene;
     Ok(crate::sim::scenario::write(out, &o)?)
 }
 

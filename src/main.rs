@@ -240,6 +240,10 @@ enum Command {
         /// each, so a large prior wants more).
         #[arg(long)]
         prior_shards: Option<usize>,
+        /// How the environments look: peg (the demo's), textured, busy, lighting or camera
+        /// (the same motion under other appearances).
+        #[arg(long, default_value = "peg", value_parser = parse_scene)]
+        scene: flowret::sim::look::Scene,
     },
     /// Optical flow of one image pair (DIS), as .flo and optionally a Middlebury-coloured PNG.
     FlowPair {
@@ -353,6 +357,17 @@ struct JobArgs {
     json: bool,
 }
 
+/// `--scene NAME`: one of the peg-world scene families.
+fn parse_scene(name: &str) -> Result<flowret::sim::look::Scene, String> {
+    flowret::sim::look::Scene::from_name(name).ok_or_else(|| {
+        let names: Vec<&str> = flowret::sim::look::Scene::ALL
+            .iter()
+            .map(|s| s.name())
+            .collect();
+        format!("unknown scene {name:?}; scenes: {}", names.join(", "))
+    })
+}
+
 impl JobArgs {
     fn settings(&self) -> app::JobSettings {
         app::JobSettings {
@@ -367,6 +382,43 @@ impl JobArgs {
 
 #[derive(Subcommand)]
 enum Bench {
+    /// FlowRetrieval's useful share per task phase on peg-world scenes it was not tuned on
+    /// (textured, busy, lighting, camera), beside a simple flow baseline (OpenCV DIS, PCA) on
+    /// the same frames in the same run.
+    Scenes {
+        /// Scenes, comma-separated (peg, textured, busy, lighting, camera).
+        #[arg(long, value_delimiter = ',', default_value = "peg,textured,busy,lighting,camera", value_parser = parse_scene)]
+        scenes: Vec<flowret::sim::look::Scene>,
+        /// Folder the scenes' roots are made under (kept).
+        #[arg(long, default_value = "target/bench/scenes")]
+        root: PathBuf,
+        #[arg(long, default_value_t = 10)]
+        target: usize,
+        #[arg(long, default_value_t = 100)]
+        useful: usize,
+        #[arg(long, default_value_t = 100)]
+        adversarial: usize,
+        /// Flow frame gap, for flowret and the baseline.
+        #[arg(long, default_value_t = 2)]
+        k: u32,
+        #[arg(long, default_value_t = 0.35)]
+        delta: f64,
+        /// Motion VAE training steps (the demo's 300).
+        #[arg(long, default_value_t = 300)]
+        vae_steps: u64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Python with numpy, pyarrow and opencv-python-headless for the baseline.
+        #[arg(long, env = "FLOWRET_PYTHON", default_value = "python3")]
+        python: String,
+        /// The baseline's script.
+        #[arg(long, default_value = "scripts/peers/flow_pca_baseline.py")]
+        peer: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
     /// Every stage through the job engine on a generated peg-world prior of about N frames:
     /// wall and CPU time, frames/s, peak memory per stage and bytes per frame per table; with
     /// several sizes, checks the largest against the smallest.
@@ -778,6 +830,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             useful,
             adversarial,
             prior_shards,
+            scene,
         } => {
             let r = app::demo_data_counts(
                 &out,
@@ -786,6 +839,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 size,
                 [target, useful, adversarial],
                 prior_shards,
+                scene,
             )?;
             println!("{}", serde_json::to_string_pretty(&r)?);
         }
@@ -850,6 +904,43 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             };
             let report = flowret::bench::ingest::run(&exe, &o).map_err(app::AppError::from)?;
             println!("{}", serde_json::to_string_pretty(&report)?);
+        }
+        Command::Bench(Bench::Scenes {
+            scenes,
+            root,
+            target,
+            useful,
+            adversarial,
+            k,
+            delta,
+            vae_steps,
+            seed,
+            threads,
+            python,
+            peer,
+            json,
+        }) => {
+            let exe = std::env::current_exe().context("locating the flowret binary")?;
+            let o = flowret::bench::scenes::ScenesBenchOptions {
+                scenes,
+                root,
+                target,
+                useful,
+                adversarial,
+                k,
+                delta,
+                vae_steps,
+                seed,
+                threads,
+                python,
+                peer,
+            };
+            let report = flowret::bench::scenes::run(&exe, &o).map_err(app::AppError::from)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                print!("{}", flowret::bench::scenes::format(&report));
+            }
         }
         Command::Bench(Bench::Pipeline {
             frames,

@@ -6,6 +6,7 @@ pub mod ingest;
 pub mod knn;
 pub mod pipeline;
 pub mod retrieve;
+pub mod scenes;
 pub mod vae;
 
 /// The JSON object a peer script printed last on its standard output, once it has succeeded

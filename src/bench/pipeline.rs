@@ -56,6 +56,7 @@ pub struct StageRow {
     pub stage: String,
     /// The commands it ran (more than one for ingest: target and prior).
     pub commands: Vec<String>,
+    /// Wall time from start until its outputs are on disk (a `sync` after it exits).
     pub wall_seconds: f64,
     pub cpu_seconds: f64,
     /// Frames the stage processed (the whole prior and target, or the manifest's for the
@@ -154,6 +155,12 @@ fn wait_with_usage(pid: u32) -> Result<(i32, ChildUsage), BenchError> {
     ))
 }
 
+/// Writes every dirty page of the machine to disk and waits for it (`sync(2)`).
+fn flush_to_disk() {
+    // SAFETY: sync takes no arguments and cannot fail.
+    unsafe { libc::sync() }
+}
+
 struct Ran {
     seconds: f64,
     usage: ChildUsage,
@@ -167,6 +174,11 @@ fn run_flowret(exe: &Path, args: &[String], logs: &Path, name: &str) -> Result<R
     let err_path = logs.join(format!("{name}.stderr"));
     let out = std::fs::File::create(&out_path).map_err(io(out_path.display().to_string()))?;
     let err = std::fs::File::create(&err_path).map_err(io(err_path.display().to_string()))?;
+    // Whatever an earlier stage left unwritten is flushed before the clock starts, and this
+    // stage's own write-back is inside its time: a stage whose output fits the page cache
+    // would otherwise hand its disk writes to the next stage, and a small run would look
+    // cheaper per frame than a large one for that alone.
+    flush_to_disk();
     let t = Instant::now();
     let child = Command::new(exe)
         .args(args)
@@ -178,6 +190,7 @@ fn run_flowret(exe: &Path, args: &[String], logs: &Path, name: &str) -> Result<R
     let (code, usage) = wait_with_usage(child.id())?;
     // The child is reaped; `Child` has nothing left to wait for.
     drop(child);
+    flush_to_disk();
     let seconds = t.elapsed().as_secs_f64();
     let stdout = std::fs::read_to_string(&out_path).unwrap_or_default();
     if code != 0 {
@@ -316,22 +329,14 @@ fn run_size(
         &t,
         "--json",
     ])];
-    // The policy stage's sample preparation (its job units), with one training step: the
-    // training itself has a fixed budget whatever N.
+    // The policy stage's sample preparation (the training itself has a fixed budget whatever
+    // N), with train-policy's default sample flags.
     let samples = vec![s(&[
-        "train-policy",
+        "policy-samples",
         "--root",
         &r,
         "--manifest",
         "flow-top-delta-target",
-        "--name",
-        "bench",
-        "--steps",
-        "1",
-        "--batch",
-        "8",
-        "--checkpoint-every",
-        "1",
         "--threads",
         &t,
         "--json",

@@ -109,6 +109,10 @@ pub fn ledger_digest(stage: &str) -> String {
 /// Record reads past which a reader rewrites the digest: below it, refreshing the digest
 /// would cost more than the reads it saves the next reader.
 pub const DIGEST_REWRITE_MISSES: usize = 64;
+/// ... and the share of the stage's records those reads must be (one in this many), so the
+/// workers of a wide run, each finishing with a few new records, rewrite a large digest a few
+/// times over the run rather than once each.
+pub const DIGEST_REWRITE_FRACTION: usize = 8;
 
 /// One record as the digest keeps it.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -141,7 +145,8 @@ pub fn read_records(root: &Root, stage: &str) -> Result<Vec<LedgerRecord>, Ledge
 
 /// [`read_records`], and how many record objects it had to GET (those the digest did not
 /// hold at their listed version). The digest is a cache: a missing or unreadable one only
-/// means more reads, and it is rewritten once a reader needed [`DIGEST_REWRITE_MISSES`].
+/// means more reads, and it is rewritten once a reader needed [`DIGEST_REWRITE_MISSES`]
+/// reads and an eighth of the records ([`DIGEST_REWRITE_FRACTION`]).
 pub fn read_records_counted(
     root: &Root,
     stage: &str,
@@ -198,7 +203,7 @@ pub fn read_records_counted(
     }
     let mut out: Vec<LedgerRecord> = entries.iter().map(|e| e.record.clone()).collect();
     out.sort_by(|a, b| a.unit.cmp(&b.unit));
-    if misses.len() >= DIGEST_REWRITE_MISSES {
+    if misses.len() >= DIGEST_REWRITE_MISSES.max(entries.len() / DIGEST_REWRITE_FRACTION) {
         let json = serde_json::to_vec(&Digest { records: entries }).expect("digests serialize");
         root.write(&digest_rel, json.into())?;
     }

@@ -138,7 +138,7 @@ pub struct RunSummary {
 }
 
 /// What one worker of a sharded run last did, kept at
-/// `_jobs/<stage>/_workers/<scope>/<index>-of-<count>.json`: written when it starts and again
+/// `_jobs/<stage>/_workers/<scope>/_shard-<index>-of-<count>.json`: written when it starts and again
 /// when it finishes, so `status` tells finished, running (or killed) and unstarted shard
 /// indices apart from a few small objects. Ledger metadata, never part of a data row.
 #[derive(Debug, Clone, Serialize, serde::Deserialize, PartialEq)]

@@ -16,6 +16,7 @@ use serde::Serialize;
 use serde_json::{json, Value};
 
 use super::expert::{Expert, Phase};
+use super::look::Scene;
 use super::world::{Background, World, MAX_STEPS, ROUND_PEG, SQUARE_PEG, STATE_DIM};
 use crate::sources::example::ExampleBuilder;
 use crate::sources::tfds::{features_dict, VersionDirWriter, WriteError};
@@ -88,6 +89,8 @@ pub struct ScenarioOptions {
     pub seed: u64,
     /// Shards of the prior dataset.
     pub prior_shards: usize,
+    /// How the two environments look (the demo's: [`Scene::Peg`]).
+    pub scene: Scene,
 }
 
 impl ScenarioOptions {
@@ -100,6 +103,7 @@ impl ScenarioOptions {
             size: 128,
             seed,
             prior_shards: 8,
+            scene: Scene::Peg,
         }
     }
 
@@ -112,6 +116,7 @@ impl ScenarioOptions {
             size: 128,
             seed,
             prior_shards: 4,
+            scene: Scene::Peg,
         }
     }
 }
@@ -127,10 +132,15 @@ pub struct Episode {
     pub success: bool,
 }
 
-/// Rolls the expert out for one episode.
+/// Rolls the expert out for one episode of the demo's scene.
 pub fn record(role: Role, seed: u64, size: u32) -> Episode {
+    record_in(Scene::Peg, role, seed, size)
+}
+
+/// Rolls the expert out for one episode in `scene`.
+pub fn record_in(scene: Scene, role: Role, seed: u64, size: u32) -> Episode {
     let (bg, target, _, _) = role.setup();
-    let mut world = World::new(bg, size, size);
+    let mut world = World::with_look(bg, scene.look(bg), size, size);
     let mut state = world.reset(seed);
     let mut expert = Expert::new(seed, target);
     let mut ep = Episode {
@@ -370,7 +380,7 @@ pub fn write(out: &Path, o: &ScenarioOptions) -> Result<ScenarioReport, Scenario
     // The target set is small (its episodes also go to the LIBERO file): kept whole.
     let target_eps: Vec<Episode> = target_specs
         .par_iter()
-        .map(|(role, seed)| record(*role, *seed, o.size))
+        .map(|(role, seed)| record_in(o.scene, *role, *seed, o.size))
         .collect();
     let target_records: Vec<Vec<u8>> = target_eps
         .par_iter()
@@ -392,7 +402,7 @@ pub fn write(out: &Path, o: &ScenarioOptions) -> Result<ScenarioReport, Scenario
             let encoded: Vec<Result<(usize, Vec<u8>), ScenarioError>> = batch
                 .par_iter()
                 .map(|(role, seed)| {
-                    let ep = record(*role, *seed, o.size);
+                    let ep = record_in(o.scene, *role, *seed, o.size);
                     Ok((ep.frames.len(), example(&ep, o.size)?))
                 })
                 .collect();
@@ -430,7 +440,7 @@ pub fn write(out: &Path, o: &ScenarioOptions) -> Result<ScenarioReport, Scenario
             .iter()
             .chain(&prior_specs)
             .find(|(r, _)| *r == role)
-            .map(|(r, seed)| record(*r, *seed, o.size))
+            .map(|(r, seed)| record_in(o.scene, *r, *seed, o.size))
     };
     let sheet_eps: Vec<Episode> = [Role::Target, Role::Useful, Role::Adversarial]
         .into_iter()
@@ -486,6 +496,24 @@ mod tests {
         assert!(
             lengths.iter().min() < lengths.iter().max(),
             "episode lengths vary: {lengths:?}"
+        );
+    }
+
+    #[test]
+    fn every_scene_moves_alike_and_looks_otherwise() {
+        let demo = record(Role::Useful, 4, 32);
+        for scene in Scene::ALL.into_iter().filter(|s| *s != Scene::Peg) {
+            let ep = record_in(scene, Role::Useful, 4, 32);
+            assert_eq!(
+                (&ep.states, &ep.actions, &ep.phases),
+                (&demo.states, &demo.actions, &demo.phases),
+                "{scene:?}: the same motion"
+            );
+            assert_ne!(ep.frames, demo.frames, "{scene:?}: other pictures");
+        }
+        assert_eq!(
+            record_in(Scene::Peg, Role::Useful, 4, 32).frames,
+            demo.frames
         );
     }
 

@@ -9,6 +9,10 @@
 
 use serde::Serialize;
 
+pub use super::look::Background;
+use super::look::{Camera, Look};
+pub use super::rng::Rng;
+
 /// Where the square peg stands.
 pub const SQUARE_PEG: (f32, f32) = (0.78, 0.28);
 /// Where the round peg stands.
@@ -30,44 +34,6 @@ pub const MAX_STEPS: usize = 400;
 pub const ACTION_DIM: usize = 7;
 /// Width of the state vector: gripper `x, y, z(=0)`, gripper closed (0/1), nut `x, y, angle`.
 pub const STATE_DIM: usize = 7;
-
-/// The look of the table: what distinguishes the target's environment from the prior's.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Background {
-    /// Warm wood-like stripes (the target environment, and the adversarial prior's).
-    A,
-    /// Cool blue checkerboard (the useful prior's environment).
-    B,
-}
-
-impl Background {
-    /// Name stored in the data (`A` / `B`).
-    pub fn name(self) -> &'static str {
-        match self {
-            Background::A => "A",
-            Background::B => "B",
-        }
-    }
-
-    fn colour(self, x: u32, y: u32) -> [u8; 3] {
-        match self {
-            Background::A => {
-                let stripe = ((y / 6) % 2) as u8;
-                let grain = ((x * 7 + y * 3) % 11) as u8;
-                [
-                    150 + 12 * stripe + grain,
-                    100 + 8 * stripe + grain / 2,
-                    60 + grain / 3,
-                ]
-            }
-            Background::B => {
-                let check = (((x / 16) + (y / 16)) % 2) as u8;
-                [40 + 20 * check, 70 + 25 * check, 150 + 30 * check]
-            }
-        }
-    }
-}
 
 /// The simulator's state.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -108,49 +74,17 @@ pub struct StepResult {
     pub success: bool,
 }
 
-/// A small deterministic generator (SplitMix64), so episodes depend only on their seed.
-#[derive(Debug, Clone)]
-pub struct Rng(u64);
-
-impl Rng {
-    /// A generator for `seed`.
-    pub fn new(seed: u64) -> Self {
-        Rng(seed ^ 0x5DEE_CE66_D1CE_4E5B)
-    }
-
-    /// The next 64 random bits.
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in `[0, 1)`.
-    pub fn unit(&mut self) -> f32 {
-        (self.next_u64() >> 40) as f32 / (1u64 << 24) as f32
-    }
-
-    /// Uniform in `[lo, hi)`.
-    pub fn range(&mut self, lo: f32, hi: f32) -> f32 {
-        lo + (hi - lo) * self.unit()
-    }
-
-    /// Roughly normal (sum of uniforms), mean 0, standard deviation `sd`.
-    pub fn normal(&mut self, sd: f32) -> f32 {
-        let s: f32 = (0..4).map(|_| self.unit()).sum::<f32>() - 2.0;
-        s * sd * 1.732
-    }
-}
-
 /// The environment: scene, physics and renderer.
 #[derive(Debug, Clone)]
 pub struct World {
     pub background: Background,
+    /// How the environment's pictures look (the demo's: [`Look::plain`] of the background).
+    pub look: Look,
     pub width: u32,
     pub height: u32,
     pub state: WorldState,
+    /// The seed of the episode, which also draws its sensor noise.
+    seed: u64,
 }
 
 fn dist(a: (f32, f32), b: (f32, f32)) -> f32 {
@@ -160,11 +94,18 @@ fn dist(a: (f32, f32), b: (f32, f32)) -> f32 {
 impl World {
     /// A world rendered at `width` x `height` pixels (128 x 128 by default in the scenario).
     pub fn new(background: Background, width: u32, height: u32) -> Self {
+        World::with_look(background, Look::plain(background), width, height)
+    }
+
+    /// A world of environment `background` whose pictures look as `look` says.
+    pub fn with_look(background: Background, look: Look, width: u32, height: u32) -> Self {
         let mut w = World {
             background,
+            look,
             width,
             height,
             state: WorldState::default_for_reset(),
+            seed: 0,
         };
         w.reset(0);
         w
@@ -172,6 +113,7 @@ impl World {
 
     /// Starts an episode: the nut near the left of the table, the gripper near the top.
     pub fn reset(&mut self, seed: u64) -> [f32; STATE_DIM] {
+        self.seed = seed;
         let mut rng = Rng::new(seed);
         self.state = WorldState {
             gripper: (rng.range(0.35, 0.65), rng.range(0.08, 0.2)),
@@ -242,10 +184,30 @@ impl World {
         let s = &self.state;
         let (ca, sa) = (s.nut_angle.cos(), s.nut_angle.sin());
         let finger_gap = if s.closed { 0.02 } else { 0.05 };
+        let look = &self.look;
         for py in 0..h {
             for px in 0..w {
-                let (x, y) = ((px as f32 + 0.5) / w as f32, (py as f32 + 0.5) / h as f32);
-                let mut c = self.background.colour(px, py);
+                let (x, y) = look.camera.table_point(px, py, w, h);
+                // The table's texture moves with the table when the camera does.
+                let mut c = if look.camera == Camera::IDENTITY {
+                    look.table_colour(px, py)
+                } else {
+                    look.table_colour(
+                        (x * w as f32).floor().max(0.0) as u32,
+                        (y * h as f32).floor().max(0.0) as u32,
+                    )
+                };
+                for d in &look.distractors {
+                    let (dx, dy) = (x - d.centre.0, y - d.centre.1);
+                    let inside = if d.round {
+                        (dx * dx + dy * dy).sqrt() < d.half
+                    } else {
+                        dx.abs() < d.half && dy.abs() < d.half
+                    };
+                    if inside {
+                        c = d.colour;
+                    }
+                }
                 // Pegs: dark grey square and dark grey disc.
                 if (x - SQUARE_PEG.0).abs() < PEG_SIZE && (y - SQUARE_PEG.1).abs() < PEG_SIZE {
                     c = [60, 60, 66];
@@ -272,6 +234,7 @@ impl World {
                 img[i..i + 3].copy_from_slice(&c);
             }
         }
+        look.expose(&mut img, w, self.seed, self.state.steps as u64);
         img
     }
 }

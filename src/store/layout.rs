@@ -94,8 +94,10 @@ pub fn ledger_plan(stage: &str, scope: &str) -> String {
 }
 
 /// What worker `index` of `count` last did in one scope of a stage (see `job::WorkerMarker`).
+/// The file name starts with `_` too, so readers that skip the ledger's own files by name
+/// never take a marker for a unit record.
 pub fn ledger_worker(stage: &str, scope: &str, index: u32, count: u32) -> String {
-    format!("{JOBS}/{stage}/_workers/{scope}/{index}-of-{count}.json")
+    format!("{JOBS}/{stage}/_workers/{scope}/_shard-{index}-of-{count}.json")
 }
 
 /// A stage's quarantine log.
