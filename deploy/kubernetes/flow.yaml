@@ -46,8 +46,8 @@ spec:
         envFrom:
         - secretRef:
             name: flowret-object-store   # AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY, AWS_REGION, ...
-        # Sized from `flowret bench pipeline` at 10^6 frames: peak 325 MiB with 2 threads,
-        # the same at 10^5 (a unit's memory follows the unit, not the dataset).
+        # Sized from `flowret bench pipeline` at 10^6 frames: peak 324 MiB with 2 threads,
+        # 287 MiB at 10^5 (a unit's memory follows the unit, not the dataset).
         resources:
           requests:
             cpu: "2"

@@ -43,7 +43,7 @@ spec:
         envFrom:
         - secretRef:
             name: flowret-object-store   # AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY, AWS_REGION, ...
-        # Peak 131 MiB at 10^5 prior frames and 312 MiB at 10^6 (`flowret bench pipeline`): it
+        # Peak 131 MiB at 10^5 prior frames and 284 MiB at 10^6 (`flowret bench pipeline`): it
         # grows with the prior (the scored prior is sorted for the cut), so size it for yours.
         resources:
           requests:

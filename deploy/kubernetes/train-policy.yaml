@@ -39,7 +39,8 @@ spec:
         - secretRef:
             name: flowret-object-store   # AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY, AWS_REGION, ...
         # The sample buffer is bounded (--buffer-mib, 512 by default) whatever the manifest's
-        # size; the preparation measured 814 MiB at 10^6 frames (`flowret bench pipeline`).
+        # size; the sample preparation alone measured 382 MiB at 10^6 frames (`flowret bench
+        # pipeline`).
         resources:
           requests:
             cpu: "8"

@@ -37,8 +37,8 @@ spec:
         envFrom:
         - secretRef:
             name: flowret-object-store   # AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY, AWS_REGION, ...
-        # Peak 757 MiB at 10^5 and 10^6 frames (`flowret bench pipeline`): the training buffer
-        # is bounded (--buffer-mib 512), whatever the dataset's size.
+        # Peak 762 MiB at 10^5 and 758 MiB at 10^6 frames (`flowret bench pipeline`): the
+        # training buffer is bounded (--buffer-mib 512), whatever the dataset's size.
         resources:
           requests:
             cpu: "8"
