@@ -139,6 +139,25 @@ fn objects(
 /// the one-shard target `tgt`).
 const SHARDS: usize = 8;
 
+/// A motion VAE small enough to train in a second: what these tests need is its model, not
+/// its quality.
+const TINY_VAE: &[&str] = &[
+    "--steps",
+    "6",
+    "--batch",
+    "4",
+    "--channels",
+    "4,8",
+    "--latent",
+    "4",
+    "--pool",
+    "2",
+    "--checkpoint-every",
+    "2",
+    "--val-fraction",
+    "0.5",
+];
+
 /// The arguments of one step of the pipeline, the same for every worker and root.
 fn stage_args(root: &str, data: &str, tgt: &str, step: &str) -> Vec<String> {
     let args: Vec<&str> = match step {
@@ -167,25 +186,7 @@ fn stage_args(root: &str, data: &str, tgt: &str, step: &str) -> Vec<String> {
             tgt,
         ],
         "flow" => vec!["flow", "--root", root, "--size", "64", "--k", "2"],
-        "train-vae" => vec![
-            "train-vae",
-            "--root",
-            root,
-            "--steps",
-            "4",
-            "--batch",
-            "4",
-            "--channels",
-            "4,8",
-            "--latent",
-            "4",
-            "--pool",
-            "2",
-            "--checkpoint-every",
-            "2",
-            "--val-fraction",
-            "0.5",
-        ],
+        "train-vae" => [&["train-vae", "--root", root][..], TINY_VAE].concat(),
         "embed" => vec!["embed", "--root", root],
         "retrieve" => vec![
             "retrieve",
@@ -591,26 +592,7 @@ fn s3_root_ingests_queries_and_resumes() {
     // land beside them, one per flow row.
     let train: serde_json::Value = serde_json::from_str(&ok(flowret_s3(
         port,
-        &[
-            "train-vae",
-            "--root",
-            root,
-            "--steps",
-            "6",
-            "--batch",
-            "4",
-            "--channels",
-            "4,8",
-            "--latent",
-            "4",
-            "--pool",
-            "2",
-            "--checkpoint-every",
-            "2",
-            "--val-fraction",
-            "0.5",
-            "--json",
-        ],
+        &[&["train-vae", "--root", root, "--json"][..], TINY_VAE].concat(),
     )))
     .unwrap();
     assert_eq!(train["run"]["units_run"], 1, "{train}");
