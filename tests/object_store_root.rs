@@ -226,6 +226,19 @@ fn stage_args(root: &str, data: &str, tgt: &str, step: &str) -> Vec<String> {
     args
 }
 
+/// `flowret status --json`'s entry for `stage` on the bucket root `root`.
+fn stage_status(port: u16, root: &str, stage: &str) -> serde_json::Value {
+    let status: serde_json::Value =
+        serde_json::from_str(&ok(flowret_s3(port, &["status", "--root", root, "--json"]))).unwrap();
+    status["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["stage"] == stage)
+        .cloned()
+        .unwrap_or_else(|| panic!("no {stage} in {status}"))
+}
+
 /// Runs one sharded stage as four workers that know only `JOB_COMPLETION_INDEX`/`COUNT`, a
 /// twin of worker 1 beside them, worker 2 SIGKILLed once its first unit is recorded and then
 /// restarted; checks that every unit has one record, done, naming outputs that exist.
@@ -266,18 +279,8 @@ fn four_workers_kill_and_twin(
     }
     let twin = finish(twin, &format!("{stage} twin of worker 1"));
     // While the killed worker is down, `status` names its index as started, not finished.
-    let status: serde_json::Value = serde_json::from_str(&ok(flowret_s3(
-        port,
-        &["status", "--root", &args[2], "--json"],
-    )))
-    .unwrap();
-    let workers = status["stages"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|s| s["stage"] == stage)
-        .map(|s| s["workers"][0].clone())
-        .unwrap();
+    let status = stage_status(port, &args[2], stage);
+    let workers = &status["workers"][0];
     assert_eq!(workers["count"], 4, "{status}");
     assert_eq!(workers["running"], serde_json::json!([2]), "{status}");
     assert_eq!(workers["not_started"], serde_json::json!([]), "{status}");
@@ -337,24 +340,13 @@ fn four_workers_kill_and_twin(
         }
     }
     // After the restart every index has finished.
-    let status: serde_json::Value = serde_json::from_str(&ok(flowret_s3(
-        port,
-        &["status", "--root", &args[2], "--json"],
-    )))
-    .unwrap();
-    let stage_status = status["stages"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|s| s["stage"] == stage)
-        .cloned()
-        .unwrap();
+    let status = stage_status(port, &args[2], stage);
     assert_eq!(
-        stage_status["workers"][0]["finished"],
+        status["workers"][0]["finished"],
         serde_json::json!([0, 1, 2, 3]),
         "{status}"
     );
-    assert_eq!(stage_status["pending"], 0, "{status}");
+    assert_eq!(status["pending"], 0, "{status}");
 }
 
 /// A table's rows as CSV, ordered by every column but the model: one root's rows against
