@@ -323,3 +323,25 @@ fn array_record_datasets_are_refused_clearly() {
         "{stderr}"
     );
 }
+
+#[test]
+fn a_missing_metadata_file_is_named_once_with_its_cause_once() {
+    let tmp = tempfile::tempdir().unwrap();
+    let src = tmp.path().join("empty/1.0.0");
+    std::fs::create_dir_all(&src).unwrap();
+    let root = tmp.path().join("root");
+    let out = run(&[
+        "ingest",
+        "--root",
+        root.to_str().unwrap(),
+        "--dataset",
+        "d",
+        "--format",
+        "rlds",
+        src.to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("dataset_info.json"), "{stderr}");
+    assert_eq!(stderr.matches("os error 2").count(), 1, "{stderr}");
+}
