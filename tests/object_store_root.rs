@@ -160,31 +160,23 @@ const TINY_VAE: &[&str] = &[
 
 /// The arguments of one step of the pipeline, the same for every worker and root.
 fn stage_args(root: &str, data: &str, tgt: &str, step: &str) -> Vec<String> {
+    let ingest = |dataset, source| {
+        vec![
+            "ingest",
+            "--root",
+            root,
+            "--dataset",
+            dataset,
+            "--format",
+            "rlds",
+            "--mapping",
+            "droid",
+            source,
+        ]
+    };
     let args: Vec<&str> = match step {
-        "ingest" => vec![
-            "ingest",
-            "--root",
-            root,
-            "--dataset",
-            "ds",
-            "--format",
-            "rlds",
-            "--mapping",
-            "droid",
-            data,
-        ],
-        "ingest-target" => vec![
-            "ingest",
-            "--root",
-            root,
-            "--dataset",
-            "tgt",
-            "--format",
-            "rlds",
-            "--mapping",
-            "droid",
-            tgt,
-        ],
+        "ingest" => ingest("ds", data),
+        "ingest-target" => ingest("tgt", tgt),
         "flow" => vec!["flow", "--root", root, "--size", "64", "--k", "2"],
         "train-vae" => [&["train-vae", "--root", root][..], TINY_VAE].concat(),
         "embed" => vec!["embed", "--root", root],

@@ -16,7 +16,7 @@ use arrow::record_batch::RecordBatch;
 use parquet::file::properties::WriterProperties;
 use serde::Serialize;
 
-use super::BenchError;
+use super::{failed, BenchError};
 use crate::flow::pool::pool_fields;
 use crate::stages::flow::META_FLOW;
 use crate::store::parquet::{
@@ -110,10 +110,6 @@ struct DatasetFlows {
     width: usize,
     height: usize,
     frames: u64,
-}
-
-fn failed(m: impl Into<String>) -> BenchError {
-    BenchError::Failed(m.into())
 }
 
 fn read_dataset(root: &Root, dataset: &str) -> Result<DatasetFlows, BenchError> {

@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
-use super::BenchError;
+use super::{io, BenchError};
 use crate::sources::synth::{self, SynthOptions};
 
 /// Options of the ingest benchmark.
@@ -50,11 +50,6 @@ pub struct IngestBenchReport {
 const MIB: f64 = (1u64 << 20) as f64;
 /// How often the ingest process's peak memory is sampled.
 const RSS_POLL: Duration = Duration::from_millis(20);
-
-fn io(what: impl Into<String>) -> impl FnOnce(std::io::Error) -> BenchError {
-    let what = what.into();
-    move |source| BenchError::Io { what, source }
-}
 
 fn shard_paths(dir: &Path) -> Vec<PathBuf> {
     let mut v: Vec<PathBuf> = std::fs::read_dir(dir)

@@ -17,7 +17,7 @@ use arrow::array::{Float32Array, RecordBatch, UInt32Array};
 use arrow::datatypes::{DataType, Field, Schema};
 use serde::Serialize;
 
-use super::BenchError;
+use super::{failed, BenchError};
 use crate::retrieval::kernel::{self, Isa, TargetSet};
 use crate::retrieval::vectors;
 use crate::store::parquet::write_local_file;
@@ -66,10 +66,6 @@ pub struct KnnBenchRow {
     /// flowret pairs/s over the peer's.
     pub ratio: Option<f64>,
     pub max_relative_difference: Option<f64>,
-}
-
-fn failed(e: impl std::fmt::Display) -> BenchError {
-    BenchError::Failed(e.to_string())
 }
 
 fn run_peer(python: &str, script: &Path, args: &[String]) -> Result<serde_json::Value, BenchError> {

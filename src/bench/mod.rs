@@ -45,6 +45,17 @@ fn dir_bytes(dir: &std::path::Path) -> u64 {
         .sum()
 }
 
+/// Maps an I/O error to a [`BenchError`] saying what was being done.
+fn io(what: impl Into<String>) -> impl FnOnce(std::io::Error) -> BenchError {
+    let what = what.into();
+    move |source| BenchError::Io { what, source }
+}
+
+/// A benchmark failure with its message.
+fn failed(e: impl std::fmt::Display) -> BenchError {
+    BenchError::Failed(e.to_string())
+}
+
 /// Errors of a benchmark.
 #[derive(Debug, thiserror::Error)]
 pub enum BenchError {

@@ -14,7 +14,7 @@ use std::time::Instant;
 
 use serde::Serialize;
 
-use super::BenchError;
+use super::{io, BenchError};
 
 /// Mean frames of a peg-world prior episode (measured: 102,673 frames over 3,000 demos, and
 /// 14,066 over 410 at full scale), used to size the demo counts for a frame budget.
@@ -112,11 +112,6 @@ pub struct PipelineBenchReport {
     pub all_hold: bool,
     /// What grows with N and is held in memory, by design.
     pub held_in_memory: Vec<String>,
-}
-
-fn io(what: impl Into<String>) -> impl FnOnce(std::io::Error) -> BenchError {
-    let what = what.into();
-    move |source| BenchError::Io { what, source }
 }
 
 /// What the kernel accounted to one finished child.

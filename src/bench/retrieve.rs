@@ -20,7 +20,7 @@ use arrow::datatypes::{DataType, Field, Schema};
 use serde::Serialize;
 
 use super::knn::{self, KnnBenchOptions};
-use super::BenchError;
+use super::{failed, BenchError};
 use crate::retrieval::kernel::{self, TargetSet};
 use crate::retrieval::vectors;
 use crate::schema;
@@ -67,10 +67,6 @@ pub struct RetrieveBenchReport {
     /// it: the two sides of one pair run seconds apart, so a machine whose speed drifts over
     /// the benchmark (where the two bests may come from different spells) moves both alike.
     pub paired_overhead_median: f64,
-}
-
-fn failed(e: impl std::fmt::Display) -> BenchError {
-    BenchError::Failed(e.to_string())
 }
 
 fn strings(v: impl Iterator<Item = String>) -> ArrayRef {

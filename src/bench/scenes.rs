@@ -15,7 +15,7 @@ use std::process::Command;
 
 use serde::Serialize;
 
-use super::BenchError;
+use super::{io, BenchError};
 use crate::sim::look::Scene;
 
 /// Phases after the grasp: where the useful and the adversarial demos move differently.
@@ -62,10 +62,6 @@ pub struct ScenesBenchReport {
     pub useful: usize,
     pub adversarial: usize,
     pub rows: Vec<SceneRow>,
-}
-
-fn io(what: String) -> impl FnOnce(std::io::Error) -> BenchError {
-    move |source| BenchError::Io { what, source }
 }
 
 /// Runs `flowret args...`; its standard output, or an error with its standard error.

@@ -455,11 +455,12 @@ fn worker_progress(root: &Root, stage: &str) -> Result<Vec<WorkerProgress>, JobE
         .map(|o| o.rel)
         .filter(|r| r.ends_with(".json"))
         .collect();
+    let prefix = format!("{dir}/");
     let mut by_scope: std::collections::BTreeMap<String, Vec<WorkerMarker>> = Default::default();
     for (rel, bytes) in rels.iter().zip(root.read_many(&rels)?) {
         let (Some(bytes), Some(scope)) = (
             bytes,
-            rel.strip_prefix(&format!("{dir}/"))
+            rel.strip_prefix(&prefix)
                 .and_then(|r| r.rsplit_once('/'))
                 .map(|(scope, _)| scope.to_string()),
         ) else {

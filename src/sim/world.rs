@@ -185,11 +185,12 @@ impl World {
         let (ca, sa) = (s.nut_angle.cos(), s.nut_angle.sin());
         let finger_gap = if s.closed { 0.02 } else { 0.05 };
         let look = &self.look;
+        let fixed_camera = look.camera == Camera::IDENTITY;
         for py in 0..h {
             for px in 0..w {
                 let (x, y) = look.camera.table_point(px, py, w, h);
                 // The table's texture moves with the table when the camera does.
-                let mut c = if look.camera == Camera::IDENTITY {
+                let mut c = if fixed_camera {
                     look.table_colour(px, py)
                 } else {
                     look.table_colour(
