@@ -21,14 +21,18 @@ CREATE VIEW target_frames AS SELECT * FROM proprio WHERE dataset = {{target}};
 CREATE VIEW prior_frames AS SELECT * FROM proprio WHERE dataset IN ({{priors}});
 
 -- Score every prior frame once (a table: the cut, the threshold and the ranking all read it;
--- its keys dictionary-encoded, as in retrieve_flow.sql).
-CREATE TABLE scored AS
-SELECT arrow_cast(dataset, 'Dictionary(Int32, Utf8)') AS dataset,
-       arrow_cast(split, 'Dictionary(Int32, Utf8)') AS split,
-       arrow_cast(episode_id, 'Dictionary(Int32, Utf8)') AS episode_id, step, k_effective,
-       nearest_l2_match(z, (SELECT array_agg(z ORDER BY dataset, split, episode_id, step)
-                            FROM target_frames)) AS m
-FROM prior_frames;
+-- written to the run's scratch folder with its keys dictionary-encoded, as in
+-- retrieve_flow.sql).
+COPY (
+  SELECT arrow_cast(dataset, 'Dictionary(Int32, Utf8)') AS dataset,
+         arrow_cast(split, 'Dictionary(Int32, Utf8)') AS split,
+         arrow_cast(episode_id, 'Dictionary(Int32, Utf8)') AS episode_id, step, k_effective,
+         nearest_l2_match(z, (SELECT array_agg(z ORDER BY dataset, split, episode_id, step)
+                              FROM target_frames)) AS m
+  FROM prior_frames
+) TO 'scratch://run/scored/' STORED AS PARQUET
+OPTIONS ('format.max_row_group_size' '65536');
+CREATE EXTERNAL TABLE scored STORED AS PARQUET LOCATION 'scratch://run/scored/';
 
 -- The joins below are written with the small table first, the side DataFusion builds its hash
 -- table from (the target keys, the episodes), so the ranked rows stream past it in order; the

@@ -51,6 +51,16 @@ const _: () =
 /// keeps a much larger sort on DataFusion's own path.
 pub const SORT_IN_PLACE_BYTES: usize = 256 << 20;
 
+/// The object store URL of a run's scratch folder: a local temporary directory, made for each
+/// run and removed after it, where the SQL puts tables too large to hold in memory (the
+/// built-in files write their one table of a row per prior frame there).
+pub const SCRATCH_URL: &str = "scratch://run/";
+/// Row groups of the manifest, in pieces of the writer's grid (65,536 rows): the writer holds
+/// one row group's encoded columns, so a manifest of any length is written in bounded memory
+/// (measured on `flowret bench pipeline` at 10^6 prior frames: 18 MB of the retrieval's peak
+/// heap for a 285,000-row manifest written as one row group).
+pub const MANIFEST_ROW_GROUP_PIECES: usize = 2;
+
 /// Batches of the last statement that the query may produce ahead of the manifest's encoding:
 /// enough that neither side waits on the other's step, each batch held until written.
 const LAST_STATEMENT_BATCHES_AHEAD: usize = 2;
@@ -528,6 +538,20 @@ impl RetrieveStage {
             .build()
             .map_err(|e| e.to_string())?;
         crate::retrieval::udf::register_with_pool(ctx, Some(Arc::new(pool)));
+        // Dropped (and the folder removed) when the query returns, whatever its outcome.
+        let scratch = tempfile::Builder::new()
+            .prefix("flowret-retrieve-")
+            .tempdir()
+            .map_err(|e| {
+                format!(
+                    "a scratch folder under {}: {e}",
+                    std::env::temp_dir().display()
+                )
+            })?;
+        let scratch_store = object_store::local::LocalFileSystem::new_with_prefix(scratch.path())
+            .map_err(|e| format!("{}: {e}", scratch.path().display()))?;
+        let scratch_url = url::Url::parse(SCRATCH_URL).map_err(|e| e.to_string())?;
+        ctx.register_object_store(&scratch_url, Arc::new(scratch_store));
         for setting in [
             format!("datafusion.execution.target_partitions = {threads}"),
             format!("datafusion.execution.batch_size = {RETRIEVE_BATCH_ROWS}"),
@@ -810,13 +834,13 @@ impl Stage for RetrieveStage {
         .into_builder()
         .set_compression(crate::store::parquet::zstd(MANIFEST_ZSTD_LEVEL))
         .build();
-        // The manifest is one row group, encoded as the query's rows come (its staged file is
+        // The manifest's row groups are encoded as the query's rows come (its staged file is
         // dropped, and nothing written, if the query or a row fails).
         let mut writer = TableWriter::create_with(&self.root, &rel, &schema, props)
             .map_err(|e| e.to_string())?;
         // The summary's counts are taken as the rows pass: the manifest is not held.
         let mut tally = ManifestTally::default();
-        let mut group = writer.row_group();
+        let mut group = writer.row_groups_of(MANIFEST_ROW_GROUP_PIECES);
         let mut first_row = 0;
         let (n_prior, statement_seconds) =
             crate::store::runtime().block_on(self.query(&session, |batch| {

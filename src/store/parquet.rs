@@ -399,7 +399,18 @@ impl TableWriter {
             open: Vec::new(),
             open_rows: 0,
             rows: 0,
+            max_rows: None,
         }
+    }
+
+    /// As [`TableWriter::row_group`], but a row group is closed, and the next one begun, each
+    /// time it holds `pieces` pieces of [`ROW_GROUP_PIECE_ROWS`] rows: a stream of any length
+    /// is written with a row group's encoded columns, not the whole file's, in memory. The
+    /// cuts fall on the same grid, so the bytes still depend on the rows alone.
+    pub fn row_groups_of(&mut self, pieces: usize) -> RowGroupWriter<'_> {
+        let mut group = self.row_group();
+        group.max_rows = Some(pieces.max(1) * ROW_GROUP_PIECE_ROWS);
+        group
     }
 
     fn error(&self, source: ParquetError) -> WriteError {
@@ -468,8 +479,10 @@ pub struct RowGroupWriter<'a> {
     /// Slices of the piece being gathered across the caller's batch boundaries, and their rows.
     open: Vec<RecordBatch>,
     open_rows: usize,
-    /// Rows taken so far.
+    /// Rows written to the open row group.
     rows: usize,
+    /// Rows after which the open row group is closed ([`TableWriter::row_groups_of`]).
+    max_rows: Option<usize>,
 }
 
 impl RowGroupWriter<'_> {
@@ -531,6 +544,12 @@ impl RowGroupWriter<'_> {
         self.writers = Some(writers);
         written.map_err(|e| self.table.error(e))?;
         self.rows += piece.num_rows();
+        if self.max_rows.is_some_and(|max| self.rows >= max) {
+            if let Some(writers) = self.writers.take() {
+                self.table.close_row_group(writers, self.rows)?;
+            }
+            self.rows = 0;
+        }
         Ok(())
     }
 }
@@ -718,6 +737,45 @@ mod tests {
         write_batches(&mut w, &[small.slice(0, 10), small.slice(10, 4990)]);
         w.commit().unwrap();
         assert!(root.read("one.parquet").unwrap() == root.read("pieces.parquet").unwrap());
+    }
+
+    #[test]
+    fn row_groups_of_closes_a_group_every_n_pieces_and_keeps_the_bytes_of_the_rows_alone() {
+        use parquet::file::reader::{FileReader, SerializedFileReader};
+        let rows = 5 * ROW_GROUP_PIECE_ROWS + 321;
+        let schema = Arc::new(Schema::new(vec![Field::new(
+            "step",
+            DataType::UInt32,
+            false,
+        )]));
+        let all = RecordBatch::try_new(
+            schema.clone(),
+            vec![Arc::new(UInt32Array::from_iter_values(0..rows as u32))],
+        )
+        .unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let root = Root::open(&dir.path().display().to_string()).unwrap();
+        let write = |name: &str, cuts: &[usize]| {
+            let mut w = TableWriter::create(&root, name, &schema).unwrap();
+            let mut group = w.row_groups_of(2);
+            let mut at = 0;
+            for &end in cuts.iter().chain([rows].iter()) {
+                group.push(&all.slice(at, end - at)).unwrap();
+                at = end;
+            }
+            group.finish().unwrap();
+            assert_eq!(w.commit().unwrap().0, rows as u64);
+            root.read(name).unwrap().unwrap()
+        };
+        let whole = write("whole.parquet", &[]);
+        let cut = write("cut.parquet", &[7, 2 * ROW_GROUP_PIECE_ROWS + 1, rows - 3]);
+        assert!(cut[..] == whole[..], "the batches' cuts change the bytes");
+        let reader = SerializedFileReader::new(whole).unwrap();
+        let groups: Vec<i64> = (0..reader.num_row_groups())
+            .map(|i| reader.metadata().row_group(i).num_rows())
+            .collect();
+        let two = 2 * ROW_GROUP_PIECE_ROWS as i64;
+        assert_eq!(groups, vec![two, two, ROW_GROUP_PIECE_ROWS as i64 + 321]);
     }
 
     #[test]
