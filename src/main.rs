@@ -6,6 +6,7 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use flowret::app;
+use flowret::bench::PeerScript;
 use flowret::job::OnError;
 use flowret::sql::OutputFormat;
 use flowret::stages::ingest::SourceFormat;
@@ -328,9 +329,9 @@ struct RandomVectorArgs {
     /// Where random data is written (reused across runs).
     #[arg(long, default_value = "target/bench/knn")]
     data: PathBuf,
-    /// The peer script (FAISS), which also draws the random data.
-    #[arg(long, default_value = "../shared/peers/faiss_min_l2.py")]
-    peer: PathBuf,
+    /// The peer script (FAISS), which also draws the random data [default: scripts/peers/faiss_knn.py, compiled in].
+    #[arg(long)]
+    peer: Option<PathBuf>,
     /// Python with faiss-cpu, numpy and pyarrow for the peer.
     #[arg(long, env = "FLOWRET_PYTHON", default_value = "python3")]
     python: String,
@@ -413,9 +414,9 @@ enum Bench {
         /// Python with numpy, pyarrow and opencv-python-headless for the baseline.
         #[arg(long, env = "FLOWRET_PYTHON", default_value = "python3")]
         python: String,
-        /// The baseline's script.
-        #[arg(long, default_value = "scripts/peers/flow_pca_baseline.py")]
-        peer: PathBuf,
+        /// The baseline's script [default: scripts/peers/flow_pca_baseline.py, compiled in].
+        #[arg(long)]
+        peer: Option<PathBuf>,
         #[arg(long)]
         json: bool,
     },
@@ -481,9 +482,9 @@ enum Bench {
         /// Sizes (WxH), comma-separated.
         #[arg(long, default_value = "128x128,256x256")]
         sizes: String,
-        /// The peer script (OpenCV DIS).
-        #[arg(long, default_value = "../shared/peers/opencv_dis.py")]
-        peer: PathBuf,
+        /// The peer script (OpenCV DIS) [default: scripts/peers/dis_flow_eval.py, compiled in].
+        #[arg(long)]
+        peer: Option<PathBuf>,
         /// Python with opencv-python-headless for the peer.
         #[arg(long, env = "FLOWRET_PYTHON", default_value = "python3")]
         python: String,
@@ -558,9 +559,9 @@ enum Bench {
         /// Thread counts, comma-separated.
         #[arg(long, default_value = "1,2", value_delimiter = ',')]
         threads: Vec<usize>,
-        /// The peer script (JAX/Flax).
-        #[arg(long, default_value = "../shared/peers/jax_vae.py")]
-        peer: PathBuf,
+        /// The peer script (JAX/Flax) [default: scripts/peers/flax_vae.py, compiled in].
+        #[arg(long)]
+        peer: Option<PathBuf>,
         /// Python with jax, flax and optax for the peer.
         #[arg(long, env = "FLOWRET_PYTHON", default_value = "python3")]
         python: String,
@@ -570,6 +571,27 @@ enum Bench {
         #[arg(long)]
         json: bool,
     },
+}
+
+/// The peer script to run: the user's `--peer`, else flowret's compiled-in copy.
+fn peer_script(given: Option<PathBuf>, shipped: PeerScript) -> anyhow::Result<PathBuf> {
+    match given {
+        Some(path) => Ok(path),
+        None => Ok(shipped.path().map_err(app::AppError::from)?),
+    }
+}
+
+/// `(python, script)` of a bench's peer, `None` with `--no-peer`.
+fn peer_pair(
+    no_peer: bool,
+    python: String,
+    given: Option<PathBuf>,
+    shipped: PeerScript,
+) -> anyhow::Result<Option<(String, PathBuf)>> {
+    if no_peer {
+        return Ok(None);
+    }
+    Ok(Some((python, peer_script(given, shipped)?)))
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
@@ -933,7 +955,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 seed,
                 threads,
                 python,
-                peer,
+                peer: peer_script(peer, PeerScript::FlowPcaBaseline)?,
             };
             let report = flowret::bench::scenes::run(&exe, &o).map_err(app::AppError::from)?;
             if json {
@@ -998,7 +1020,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     .split(',')
                     .map(app::parse_size)
                     .collect::<Result<_, _>>()?,
-                peer: (!no_peer).then_some((python, peer)),
+                peer: peer_pair(no_peer, python, peer, PeerScript::DisFlowEval)?,
                 repeat,
             };
             let report = flowret::bench::flow::run(&o).map_err(app::AppError::from)?;
@@ -1027,7 +1049,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 threads,
                 repeat,
                 out,
-                peer: (!no_peer).then_some((r.python, r.peer)),
+                peer: peer_pair(no_peer, r.python, r.peer, PeerScript::FaissKnn)?,
             };
             let rows = flowret::bench::knn::run(&o).map_err(app::AppError::from)?;
             if table {
@@ -1054,7 +1076,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     threads: vec![],
                     repeat,
                     out: None,
-                    peer: Some((r.python, r.peer)),
+                    peer: peer_pair(false, r.python, r.peer, PeerScript::FaissKnn)?,
                 },
                 root_dir: root,
                 delta,
@@ -1087,7 +1109,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 batch,
                 steps,
                 threads,
-                peer: (!no_peer).then_some((python, peer)),
+                peer: peer_pair(no_peer, python, peer, PeerScript::FlaxVae)?,
             };
             let report = flowret::bench::vae::run(&o).map_err(app::AppError::from)?;
             if json {

@@ -90,7 +90,7 @@ fn flow_pair_writes_flo_and_png() {
     assert_eq!(image::open(&png).unwrap().width(), 50);
 }
 
-/// OpenCV 5.1 DIS `medium`'s mean EPE on the fixtures (`opencv_dis.py --preset medium`, the
+/// OpenCV 5.1 DIS `medium`'s mean EPE on the fixtures (`scripts/peers/dis_flow_eval.py --preset medium`, the
 /// issue's and the README's figures): FlyingChairs at full size, FlyingChairs at 128x96,
 /// mmflow.
 const OPENCV_MEDIUM_EPE: [(&str, Option<&str>, f64); 3] = [

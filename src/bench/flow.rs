@@ -1,5 +1,5 @@
 //! `flowret bench flow`: accuracy and speed of flowret's DIS presets beside OpenCV's DIS presets
-//! (the peer script `opencv_dis.py`), on the same ground-truth pairs resized to the same sizes,
+//! (the peer script `scripts/peers/dis_flow_eval.py`), on the same ground-truth pairs resized to the same sizes,
 //! in the same run. Speed is timed on the estimator alone on both sides, on one thread and on
 //! two: two peer processes side by side (the peer script pins OpenCV to one thread), and two
 //! flowret workers side by side the same way, each timing every pair itself, their rates

@@ -1,5 +1,5 @@
 //! `flowret bench knn`: the retrieval kernel (each prior vector's distance to its nearest
-//! target) beside FAISS's exact `IndexFlatL2` search (`../shared/peers/faiss_min_l2.py`) on the
+//! target) beside FAISS's exact `IndexFlatL2` search (`scripts/peers/faiss_knn.py`) on the
 //! very same vectors, read from the same Parquet files.
 //!
 //! Without `--prior`/`--target`, the peer draws its random data (NumPy's generator, `--seed`)

@@ -1,5 +1,5 @@
 //! `flowret bench vae`: training samples/s and encoding frames/s of the motion VAE on one and
-//! two threads, beside the JAX/Flax peer (`../shared/peers/jax_vae.py`, the same network) run
+//! two threads, beside the JAX/Flax peer (`scripts/peers/flax_vae.py`, the same network) run
 //! in the same process tree, at each flow size.
 //!
 //! Both sides train on the same kind of batch (Gaussian fields with standard deviation 3 px,

@@ -1,6 +1,6 @@
 //! The motion VAE: flow field -> `(mu, log_std)` -> reparameterised sample -> flow field.
 //!
-//! The `small` architecture is the one of `../shared/peers/jax_vae.py` (so the benchmark runs
+//! The `small` architecture is the one of `scripts/peers/flax_vae.py` (so the benchmark runs
 //! the same network in both frameworks): four stride-2 3x3 convolutions with ReLU, a dense
 //! layer to `2 x latent`; a dense layer back to the bottleneck grid, three (nearest 2x
 //! upsample, 3x3 conv, ReLU) blocks, and a last upsample + 3x3 conv to the two flow channels.
