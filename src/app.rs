@@ -9,8 +9,8 @@ use serde::Serialize;
 use crate::job::{self, OnError, RunOptions, RunSummary, ShardSpec, StageStatus};
 use crate::sources::hdf5::Hdf5Layout;
 use crate::sql::{self, OutputFormat};
+use crate::stages::ingest::hdf5::Hdf5Ingest;
 use crate::stages::ingest::{RldsIngest, SourceFormat};
-use crate::stages::ingest_hdf5::Hdf5Ingest;
 use crate::store::Root;
 
 /// Errors of a command, with the context the user needs.
@@ -41,8 +41,6 @@ pub enum AppError {
     Synth(#[from] crate::sources::synth::SynthError),
     #[error(transparent)]
     Scenario(#[from] crate::sim::scenario::ScenarioError),
-    #[error(transparent)]
-    Pipeline(#[from] crate::pipeline::PipelineError),
     #[error(transparent)]
     Flow(#[from] crate::flow::eval::EvalError),
     #[error(transparent)]
@@ -202,7 +200,7 @@ pub struct FlowArgs {
 
 /// Runs the flow stage.
 pub fn flow(args: &FlowArgs) -> Result<RunSummary, AppError> {
-    let root = Root::open(&args.root)?.with_fsync(args.fsync);
+    let root = Root::open_existing(&args.root)?.with_fsync(args.fsync);
     let opts = run_options(
         args.shard.as_deref(),
         args.on_error,
@@ -266,7 +264,7 @@ pub fn train_vae(
     job: &JobSettings,
 ) -> Result<TrainReport, AppError> {
     use crate::stages::train_vae::{trained_model, TrainVaeStage};
-    let root = Root::open(root)?.with_fsync(job.fsync);
+    let root = Root::open_existing(root)?.with_fsync(job.fsync);
     let stage = TrainVaeStage::new(&root, options, job.progress)?;
     let run = job::run(&root, &stage, &job.run_options()?)?;
     let run_id = stage.run_id().to_string();
@@ -339,7 +337,7 @@ pub fn train_policy(
     job: &JobSettings,
 ) -> Result<PolicyReport, AppError> {
     use crate::stages::train_policy::{load_policy, prepare};
-    let root = Root::open(root)?.with_fsync(job.fsync);
+    let root = Root::open_existing(root)?.with_fsync(job.fsync);
     let name = options.policy_name().to_string();
     let run_opts = job.run_options()?;
     let (stage, samples) = prepare(&root, options, &run_opts)?;
@@ -364,7 +362,7 @@ pub fn policy_samples(
     options: &crate::stages::train_policy::TrainPolicyOptions,
     job: &JobSettings,
 ) -> Result<RunSummary, AppError> {
-    let root = Root::open(root)?.with_fsync(job.fsync);
+    let root = Root::open_existing(root)?.with_fsync(job.fsync);
     Ok(crate::stages::train_policy::prepare_samples(
         &root,
         options,
@@ -396,7 +394,10 @@ pub fn format_policy(r: &PolicyReport) -> String {
 
 /// Writes the retrieval report of `runs` (every run when empty); returns the page's path.
 pub fn report(root: &str, runs: &[String]) -> Result<String, AppError> {
-    Ok(crate::report::write_report(&Root::open(root)?, runs)?)
+    Ok(crate::report::write_report(
+        &Root::open_existing(root)?,
+        runs,
+    )?)
 }
 
 /// Evaluates a trained policy in closed loop.
@@ -404,7 +405,7 @@ pub fn eval_policy(
     root: &str,
     options: &crate::stages::eval_policy::EvalOptions,
 ) -> Result<crate::stages::eval_policy::EvalReport, AppError> {
-    let root = Root::open(root)?;
+    let root = Root::open_existing(root)?;
     Ok(crate::stages::eval_policy::evaluate(&root, options)?)
 }
 
@@ -434,7 +435,7 @@ pub fn embed(
     datasets: &[String],
     job: &JobSettings,
 ) -> Result<RunSummary, AppError> {
-    let root = Root::open(root)?.with_fsync(job.fsync);
+    let root = Root::open_existing(root)?.with_fsync(job.fsync);
     let stage = crate::stages::embed::EmbedStage::new(&root, model, kind, datasets)?;
     Ok(job::run(&root, &stage, &job.run_options()?)?)
 }
@@ -453,7 +454,7 @@ pub fn retrieve(
     job: &JobSettings,
 ) -> Result<RetrieveReport, AppError> {
     use crate::stages::retrieve::{summary_path, RetrieveStage};
-    let root = Root::open(root)?.with_fsync(job.fsync);
+    let root = Root::open_existing(root)?.with_fsync(job.fsync);
     let stage = RetrieveStage::new(&root, options)?;
     let run = job::run(&root, &stage, &job.run_options()?)?;
     let summary = root
@@ -467,7 +468,7 @@ pub fn retrieve_sql(
     root: &str,
     options: &crate::stages::retrieve::RetrieveOptions,
 ) -> Result<String, AppError> {
-    let root = Root::open(root)?;
+    let root = Root::open_existing(root)?;
     Ok(crate::stages::retrieve::RetrieveStage::new(&root, options)?
         .sql()
         .to_string())
@@ -508,7 +509,7 @@ pub fn gc(
     keep: &[String],
     dry_run: bool,
 ) -> Result<crate::stages::embed::GcSummary, AppError> {
-    let root = Root::open(root)?;
+    let root = Root::open_existing(root)?;
     Ok(crate::stages::embed::gc(&root, keep, dry_run)?)
 }
 
@@ -522,7 +523,7 @@ pub fn flow_vis(
     step: u32,
     out: &std::path::Path,
 ) -> Result<(u32, u32), AppError> {
-    let root = Root::open(root)?;
+    let root = Root::open_existing(root)?;
     let vis_err = AppError::FlowVis;
     let (ctx, _) = sql::open_session(&root)?;
     let p = crate::report::frame_panels(&ctx, dataset, episode_id, step)?;
@@ -562,7 +563,7 @@ pub fn sql(
     query: &str,
     format: OutputFormat,
 ) -> Result<(String, Vec<String>), AppError> {
-    let (ctx, warnings) = sql::open_session(&Root::open(root)?)?;
+    let (ctx, warnings) = sql::open_session(&Root::open_existing(root)?)?;
     let batches = crate::store::runtime().block_on(sql::query(&ctx, query))?;
     Ok((sql::format(&batches, format)?, warnings))
 }
@@ -575,7 +576,7 @@ pub fn sql_to_file(
     format: OutputFormat,
     out: &std::path::Path,
 ) -> Result<(u64, Vec<String>), AppError> {
-    let (ctx, warnings) = sql::open_session(&Root::open(root)?)?;
+    let (ctx, warnings) = sql::open_session(&Root::open_existing(root)?)?;
     let (batches, schema) = crate::store::runtime().block_on(async {
         let df = ctx.sql(query).await.map_err(sql::SqlError::from)?;
         let schema: arrow::datatypes::SchemaRef = Arc::new(df.schema().as_arrow().clone());
@@ -601,7 +602,7 @@ pub fn sql_to_file(
 pub fn sql_prompt(root: &str, format: OutputFormat) -> Result<(), AppError> {
     use rustyline::error::ReadlineError;
     let rt = crate::store::runtime();
-    let (ctx, warnings) = sql::open_session(&Root::open(root)?)?;
+    let (ctx, warnings) = sql::open_session(&Root::open_existing(root)?)?;
     for w in warnings {
         eprintln!("warning: {w}");
     }
@@ -659,7 +660,7 @@ pub fn sql_prompt(root: &str, format: OutputFormat) -> Result<(), AppError> {
 
 /// Per-stage unit and row counts of the root.
 pub fn status(root: &str) -> Result<Vec<StageStatus>, AppError> {
-    let root = Root::open(root)?;
+    let root = Root::open_existing(root)?;
     Ok(job::status(&root)?)
 }
 
@@ -740,49 +741,6 @@ FROM manifest m JOIN frames f ON f.dataset = m.dataset AND f.split = m.split \
 AND f.episode_id = m.episode_id AND f.step = m.step \
 WHERE m.role = 'retrieved' GROUP BY ROLLUP (m.run, f.\"steps/label_phase\") HAVING m.run IS NOT NULL \
 ORDER BY m.run, phase NULLS LAST";
-
-/// `flowret demo`: runs the demo pipeline (`pipelines/demo.toml`, or at the paper's scale
-/// `pipelines/square_like.toml`, both built in) against `root`, then shows through SQL what
-/// landed, by ground-truth role and task phase, prints the methods table and writes the
-/// report. Resumable like every job: a second run does no work.
-pub fn demo(root: &str, scale: Scale) -> Result<String, AppError> {
-    let (file, text) = match scale {
-        Scale::Small => ("pipelines/demo.toml", crate::pipeline::DEMO_PIPELINE),
-        Scale::Full => (
-            "pipelines/square_like.toml",
-            crate::pipeline::SQUARE_PIPELINE,
-        ),
-    };
-    let file = std::path::Path::new(file);
-    let pipeline = crate::pipeline::Pipeline::parse(text, file)?;
-    let mut out = crate::pipeline::run(&pipeline, file, Some(root))?;
-    // One session for every query below: each would otherwise list the root and read every
-    // file's footer again.
-    let (ctx, _) = sql::open_session(&Root::open(root)?)?;
-    for q in [
-        "SELECT dataset, \"steps/label_role\" AS role, count(DISTINCT episode_id) AS episodes, count(*) AS frames, min(episode_len) AS min_len, max(episode_len) AS max_len FROM frames GROUP BY 1, 2 ORDER BY 1, 2",
-        "SELECT \"steps/label_role\" AS role, \"steps/label_phase\" AS phase, count(*) AS frames FROM frames GROUP BY 1, 2 ORDER BY 1, 2",
-        "SELECT episode_id, step, state, action, image.format AS img, image.height AS h FROM frames WHERE dataset = 'peg_target' ORDER BY episode_id, step LIMIT 3",
-        "SELECT f.\"steps/label_role\" AS role, f.\"steps/label_phase\" AS phase, count(*) AS flows, round(avg(fl.mean_magnitude), 3) AS mean_px, round(avg(fl.max_magnitude), 2) AS max_px FROM frames f JOIN flows fl ON f.dataset = fl.dataset AND f.episode_id = fl.episode_id AND f.step = fl.step GROUP BY 1, 2 ORDER BY 1, 2",
-        "SELECT model, split, count(*) AS rows, max(step) AS last_step, round(min(mse_px2), 4) AS best_mse_px2, round(avg(CASE WHEN step >= (SELECT max(step) FROM vae_loss) - 20 THEN mse_px2 END), 4) AS final_mse_px2 FROM vae_loss GROUP BY 1, 2 ORDER BY 1, 2",
-        "SELECT model, dataset, count(*) AS embeddings, min(array_length(z)) AS dim FROM embeddings GROUP BY 1, 2 ORDER BY 1, 2",
-        DEMO_RETRIEVAL_SHARE_SQL,
-    ] {
-        out.push_str(&format!("\n> {q}\n"));
-        let batches = crate::store::runtime().block_on(sql::query(&ctx, q))?;
-        out.push_str(&sql::format(&batches, OutputFormat::Table)?);
-    }
-    out.push('\n');
-    out.push_str(&format_status(root, &status(root)?));
-    let results = policy_results(&ctx, &Root::open(root)?, &pipeline.eval_policy)?;
-    if !results.is_empty() {
-        out.push_str("\nClosed-loop success in peg world (the paper's Square Assembly table):\n");
-        out.push_str(&format_results(&results));
-    }
-    let report = crate::report::write_report(&Root::open(root)?, &[])?;
-    out.push_str(&format!("\nreport: {report}\n"));
-    Ok(out)
-}
 
 /// One row of the methods table: a policy, what it trained on and how it did.
 #[derive(Debug, Clone, serde::Serialize)]

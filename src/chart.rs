@@ -1,5 +1,6 @@
-//! Small PNG line charts (loss curves), drawn pixel by pixel with a built-in 3x5 font so no
-//! font file or plotting library is needed.
+//! Small PNG charts (loss curves, bars) and panel grids, drawn pixel by pixel with a built-in
+//! 3x5 font so no font file or plotting library is needed. A leaf: the stages that draw their
+//! loss curves and rollouts and the report use it alike.
 
 use image::{ImageBuffer, Rgb, RgbImage};
 
@@ -34,6 +35,14 @@ pub struct LossSeries {
 pub enum PlotError {
     #[error("cannot encode the chart as PNG: {0}")]
     Encode(#[from] image::ImageError),
+    #[error("panel {row}.{column} holds {bytes} bytes, not {width}x{height} RGB")]
+    PanelSize {
+        row: usize,
+        column: usize,
+        bytes: usize,
+        width: u32,
+        height: u32,
+    },
 }
 
 /// 3x5 glyphs, one row per entry, bit 2 = left column.
@@ -398,6 +407,38 @@ pub fn bars(chart: &BarChart) -> Result<Vec<u8>, PlotError> {
         fill(&mut img, lx as f64, 10.0, lx as f64 + 16.0, 20.0, color);
         text(&mut img, lx + 22, 9, name, INK);
         lx += 22 + text_width(name) + 24;
+    }
+    let mut out = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut out, image::ImageFormat::Png)?;
+    Ok(out.into_inner())
+}
+
+/// RGB panels of one size side by side (rows of panels stacked), as PNG bytes.
+pub fn panel_grid(rows: &[Vec<Vec<u8>>], w: u32, h: u32) -> Result<Vec<u8>, PlotError> {
+    const GAP: u32 = 4;
+    let cols = rows.iter().map(Vec::len).max().unwrap_or(1).max(1) as u32;
+    let n = rows.len().max(1) as u32;
+    let mut img = image::RgbImage::from_pixel(
+        cols * (w + GAP) - GAP,
+        n * (h + GAP) - GAP,
+        image::Rgb([255, 255, 255]),
+    );
+    for (r, row) in rows.iter().enumerate() {
+        for (c, p) in row.iter().enumerate() {
+            let panel = image::RgbImage::from_raw(w, h, p.clone()).ok_or(PlotError::PanelSize {
+                row: r,
+                column: c,
+                bytes: p.len(),
+                width: w,
+                height: h,
+            })?;
+            image::imageops::overlay(
+                &mut img,
+                &panel,
+                (c as u32 * (w + GAP)) as i64,
+                (r as u32 * (h + GAP)) as i64,
+            );
+        }
     }
     let mut out = std::io::Cursor::new(Vec::new());
     img.write_to(&mut out, image::ImageFormat::Png)?;

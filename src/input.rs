@@ -1,6 +1,6 @@
-//! Reading a VAE's training data: the `flows` table for the motion VAE, or the `frames`
-//! table's (picture, action) pairs for Behavior Retrieval's state-action VAE; the rows of a row
-//! group as model inputs, the train/validation split by episode, and a bounded,
+//! The training input layer, below the stages that train and embed: the `flows` table for the
+//! motion VAE, the `frames` table's (picture, action) pairs for Behavior Retrieval's
+//! state-action VAE, or a policy's prepared samples; the rows of a row group as model inputs, the train/validation split by episode, and a bounded,
 //! seed-deterministic training stream.
 //!
 //! The stream never holds the dataset in memory. Row groups are visited in a seeded random
@@ -68,9 +68,9 @@ pub enum InputSource {
     /// The picture of each file's camera ([`InputFile::camera`]) resized to `side x side` RGB
     /// in `[0, 1]`, with the `action` broadcast to `action_dim` further planes (raw values).
     ImageAction { side: usize, action_dim: usize },
-    /// A policy's prepared samples ([`crate::stages::policy_data`]): each row as the
+    /// A policy's prepared samples (the `policy-samples` stage's files): each row as the
     /// picture's values in `[0, 1]`, then the flow field, the action chunk and the state.
-    PolicySample(crate::stages::policy_data::SampleLayout),
+    PolicySample(SampleLayout),
 }
 
 impl InputSource {
@@ -423,7 +423,7 @@ pub fn flow_files(root: &Root, datasets: &[String]) -> Result<Vec<InputFile>, Va
         let size = builder
             .schema()
             .metadata()
-            .get(crate::stages::flow::META_FLOW)
+            .get(crate::schema::META_FLOW)
             .and_then(|m| {
                 let v: serde_json::Value = serde_json::from_str(m).ok()?;
                 // The stored grid (flows 1.1); a 1.0 file stores the field at its estimation
@@ -439,7 +439,7 @@ pub fn flow_files(root: &Root, datasets: &[String]) -> Result<Vec<InputFile>, Va
             VaeDataError::Bad(format!(
                 "{}: no flow configuration ({} metadata) in the footer",
                 f.display,
-                crate::stages::flow::META_FLOW
+                crate::schema::META_FLOW
             ))
         })?;
     }
@@ -826,6 +826,18 @@ pub(crate) fn string_column<'a>(
         )));
     }
     Ok(s)
+}
+
+/// The value layout of one policy-sample row as training reads it (the rows `policy-samples`
+/// writes; their schema and encoding are that stage's).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct SampleLayout {
+    pub image_side: usize,
+    pub flow_side: usize,
+    pub chunk: usize,
+    pub action_dim: usize,
+    /// 0 when the frames have no `state`.
+    pub state_dim: usize,
 }
 
 #[cfg(test)]

@@ -9,21 +9,29 @@
 //! - [`flow`]: dense optical flow (DIS), `.flo` files, the Middlebury colour coding.
 //! - [`job`]: the resumable, shardable job engine and its ledger.
 //! - [`model`]: the motion VAE on candle, with its fused CPU convolution and optimiser.
+//! - [`input`]: training inputs (flows, pictures and actions, policy samples) as model rows,
+//!   the train/validation split and the seeded, bounded training stream.
 //! - [`stages`]: the pipeline stages (`ingest`, ...), each a [`job::Stage`].
 //! - [`sql`]: DataFusion over the root's tables.
+//! - [`records`]: the JSON records beside the tables (retrieval summaries), one type and reader
+//!   each.
 //! - [`retrieval`]: the nearest-neighbour kernel and its SQL functions.
 //! - [`sim`]: peg world, the simulator behind the embedded demo data.
 //! - [`pipeline`]: pipeline files (`pipelines/*.toml`) run by `flowret run`.
 //! - [`bench`]: benchmarks run beside a peer in the same run.
-//! - [`report`]: charts (loss curves) and reports.
+//! - [`chart`]: PNG charts and panel grids (a leaf: stages and the report draw with it).
+//! - [`report`]: the HTML retrieval report.
 //! - [`app`]: one function per CLI command, called by `main`.
 
 pub mod app;
 pub mod bench;
+pub mod chart;
 pub mod flow;
+pub mod input;
 pub mod job;
 pub mod model;
 pub mod pipeline;
+pub mod records;
 pub mod report;
 pub mod retrieval;
 pub mod schema;

@@ -54,8 +54,8 @@ enum Command {
         /// Dataset root: a local folder or file://, s3://, gs://, az:// URL.
         #[arg(long)]
         root: String,
-        /// Datasets to process (repeatable; default: every dataset with frames).
-        #[arg(long)]
+        /// Datasets to process (`--dataset a b` or repeated; default: every dataset with frames).
+        #[arg(long, num_args = 1..)]
         dataset: Vec<String>,
         /// Camera column (default: each dataset's primary camera).
         #[arg(long)]
@@ -135,8 +135,8 @@ enum Command {
     Report {
         #[arg(long)]
         root: String,
-        /// Retrieval runs to report (repeatable; default: every run).
-        #[arg(long = "run")]
+        /// Retrieval runs to report (`--run a b` or repeated; default: every run).
+        #[arg(long = "run", num_args = 1..)]
         runs: Vec<String>,
     },
     /// Embed every flows row with a trained VAE (posterior mean) into the embeddings table.
@@ -149,9 +149,9 @@ enum Command {
         /// Without --model: embed with the latest model of this input kind.
         #[arg(long, value_enum)]
         input: Option<flowret::model::vae::InputKind>,
-        /// Datasets to embed (repeatable; default: every dataset with flows, or frames for
-        /// image-action models).
-        #[arg(long)]
+        /// Datasets to embed (`--dataset a b` or repeated; default: every dataset with flows,
+        /// or frames for image-action models).
+        #[arg(long, num_args = 1..)]
         dataset: Vec<String>,
         #[command(flatten)]
         job: JobArgs,
@@ -173,8 +173,8 @@ enum Command {
     Gc {
         #[arg(long)]
         root: String,
-        /// Model ids whose embeddings stay (repeatable).
-        #[arg(long)]
+        /// Model ids whose embeddings stay (`--keep-model a b` or repeated).
+        #[arg(long, num_args = 1..)]
         keep_model: Vec<String>,
         /// Only list what would be removed.
         #[arg(long)]
@@ -447,8 +447,8 @@ enum Bench {
         /// Dataset root whose flows were written with `--store-pool 1 --precision f32`.
         #[arg(long)]
         root: String,
-        /// Datasets to measure (repeatable; default: every dataset with flows).
-        #[arg(long)]
+        /// Datasets to measure (`--dataset a b` or repeated; default: every dataset with flows).
+        #[arg(long, num_args = 1..)]
         dataset: Vec<String>,
         /// Folder the variants are written to (emptied first, removed after).
         #[arg(long, default_value = "target/bench/flow-storage")]
@@ -903,10 +903,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             println!("{}", serde_json::to_string(&r)?);
         }
         Command::Run { file, root } => {
-            let p = flowret::pipeline::Pipeline::from_file(&file).map_err(app::AppError::from)?;
+            let p = flowret::pipeline::Pipeline::from_file(&file)?;
             print!("{}", flowret::pipeline::run(&p, &file, root.as_deref())?);
         }
-        Command::Demo { root, scale } => print!("{}", app::demo(&root, scale)?),
+        Command::Demo { root, scale } => print!("{}", flowret::pipeline::demo(&root, scale)?),
         Command::Bench(Bench::Ingest {
             data,
             root,

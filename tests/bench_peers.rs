@@ -28,6 +28,23 @@ fn python_with(modules: &str) -> Option<String> {
     None
 }
 
+/// Runs flowret with `args` from `cwd` with `python` for the peers; it must succeed.
+fn bench_in(
+    cwd: &std::path::Path,
+    python: &str,
+    args: impl FnOnce(&mut Command) -> &mut Command,
+) -> std::process::Output {
+    let mut command = flowret();
+    command.current_dir(cwd).env("FLOWRET_PYTHON", python);
+    let out = args(&mut command).output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
 #[test]
 fn bench_knn_runs_the_shipped_faiss_peer_from_an_empty_directory_on_the_same_vectors() {
     let Some(py) = python_with("faiss, numpy, pyarrow") else {
@@ -35,19 +52,11 @@ fn bench_knn_runs_the_shipped_faiss_peer_from_an_empty_directory_on_the_same_vec
     };
     let cwd = tempfile::tempdir().unwrap();
     let data = cwd.path().join("vectors");
-    let out = flowret()
-        .current_dir(cwd.path())
-        .env("FLOWRET_PYTHON", &py)
-        .args(["bench", "knn", "--n", "3000", "--m", "40", "--d", "16"])
-        .args(["--threads", "1", "--repeat", "1", "--data"])
-        .arg(&data)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let out = bench_in(cwd.path(), &py, |c| {
+        c.args(["bench", "knn", "--n", "3000", "--m", "40", "--d", "16"])
+            .args(["--threads", "1", "--repeat", "1", "--data"])
+            .arg(&data)
+    });
     let row: serde_json::Value =
         serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().next().unwrap()).unwrap();
     assert_eq!(row["n"], 3000);
@@ -82,21 +91,13 @@ fn bench_flow_runs_the_shipped_opencv_peer_from_an_empty_directory_on_the_same_p
         return;
     };
     let cwd = tempfile::tempdir().unwrap();
-    let out = flowret()
-        .current_dir(cwd.path())
-        .env("FLOWRET_PYTHON", &py)
-        .args([
+    let out = bench_in(cwd.path(), &py, |c| {
+        c.args([
             "bench", "flow", "--sizes", "128x96", "--repeat", "1", "--json",
         ])
         .arg("--pairs")
         .arg(&pairs)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    });
     let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let rows = report["rows"].as_array().unwrap();
     let medium = rows

@@ -304,6 +304,28 @@ fn bad_requests_name_what_is_wrong_and_write_nothing() {
         ],
         "no data for prior dataset typo",
     );
+    // One flag, several values: the second is a prior of its own, not a stray argument.
+    fails(
+        &[
+            "retrieve", "--root", r, "--target", "tgt", "--prior", "pri", "typo",
+        ],
+        "no data for prior dataset typo",
+    );
+    // A mistyped root is named as missing, and not made.
+    let missing = tmp.path().join("no-such-root");
+    fails(
+        &[
+            "retrieve",
+            "--root",
+            missing.to_str().unwrap(),
+            "--target",
+            "tgt",
+            "--prior",
+            "pri",
+        ],
+        "no-such-root: no such folder",
+    );
+    assert!(!missing.exists(), "retrieve made the missing root");
     refused(&["--model", "feedbeef"], "feedbeef");
     let sql = tmp.path().join("mine.sql");
     let sql_arg = sql.to_str().unwrap();

@@ -12,7 +12,12 @@ fn sql_spans_datasets_of_different_layouts() {
     let tmp = tempfile::tempdir().unwrap();
     let root = tmp.path().join("root");
     let r = root.to_str().unwrap();
+    // A missing root is named, not made.
+    let out = run(&["sql", "--root", r, "SELECT 1"]);
+    assert!(!out.status.success() && !root.exists());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no such folder"));
     // Empty root: tables exist and are empty.
+    std::fs::create_dir_all(&root).unwrap();
     let out = run_ok(&[
         "sql",
         "--root",

@@ -219,6 +219,10 @@ fn bad_requests_name_what_is_wrong() {
     let tmp = tempfile::tempdir().unwrap();
     let root = tmp.path().join("r");
     let out = run(&["train-vae", "--root", root.to_str().unwrap()]);
+    assert!(!out.status.success() && !root.exists());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no such folder"));
+    std::fs::create_dir_all(&root).unwrap();
+    let out = run(&["train-vae", "--root", root.to_str().unwrap()]);
     assert!(!out.status.success());
     assert!(
         String::from_utf8_lossy(&out.stderr).contains("no flows table"),

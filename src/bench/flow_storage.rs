@@ -18,7 +18,7 @@ use serde::Serialize;
 
 use super::{failed, BenchError};
 use crate::flow::pool::pool_fields;
-use crate::stages::flow::META_FLOW;
+use crate::schema::META_FLOW;
 use crate::store::parquet::{
     writer_properties, writer_properties_byte_stream_split, ParquetInput, TableWriter,
 };

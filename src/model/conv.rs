@@ -1,7 +1,7 @@
 //! 3x3 convolution over NHWC tensors as a candle custom op with its own backward pass.
 //!
 //! candle 0.11's CPU `conv2d` backward goes through `conv_transpose2d` and a second
-//! convolution, which made the VAE train at ~9 samples/s (issue 5). Here a convolution is
+//! convolution, which made the VAE train at ~9 samples/s. Here a convolution is
 //! im2col + one GEMM per tile of output pixels (the `gemm` crate, candle's own matmul engine),
 //! and the backward pass is two GEMMs: `dW = colsᵀ · g` and `dcols = g · Wᵀ` scattered back
 //! by col2im. Bias, ReLU and the decoder's nearest 2x upsampling are fused into the same op

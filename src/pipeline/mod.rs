@@ -26,6 +26,9 @@ pub enum PipelineError {
     Invalid { path: PathBuf, message: String },
     #[error("{path}: ${{root}} is used but the root {root} is not a local folder")]
     RemoteRoot { path: PathBuf, root: String },
+    /// A stage the pipeline ran failed (its own message names what).
+    #[error(transparent)]
+    App(#[from] AppError),
 }
 
 /// A pipeline file.
@@ -207,7 +210,7 @@ fn resolve(s: &str, root: &str, base: &Path, file: &Path) -> Result<PathBuf, Pip
 
 /// Runs every stage of `pipeline` (read from `file`) against `root` (or the file's own root);
 /// returns the report to print.
-pub fn run(pipeline: &Pipeline, file: &Path, root: Option<&str>) -> Result<String, AppError> {
+pub fn run(pipeline: &Pipeline, file: &Path, root: Option<&str>) -> Result<String, PipelineError> {
     let root = root
         .map(str::to_string)
         .or_else(|| pipeline.root.clone())
@@ -364,6 +367,52 @@ pub const DEMO_PIPELINE: &str = include_str!("../../pipelines/demo.toml");
 /// The paper's Square Assembly composition in peg world (`pipelines/square_like.toml`), built
 /// in for `flowret demo --scale full`.
 pub const SQUARE_PIPELINE: &str = include_str!("../../pipelines/square_like.toml");
+
+/// `flowret demo`: runs the demo pipeline (`pipelines/demo.toml`, or at the paper's scale
+/// `pipelines/square_like.toml`, both built in) against `root`, then shows through SQL what
+/// landed, by ground-truth role and task phase, prints the methods table and writes the
+/// report. Resumable like every job: a second run does no work.
+pub fn demo(root: &str, scale: Scale) -> Result<String, PipelineError> {
+    let (file, text) = match scale {
+        Scale::Small => ("pipelines/demo.toml", DEMO_PIPELINE),
+        Scale::Full => ("pipelines/square_like.toml", SQUARE_PIPELINE),
+    };
+    let file = std::path::Path::new(file);
+    let pipeline = Pipeline::parse(text, file)?;
+    let mut out = run(&pipeline, file, Some(root))?;
+    // One session for every query below: each would otherwise list the root and read every
+    // file's footer again.
+    let opened = crate::store::Root::open(root).map_err(AppError::from)?;
+    let (ctx, _) = crate::sql::open_session(&opened).map_err(AppError::from)?;
+    for q in [
+        "SELECT dataset, \"steps/label_role\" AS role, count(DISTINCT episode_id) AS episodes, count(*) AS frames, min(episode_len) AS min_len, max(episode_len) AS max_len FROM frames GROUP BY 1, 2 ORDER BY 1, 2",
+        "SELECT \"steps/label_role\" AS role, \"steps/label_phase\" AS phase, count(*) AS frames FROM frames GROUP BY 1, 2 ORDER BY 1, 2",
+        "SELECT episode_id, step, state, action, image.format AS img, image.height AS h FROM frames WHERE dataset = 'peg_target' ORDER BY episode_id, step LIMIT 3",
+        "SELECT f.\"steps/label_role\" AS role, f.\"steps/label_phase\" AS phase, count(*) AS flows, round(avg(fl.mean_magnitude), 3) AS mean_px, round(avg(fl.max_magnitude), 2) AS max_px FROM frames f JOIN flows fl ON f.dataset = fl.dataset AND f.episode_id = fl.episode_id AND f.step = fl.step GROUP BY 1, 2 ORDER BY 1, 2",
+        "SELECT model, split, count(*) AS rows, max(step) AS last_step, round(min(mse_px2), 4) AS best_mse_px2, round(avg(CASE WHEN step >= (SELECT max(step) FROM vae_loss) - 20 THEN mse_px2 END), 4) AS final_mse_px2 FROM vae_loss GROUP BY 1, 2 ORDER BY 1, 2",
+        "SELECT model, dataset, count(*) AS embeddings, min(array_length(z)) AS dim FROM embeddings GROUP BY 1, 2 ORDER BY 1, 2",
+        app::DEMO_RETRIEVAL_SHARE_SQL,
+    ] {
+        out.push_str(&format!("\n> {q}\n"));
+        let batches = crate::store::runtime()
+            .block_on(crate::sql::query(&ctx, q))
+            .map_err(AppError::from)?;
+        out.push_str(
+            &crate::sql::format(&batches, crate::sql::OutputFormat::Table)
+                .map_err(AppError::from)?,
+        );
+    }
+    out.push('\n');
+    out.push_str(&app::format_status(root, &app::status(root)?));
+    let results = app::policy_results(&ctx, &opened, &pipeline.eval_policy)?;
+    if !results.is_empty() {
+        out.push_str("\nClosed-loop success in peg world (the paper's Square Assembly table):\n");
+        out.push_str(&app::format_results(&results));
+    }
+    let report = crate::report::write_report(&opened, &[]).map_err(AppError::from)?;
+    out.push_str(&format!("\nreport: {report}\n"));
+    Ok(out)
+}
 
 #[cfg(test)]
 mod tests {

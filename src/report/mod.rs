@@ -1,5 +1,4 @@
-//! Figures and reports: PNG charts drawn without a plotting library ([`plot`]) and the
-//! retrieval report (`flowret report`), an HTML page with its figures:
+//! The retrieval report (`flowret report`; its charts are [`crate::chart`]'s) (`flowret report`), an HTML page with its figures:
 //!
 //! 1. for a few target frames, the frame, its flow overlay, and the top retrieved prior frames
 //!    with theirs (the paper's qualitative figure);
@@ -12,12 +11,11 @@
 //! Everything the page shows is copied under `reports/<name>/`, so the folder is
 //! self-contained (open it from disk or from any static file server).
 
-pub mod plot;
-
 use arrow::array::{Array, AsArray};
 use arrow::datatypes::{DataType, Float32Type, UInt32Type};
 use datafusion::prelude::SessionContext;
 
+use crate::chart as plot;
 use crate::sql;
 use crate::store::{layout, Root};
 
@@ -149,34 +147,6 @@ pub fn frame_panels(
         frame,
         next,
     })
-}
-
-/// RGB panels of one size side by side (rows of panels stacked), as PNG bytes.
-pub fn panel_grid(rows: &[Vec<Vec<u8>>], w: u32, h: u32) -> Result<Vec<u8>, ReportError> {
-    const GAP: u32 = 4;
-    let cols = rows.iter().map(Vec::len).max().unwrap_or(1).max(1) as u32;
-    let n = rows.len().max(1) as u32;
-    let mut img = image::RgbImage::from_pixel(
-        cols * (w + GAP) - GAP,
-        n * (h + GAP) - GAP,
-        image::Rgb([255, 255, 255]),
-    );
-    for (r, row) in rows.iter().enumerate() {
-        for (c, p) in row.iter().enumerate() {
-            let panel = image::RgbImage::from_raw(w, h, p.clone())
-                .ok_or_else(|| ReportError::Data("internal: panel size".into()))?;
-            image::imageops::overlay(
-                &mut img,
-                &panel,
-                (c as u32 * (w + GAP)) as i64,
-                (r as u32 * (h + GAP)) as i64,
-            );
-        }
-    }
-    let mut out = std::io::Cursor::new(Vec::new());
-    img.write_to(&mut out, image::ImageFormat::Png)
-        .map_err(plot::PlotError::from)?;
-    Ok(out.into_inner())
 }
 
 /// True when the `frames` table has every one of `columns` (e.g. peg world's labels).
@@ -439,7 +409,7 @@ pub fn write_report(root: &Root, runs: &[String]) -> Result<String, ReportError>
         }
         html.push_str("<h3>Target frames and their nearest retrieved frames</h3>\n");
         if let Some((w, h)) = size {
-            root.write(&fig("matches"), panel_grid(&rows, w, h)?.into())?;
+            root.write(&fig("matches"), plot::panel_grid(&rows, w, h)?.into())?;
             html.push_str(&format!(
                 "<p>Each row: a target frame and its flow overlay, then its nearest retrieved prior frames with theirs.</p>\n<img src=\"{run}-matches.png\" alt=\"target frames and matches\">\n<ol>"
             ));

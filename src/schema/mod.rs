@@ -12,7 +12,7 @@ use std::sync::Arc;
 
 use arrow::datatypes::{DataType, Field, Fields, Schema};
 
-/// Version of the frames / episodes schemas this build writes and reads.
+/// Version of the frames / episodes schemas this binary writes and reads.
 pub const SCHEMA_VERSION: &str = "1.0";
 /// Parquet key-value metadata key naming the table a file belongs to.
 pub const META_TABLE: &str = "flowret.schema";
@@ -29,7 +29,7 @@ pub const META_SHAPE: &str = "flowret.shape";
 /// Errors about schema versions.
 #[derive(Debug, thiserror::Error)]
 pub enum SchemaError {
-    /// The file was written by a newer flowret whose schema this build cannot read.
+    /// The file was written by a newer flowret whose schema this binary cannot read.
     #[error("{path}: schema {table} version {found} is newer than this flowret reads ({SCHEMA_VERSION}); upgrade flowret")]
     NewerMajor {
         path: String,
@@ -78,6 +78,9 @@ pub fn table_metadata(table: &str) -> HashMap<String, String> {
 /// estimated at (block means, still in pixels of the estimation resolution) and records that
 /// resolution; a 1.0 file is a 1.1 file whose two grids are the same.
 pub const FLOWS_SCHEMA_VERSION: &str = "1.1";
+/// Key of the flows files' metadata holding the flow stage's configuration (JSON): the flow
+/// resolution, the stored grid and precision, which every reader of the field needs.
+pub const META_FLOW: &str = "flowret.flow";
 
 /// The schema version files of `table` are written with: [`SCHEMA_VERSION`], or a later minor
 /// version of it for a table that has gained one (same major version, so every reader of

@@ -6,28 +6,48 @@
 //! `obs/ee_states`, `obs/gripper_states`. Fields LIBERO has and peg world cannot fill honestly
 //! (joint states, robot states, MJCF model) are left out rather than faked.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use hdf5_writer::{AttributeBuilder, DatasetBuilder, Hdf5Builder, WriteOptions};
 
-use super::scenario::{Episode, ScenarioError};
 use super::world::STATE_DIM;
+
+/// One demo to write: its rendered frames, per-step states and actions, and whether it ended
+/// in success (LIBERO's `rewards` and `dones`).
+pub struct Demo<'a> {
+    pub frames: &'a [Vec<u8>],
+    pub states: &'a [[f32; STATE_DIM]],
+    pub actions: &'a [[f32; 7]],
+    pub success: bool,
+}
+
+/// Errors writing the file, naming it where the file system failed.
+#[derive(Debug, thiserror::Error)]
+pub enum LiberoError {
+    #[error("HDF5 writer: {0}")]
+    Writer(String),
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+}
 
 /// Half the finger gap of an open / closed gripper (table units), as `gripper_states`.
 const FINGER_OPEN: f64 = 0.05;
 const FINGER_CLOSED: f64 = 0.02;
 
-fn err(e: impl std::fmt::Display) -> ScenarioError {
-    ScenarioError::Image(format!("HDF5 writer: {e}"))
+fn err(e: impl std::fmt::Display) -> LiberoError {
+    LiberoError::Writer(e.to_string())
 }
 
 /// Writes `episodes` (all of one task) to `path` in LIBERO's layout.
 pub fn write(
     path: &Path,
-    episodes: &[&Episode],
+    episodes: &[Demo<'_>],
     size: u32,
     instruction: &str,
-) -> Result<(), ScenarioError> {
+) -> Result<(), LiberoError> {
     let mut b = Hdf5Builder::new();
     let problem = serde_json::json!({"problem_name": "peg_world", "domain_name": "flowret", "language_instruction": instruction});
     let env_args =
@@ -142,7 +162,7 @@ pub fn write(
         .map_err(err)?
         .encode(WriteOptions::default())
         .map_err(err)?;
-    std::fs::write(path, bytes).map_err(|source| ScenarioError::Io {
+    std::fs::write(path, bytes).map_err(|source| LiberoError::Io {
         path: path.to_path_buf(),
         source,
     })

@@ -33,6 +33,8 @@ pub enum ScenarioError {
     },
     #[error("cannot encode a frame: {0}")]
     Image(String),
+    #[error(transparent)]
+    Libero(#[from] super::libero::LiberoError),
 }
 
 /// An episode's role in the study.
@@ -451,9 +453,17 @@ pub fn write(out: &Path, o: &ScenarioOptions) -> Result<ScenarioReport, Scenario
         path: libero_dir.clone(),
         source,
     })?;
-    let target_refs: Vec<&Episode> = target_eps.iter().collect();
+    let target_demos: Vec<super::libero::Demo<'_>> = target_eps
+        .iter()
+        .map(|e| super::libero::Demo {
+            frames: &e.frames,
+            states: &e.states,
+            actions: &e.actions,
+            success: e.success,
+        })
+        .collect();
     let libero_file = libero_dir.join(LIBERO_TARGET_FILE);
-    super::libero::write(&libero_file, &target_refs, o.size, Role::Target.setup().3)?;
+    super::libero::write(&libero_file, &target_demos, o.size, Role::Target.setup().3)?;
     let contact = out.join("contact_sheet.png");
     if !sheet_eps.is_empty() {
         contact_sheet(&contact, &sheet_eps.iter().collect::<Vec<_>>(), o.size)?;

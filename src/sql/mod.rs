@@ -493,9 +493,9 @@ fn ledger_tables(root: &Root) -> Result<LedgerTables, SqlError> {
 
 /// One row per retrieval run, from its `summary.json`.
 fn retrieval_summaries(root: &Root) -> Result<RecordBatch, SqlError> {
-    use crate::stages::retrieve::summaries;
+    use crate::records::retrieval::summaries;
     let runs = summaries(root)?;
-    let s = |f: &dyn Fn(&crate::stages::retrieve::RetrievalSummary) -> String| -> ArrayRef {
+    let s = |f: &dyn Fn(&crate::records::retrieval::RetrievalSummary) -> String| -> ArrayRef {
         Arc::new(StringArray::from(runs.iter().map(f).collect::<Vec<_>>()))
     };
     let schema = Arc::new(Schema::new(vec![

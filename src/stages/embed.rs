@@ -11,7 +11,7 @@ use arrow::datatypes::{Field, Schema, SchemaRef};
 use arrow::record_batch::RecordBatch;
 use sha2::{Digest, Sha256};
 
-use super::vae_data::{flow_files, frame_files, InputFile, InputSource, VaeDataError};
+use crate::input::{flow_files, frame_files, InputFile, InputSource, VaeDataError};
 use crate::job::{
     InputFingerprint, JobError, OutputFile, Stage, UnitContext, UnitFailure, UnitOutcome, UnitSpec,
 };

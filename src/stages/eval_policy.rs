@@ -2,7 +2,7 @@
 //!
 //! Each episode starts from its own seed (disjoint from every seed the scenario generator
 //! uses), renders the camera at the size the policy was trained on, resizes it exactly as
-//! training did ([`crate::stages::vae_data::resize_picture`]), predicts an action chunk and
+//! training did ([`crate::input::resize_picture`]), predicts an action chunk and
 //! executes its first `execute` actions open-loop before observing again. Episodes run in
 //! parallel; each is a pure function of (policy, seed), so the result does not depend on the
 //! thread count. The success rate comes with a Wilson 95% interval; the first few rollouts are
@@ -202,7 +202,7 @@ pub fn evaluate(root: &Root, options: &EvalOptions) -> Result<EvalReport, EvalEr
     let mut strips = Vec::new();
     for (i, (_, frames)) in runs.iter().enumerate().take(strip_count) {
         let rel = format!("{dir}/{}-rollout{i}.png", options.env.name());
-        let png = crate::report::panel_grid(
+        let png = crate::chart::panel_grid(
             std::slice::from_ref(frames),
             c.camera_width as u32,
             c.camera_height as u32,
@@ -265,10 +265,7 @@ fn rollout(
         }
         let img = image::RgbImage::from_raw(w, h, rgb)
             .ok_or_else(|| EvalError::Options("internal: render size".into()))?;
-        let px = crate::stages::vae_data::resize_picture(
-            image::DynamicImage::ImageRgb8(img),
-            c.image_side,
-        );
+        let px = crate::input::resize_picture(image::DynamicImage::ImageRgb8(img), c.image_side);
         let pictures: Vec<f32> = px
             .into_raw()
             .iter()

@@ -377,8 +377,7 @@ impl<E: FlowEstimator> FlowStage<E> {
     }
 }
 
-/// Key of the flows files' metadata holding the stage's configuration (JSON).
-pub const META_FLOW: &str = "flowret.flow";
+pub use crate::schema::META_FLOW;
 
 fn decode_gray(bytes: &[u8], w: usize, h: usize) -> Result<Gray, String> {
     let img = image::load_from_memory(bytes).map_err(|e| e.to_string())?;

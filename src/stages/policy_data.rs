@@ -5,7 +5,7 @@
 //! `frames`, the action chunk `a_{t:t+k}` from the episode's later `frames` rows, the flow
 //! field from `flows`). Decoding and joining them once, into small Parquet files that training
 //! streams like any table, keeps training's memory bounded (the VAE's chunked stream,
-//! [`crate::stages::vae_data::TrainData`]) and its steps free of JPEG decoding.
+//! [`crate::input::TrainData`]) and its steps free of JPEG decoding.
 //!
 //! One job unit per frames file of the manifest's datasets (resumable, incremental like every
 //! stage). A unit writes `policy_samples/<samples-id>/role=<role>/dataset=<name>/part-<unit>.parquet`
@@ -24,7 +24,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use super::vae_data::{
+use crate::input::{
     decode_picture, field_inputs, flow_files, frame_files, string_column, InputFile, VaeDataError,
 };
 use crate::job::{
@@ -97,16 +97,7 @@ pub struct SampleOptions {
     pub roles: Vec<SampleRole>,
 }
 
-/// The value layout of one sample row as training reads it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-pub struct SampleLayout {
-    pub image_side: usize,
-    pub flow_side: usize,
-    pub chunk: usize,
-    pub action_dim: usize,
-    /// 0 when the frames have no `state`.
-    pub state_dim: usize,
-}
+pub use crate::input::SampleLayout;
 
 impl SampleLayout {
     /// Values of the picture (`side x side x 3`, in `[0, 1]`).

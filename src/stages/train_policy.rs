@@ -27,7 +27,7 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use super::policy_data::{PolicyDataError, SampleLayout, SampleOptions, SampleRole, SampleStage};
-use super::vae_data::{InputSource, StreamConfig, TrainData};
+use crate::input::{InputSource, StreamConfig, TrainData};
 use crate::job::{
     InputFingerprint, JobError, OutputFile, Stage, UnitContext, UnitFailure, UnitOutcome, UnitSpec,
 };
@@ -271,8 +271,8 @@ pub struct TrainPolicyStage {
     root: Root,
     opts: TrainPolicyOptions,
     samples: Samples,
-    target: Vec<super::vae_data::InputFile>,
-    retrieved: Vec<super::vae_data::InputFile>,
+    target: Vec<crate::input::InputFile>,
+    retrieved: Vec<crate::input::InputFile>,
     run_id: String,
     progress: bool,
 }
@@ -503,7 +503,7 @@ impl TrainPolicyStage {
 
     fn stream(
         &self,
-        files: &[super::vae_data::InputFile],
+        files: &[crate::input::InputFile],
         seed: u64,
         batch: usize,
     ) -> Result<TrainData, String> {
@@ -737,7 +737,7 @@ impl TrainPolicyStage {
         let mean = |f: &dyn Fn(&LogRow) -> f32| {
             tail.iter().map(|r| f(r) as f64).sum::<f64>() / tail.len() as f64
         };
-        let counts = |files: &[super::vae_data::InputFile]| {
+        let counts = |files: &[crate::input::InputFile]| {
             files
                 .iter()
                 .map(|f| f.row_groups.iter().sum::<usize>())
@@ -767,14 +767,14 @@ impl TrainPolicyStage {
             bytes: body.len() as u64,
         });
         self.root.write(&info_rel, body.into()).map_err(|x| e(&x))?;
-        let series = crate::report::plot::LossSeries {
+        let series = crate::chart::LossSeries {
             train: log.iter().map(|r| (r.step as f64, r.bc as f64)).collect(),
             validation: log.iter().map(|r| (r.step as f64, r.flow as f64)).collect(),
         };
-        let png = crate::report::plot::curves(
+        let png = crate::chart::curves(
             &series,
             None,
-            crate::report::plot::ChartLabels {
+            crate::chart::ChartLabels {
                 y: "MSE (LOG)",
                 first: "ACTION CHUNK (NORMALISED)",
                 second: "FLOW (SCALED)",

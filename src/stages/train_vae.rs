@@ -17,7 +17,7 @@ use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use super::vae_data::{
+use crate::input::{
     flow_files, frame_files, InputFile, InputSource, StreamConfig, TrainData, VaeDataError,
 };
 use crate::job::{
@@ -49,9 +49,9 @@ const META_CHECKPOINT: &str = "flowret.checkpoint";
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, clap::Args)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrainVaeOptions {
-    /// Datasets to train on (repeatable; default: every dataset with flows, or with frames for
-    /// image-action models).
-    #[arg(long = "dataset")]
+    /// Datasets to train on (`--dataset a b` or repeated; default: every dataset with flows,
+    /// or with frames for image-action models).
+    #[arg(long = "dataset", num_args = 1..)]
     pub datasets: Vec<String>,
     /// What the model reads: flow (FlowRetrieval's motion VAE) or image-action (Behavior
     /// Retrieval's VAE over a camera's pictures and the actions).
@@ -450,7 +450,7 @@ impl TrainVaeStage {
         let loss_rel = layout::vae_loss_part(&model_id);
         let (rows, bytes) = write_loss_log(&self.root, &loss_rel, &model_id, &log, cfg.input_scale)
             .map_err(|e| err(&e))?;
-        let png = crate::report::plot::loss_curve(&loss_series(&log, cfg.input_scale), baseline)
+        let png = crate::chart::loss_curve(&loss_series(&log, cfg.input_scale), baseline)
             .map_err(|e| err(&e))?;
         let png_rel = format!("{MODELS}/{model_id}/loss.png");
         self.root.write(&png_rel, png.into()).map_err(|e| err(&e))?;
@@ -685,7 +685,7 @@ fn validate(vae: &Vae, val: &[f32], n: usize, b: usize, step: u64) -> Result<Log
     })
 }
 
-fn loss_series(log: &[LogRow], scale: f32) -> crate::report::plot::LossSeries {
+fn loss_series(log: &[LogRow], scale: f32) -> crate::chart::LossSeries {
     let s2 = (scale as f64).powi(2);
     let pick = |v: bool| {
         log.iter()
@@ -693,7 +693,7 @@ fn loss_series(log: &[LogRow], scale: f32) -> crate::report::plot::LossSeries {
             .map(|r| (r.step as f64, r.mse as f64 / s2))
             .collect()
     };
-    crate::report::plot::LossSeries {
+    crate::chart::LossSeries {
         train: pick(false),
         validation: pick(true),
     }

@@ -84,6 +84,31 @@ impl std::fmt::Debug for Root {
 static STAGE_COUNTER: AtomicU64 = AtomicU64::new(0);
 
 impl Root {
+    /// Opens a root that a reading command needs to exist already: a local folder that is not
+    /// there is an error naming it, so a mistyped `--root` is reported as such instead of
+    /// opening (and leaving behind) an empty root that lacks everything. An object-store prefix
+    /// has no existence of its own; it opens as [`Root::open`] opens it.
+    pub fn open_existing(spec: &str) -> Result<Root, StoreError> {
+        let as_url = Url::parse(spec).ok().filter(|u| u.scheme().len() > 1);
+        let local = match as_url {
+            Some(u) if u.scheme() == "file" => u.to_file_path().ok(),
+            Some(_) => None,
+            None => Some(PathBuf::from(spec)),
+        };
+        if let Some(path) = local.filter(|p| !p.is_dir()) {
+            let what = if path.exists() {
+                "not a folder".to_string()
+            } else {
+                "no such folder (`flowret ingest` or `flowret demo` makes a root)".to_string()
+            };
+            return Err(StoreError::Root {
+                root: spec.to_string(),
+                what,
+            });
+        }
+        Self::open(spec)
+    }
+
     /// Opens a root: a local path (created if missing) or a URL. Cloud credentials come from
     /// the usual environment variables (`AWS_*`, `GOOGLE_*`, `AZURE_*`) and are never printed.
     pub fn open(spec: &str) -> Result<Root, StoreError> {

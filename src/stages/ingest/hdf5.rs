@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use arrow::record_batch::RecordBatch;
 use sha2::{Digest, Sha256};
 
-use super::ingest::{commit_tables, fingerprint, IngestError, INGEST_OUTPUT_VERSION, STAGE};
+use super::{commit_tables, fingerprint, IngestError, INGEST_OUTPUT_VERSION, STAGE};
 use crate::job::{
     JobError, OnError, Quarantined, Stage, UnitContext, UnitFailure, UnitOutcome, UnitSpec,
 };

@@ -1,6 +1,8 @@
 //! `flowret ingest`: source files into `frames/` and `episodes/` Parquet, one job unit per
 //! source file (a TFRecord shard).
 
+pub mod hdf5;
+
 use std::fs::File;
 use std::path::{Path, PathBuf};
 

@@ -1,0 +1,4 @@
+//! The typed records flowret writes beside its tables (JSON summaries), each with one home: the
+//! stage that writes a record and every reader share its type and its reader.
+
+pub mod retrieval;
