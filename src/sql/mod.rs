@@ -25,9 +25,8 @@ use futures::{StreamExt, TryStreamExt};
 use object_store::local::LocalFileSystem;
 use object_store::path::Path as ObjectPath;
 use object_store::ObjectStore;
-use object_store::ObjectStoreExt;
 use parquet::arrow::parquet_to_arrow_schema;
-use parquet::file::metadata::{ParquetMetaData, ParquetMetaDataReader};
+use parquet::file::metadata::ParquetMetaData;
 
 use crate::job::ledger;
 use crate::schema::{self, SchemaError};
@@ -147,9 +146,6 @@ pub fn merge_schemas(parts: &[(String, SchemaRef)]) -> (SchemaRef, Vec<String>) 
     (Arc::new(Schema::new(fields)), warnings)
 }
 
-/// Length of the Parquet tail: a 4-byte footer length and the `PAR1` magic.
-const PARQUET_TAIL: u64 = 8;
-
 /// Reads a Parquet file's footer (two ranged reads) and returns it with its Arrow schema, after
 /// checking its flowret schema version.
 async fn footer_schema(
@@ -157,37 +153,22 @@ async fn footer_schema(
     path: ObjectPath,
     size: u64,
     display: String,
-) -> Result<(Arc<ParquetMetaData>, SchemaRef), SqlError> {
-    let bad = |what: String| SqlError::Footer {
-        path: display.clone(),
-        source: parquet::errors::ParquetError::General(what),
-    };
-    if size < PARQUET_TAIL {
-        return Err(bad(format!("{size} bytes is too small for a Parquet file")));
-    }
-    let obj = |source| SqlError::Object {
-        path: display.clone(),
-        source,
-    };
-    let tail = store
-        .get_range(&path, size - PARQUET_TAIL..size)
+) -> Result<(ParquetMetaData, SchemaRef), SqlError> {
+    let meta = vector_table::read_footer(store.as_ref(), &path, size)
         .await
-        .map_err(obj)?;
-    if &tail[4..] != b"PAR1" {
-        return Err(bad("no PAR1 magic at the end: not a Parquet file".into()));
-    }
-    let len = u32::from_le_bytes(tail[..4].try_into().expect("4 bytes")) as u64;
-    if len + PARQUET_TAIL > size {
-        return Err(bad(format!("footer length {len} exceeds the file")));
-    }
-    let footer = store
-        .get_range(&path, size - PARQUET_TAIL - len..size - PARQUET_TAIL)
-        .await
-        .map_err(obj)?;
-    let meta =
-        ParquetMetaDataReader::decode_metadata(&footer).map_err(|source| SqlError::Footer {
-            path: display.clone(),
-            source,
+        .map_err(|e| match e {
+            vector_table::FooterError::Object(source) => SqlError::Object {
+                path: display.clone(),
+                source,
+            },
+            vector_table::FooterError::Decode(source) => SqlError::Footer {
+                path: display.clone(),
+                source,
+            },
+            vector_table::FooterError::NotParquet(what) => SqlError::Footer {
+                path: display.clone(),
+                source: parquet::errors::ParquetError::General(what),
+            },
         })?;
     let fm = meta.file_metadata();
     let schema =
@@ -198,7 +179,7 @@ async fn footer_schema(
             }
         })?;
     schema::check_version(&display, schema.metadata())?;
-    Ok((Arc::new(meta), Arc::new(schema)))
+    Ok((meta, Arc::new(schema)))
 }
 
 /// A table folder's files and schemas, as [`table_schemas`] reads them.
@@ -275,15 +256,15 @@ async fn table_schemas(
             async move {
                 let (metadata, schema) =
                     footer_schema(store, path.clone(), size, display.clone()).await?;
-                Ok::<_, SqlError>(vector_table::TableFile {
+                Ok::<_, SqlError>(vector_table::TableFile::new(
                     path,
                     display,
                     local,
                     size,
                     partition_values,
-                    metadata,
+                    &metadata,
                     schema,
-                })
+                ))
             }
         }))
         .buffered(FOOTER_READ_CONCURRENCY)
@@ -897,6 +878,16 @@ mod tests {
             assert_eq!(fast, listing, "{q}");
             assert!(fast.lines().count() >= 1, "{q} returned no rows");
         }
+        // Between scans the table holds no footer: each scan read the ones it needed and let
+        // them go.
+        let provider = crate::store::runtime()
+            .block_on(ctx.table_provider("embeddings"))
+            .unwrap();
+        let table = (provider.as_ref() as &dyn std::any::Any)
+            .downcast_ref::<vector_table::VectorTable>()
+            .unwrap();
+        assert_eq!(table.files().len(), 3);
+        assert!(table.files().iter().all(|f| !f.holds_footer()));
     }
 
     #[test]

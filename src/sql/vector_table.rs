@@ -50,7 +50,11 @@ use parquet::file::metadata::ParquetMetaData;
 use crate::store::chunk_pool::ChunkPool;
 use crate::store::fixed_list::{self, FetchedRanges};
 
-/// One Parquet file of the table, with its footer (read once, when the session opens).
+/// One Parquet file of the table: what planning needs of its footer (row counts, column
+/// sizes, the Arrow schema), kept; the footer itself is held only while a scan reads the file
+/// and read again by the next one. A footer grows with the file's row groups, so a table of
+/// many files would otherwise hold them all for the session's life (measured: 18.6 MB for the
+/// 81 files of 10^6 embeddings, 1.9 MB for 9).
 #[derive(Debug)]
 pub struct TableFile {
     /// Location in the root's object store.
@@ -63,9 +67,120 @@ pub struct TableFile {
     pub size: u64,
     /// Values of the table's partition columns, outermost first.
     pub partition_values: Vec<String>,
-    pub metadata: Arc<ParquetMetaData>,
     /// The file's Arrow schema.
     pub schema: SchemaRef,
+    /// Rows in the file.
+    pub num_rows: usize,
+    /// Uncompressed bytes of each root column, by name.
+    pub column_bytes: Vec<(String, usize)>,
+    /// The footer while some scan holds it.
+    footer: std::sync::Mutex<std::sync::Weak<ParquetMetaData>>,
+}
+
+impl TableFile {
+    /// A file of the table from its footer (read when the session opens), which is summarised
+    /// and let go.
+    pub fn new(
+        path: ObjectPath,
+        display: String,
+        local: Option<std::path::PathBuf>,
+        size: u64,
+        partition_values: Vec<String>,
+        metadata: &ParquetMetaData,
+        schema: SchemaRef,
+    ) -> Self {
+        let descr = metadata.file_metadata().schema_descr();
+        let mut column_bytes: Vec<(String, usize)> = Vec::new();
+        for rg in metadata.row_groups() {
+            for (leaf, chunk) in rg.columns().iter().enumerate() {
+                let name = descr.get_column_root(leaf).name();
+                let bytes = chunk.uncompressed_size().max(0) as usize;
+                match column_bytes.iter_mut().find(|(n, _)| n == name) {
+                    Some((_, b)) => *b += bytes,
+                    None => column_bytes.push((name.to_string(), bytes)),
+                }
+            }
+        }
+        TableFile {
+            path,
+            display,
+            local,
+            size,
+            partition_values,
+            schema,
+            num_rows: metadata.file_metadata().num_rows().max(0) as usize,
+            column_bytes,
+            footer: std::sync::Mutex::new(std::sync::Weak::new()),
+        }
+    }
+
+    /// Whether some scan holds the file's footer now.
+    pub fn holds_footer(&self) -> bool {
+        self.footer
+            .lock()
+            .map(|w| w.strong_count() > 0)
+            .unwrap_or(false)
+    }
+
+    /// The file's footer: the one a running scan holds, or read again.
+    async fn footer(&self, store: &Arc<dyn ObjectStore>) -> DfResult<Arc<ParquetMetaData>> {
+        if let Some(held) = self.footer.lock().ok().and_then(|w| w.upgrade()) {
+            return Ok(held);
+        }
+        let read = Arc::new(
+            read_footer(store.as_ref(), &self.path, self.size)
+                .await
+                .map_err(|e| failed(self, e))?,
+        );
+        if let Ok(mut w) = self.footer.lock() {
+            *w = Arc::downgrade(&read);
+        }
+        Ok(read)
+    }
+}
+
+/// Length of the Parquet tail: a 4-byte footer length and the `PAR1` magic.
+const PARQUET_TAIL: u64 = 8;
+
+/// Why a file's footer could not be read.
+#[derive(Debug, thiserror::Error)]
+pub enum FooterError {
+    /// Not Parquet, or cut short: the message says which.
+    #[error("{0}")]
+    NotParquet(String),
+    #[error(transparent)]
+    Object(#[from] object_store::Error),
+    #[error(transparent)]
+    Decode(#[from] parquet::errors::ParquetError),
+}
+
+/// Reads a Parquet file's footer from `store` in two ranged reads (the tail, then the footer).
+pub async fn read_footer(
+    store: &dyn ObjectStore,
+    path: &ObjectPath,
+    size: u64,
+) -> Result<ParquetMetaData, FooterError> {
+    if size < PARQUET_TAIL {
+        return Err(FooterError::NotParquet(format!(
+            "{size} bytes is too small for a Parquet file"
+        )));
+    }
+    let tail = store.get_range(path, size - PARQUET_TAIL..size).await?;
+    if &tail[4..] != b"PAR1" {
+        return Err(FooterError::NotParquet(
+            "no PAR1 magic at the end: not a Parquet file".into(),
+        ));
+    }
+    let len = u32::from_le_bytes([tail[0], tail[1], tail[2], tail[3]]) as u64;
+    if len + PARQUET_TAIL > size {
+        return Err(FooterError::NotParquet(format!(
+            "footer length {len} exceeds the file"
+        )));
+    }
+    let footer = store
+        .get_range(path, size - PARQUET_TAIL - len..size - PARQUET_TAIL)
+        .await?;
+    Ok(parquet::file::metadata::ParquetMetaDataReader::decode_metadata(&footer)?)
 }
 
 /// The table: files, their merged schema and the partition columns after it.
@@ -102,6 +217,11 @@ impl VectorTable {
             files: files.into_iter().map(Arc::new).collect(),
             store,
         }
+    }
+
+    /// The table's files, in scan order.
+    pub fn files(&self) -> &[Arc<TableFile>] {
+        &self.files
     }
 
     fn is_partition_filter(&self, e: &Expr) -> bool {
@@ -281,19 +401,13 @@ impl TableProvider for VectorTable {
             .iter()
             .map(|files| {
                 files.iter().fold((0, 0), |(rows, bytes), f| {
-                    let descr = f.metadata.file_metadata().schema_descr();
-                    let leaf_bytes: usize = f
-                        .metadata
-                        .row_groups()
+                    let column_bytes: usize = f
+                        .column_bytes
                         .iter()
-                        .flat_map(|rg| rg.columns().iter().enumerate())
-                        .filter(|(l, _)| names.contains(&descr.get_column_root(*l).name()))
-                        .map(|(_, c)| c.uncompressed_size().max(0) as usize)
+                        .filter(|(n, _)| names.contains(&n.as_str()))
+                        .map(|(_, b)| b)
                         .sum();
-                    (
-                        rows + f.metadata.file_metadata().num_rows().max(0) as usize,
-                        bytes + leaf_bytes,
-                    )
+                    (rows + f.num_rows, bytes + column_bytes)
                 })
             })
             .collect();
@@ -463,18 +577,24 @@ impl PartitionStream for FileGroup {
     }
 
     fn execute(&self, _ctx: Arc<TaskContext>) -> SendableRecordBatchStream {
-        let units: Vec<(Arc<TableFile>, usize)> = self
-            .files
-            .iter()
-            .flat_map(|f| (0..f.metadata.num_row_groups()).map(move |rg| (f.clone(), rg)))
-            .collect();
+        // File by file: a file's footer is read when the stream reaches it and let go when
+        // the stream moves on, so a scan holds one footer per partition at a time.
         let scan = self.scan.clone();
         let finish = self.scan.clone();
-        let stream = futures::stream::iter(units)
-            .then(move |(file, rg)| {
+        let stream = futures::stream::iter(self.files.clone())
+            .then(move |file| {
                 let scan = scan.clone();
-                async move { scan.row_group(&file, rg).await }
+                async move {
+                    let footer = file.footer(&scan.store).await?;
+                    let groups = 0..footer.num_row_groups();
+                    let scan = scan.clone();
+                    Ok::<_, DataFusionError>(futures::stream::iter(groups).then(move |rg| {
+                        let (scan, file, footer) = (scan.clone(), file.clone(), footer.clone());
+                        async move { scan.row_group(&file, &footer, rg).await }
+                    }))
+                }
             })
+            .try_flatten()
             .map_ok(|batches| futures::stream::iter(batches.into_iter().map(Ok)))
             .try_flatten()
             .and_then(move |batch| std::future::ready(finish.finish(batch)));
@@ -500,10 +620,15 @@ fn failed(file: &TableFile, what: impl std::fmt::Display) -> DataFusionError {
 
 impl Scan {
     /// Row group `rg` of `file` in the scan's columns, as batches of at most `batch_size` rows.
-    async fn row_group(&self, file: &TableFile, rg: usize) -> DfResult<Vec<RecordBatch>> {
-        let meta = file.metadata.row_group(rg);
+    async fn row_group(
+        &self,
+        file: &TableFile,
+        footer: &Arc<ParquetMetaData>,
+        rg: usize,
+    ) -> DfResult<Vec<RecordBatch>> {
+        let meta = footer.row_group(rg);
         let rows = meta.num_rows() as usize;
-        let descr = file.metadata.file_metadata().schema_descr();
+        let descr = footer.file_metadata().schema_descr();
         let mut columns: Vec<Option<ArrayRef>> = vec![None; self.projected.len()];
         // File columns left to arrow-rs: (output index, file root index).
         let mut via_arrow: Vec<(usize, usize)> = Vec::new();
@@ -522,7 +647,7 @@ impl Scan {
                 columns[out] = Some(new_null_array(field.data_type(), rows));
                 continue;
             };
-            if let Some(array) = self.fast_vectors(file, rg, fi).await? {
+            if let Some(array) = self.fast_vectors(file, footer, rg, fi).await? {
                 columns[out] = Some(conform(array, field.data_type())?);
             } else {
                 via_arrow.push((out, fi));
@@ -551,7 +676,7 @@ impl Scan {
                 file.size,
             );
             let arrow_meta =
-                ArrowReaderMetadata::try_new(file.metadata.clone(), ArrowReaderOptions::new())
+                ArrowReaderMetadata::try_new(footer.clone(), ArrowReaderOptions::new())
                     .map_err(|e| failed(file, e))?;
             let reader = ParquetRecordBatchReaderBuilder::new_with_metadata(bytes, arrow_meta)
                 .with_projection(ProjectionMask::roots(descr, roots))
@@ -597,6 +722,7 @@ impl Scan {
     async fn fast_vectors(
         &self,
         file: &TableFile,
+        footer: &ParquetMetaData,
         rg: usize,
         fi: usize,
     ) -> DfResult<Option<ArrayRef>> {
@@ -607,14 +733,14 @@ impl Scan {
         if item.data_type() != &DataType::Float32 || *width <= 0 {
             return Ok(None);
         }
-        let descr = file.metadata.file_metadata().schema_descr();
+        let descr = footer.file_metadata().schema_descr();
         let leaves: Vec<usize> = (0..descr.num_columns())
             .filter(|&l| descr.get_column_root_idx(l) == fi)
             .collect();
         let [leaf] = leaves[..] else {
             return Ok(None);
         };
-        let meta = file.metadata.row_group(rg);
+        let meta = footer.row_group(rg);
         let chunk = meta.column(leaf);
         let column = descr.column(leaf);
         if !fixed_list::may_decode(&column, chunk) {
