@@ -115,6 +115,7 @@ impl TableFile {
     }
 
     /// Whether some scan holds the file's footer now.
+    #[cfg(test)]
     pub fn holds_footer(&self) -> bool {
         self.footer
             .lock()
@@ -220,6 +221,7 @@ impl VectorTable {
     }
 
     /// The table's files, in scan order.
+    #[cfg(test)]
     pub fn files(&self) -> &[Arc<TableFile>] {
         &self.files
     }
