@@ -135,6 +135,13 @@ fn line(img: &mut RgbImage, a: (f64, f64), b: (f64, f64), c: Rgb<u8>, dash: usiz
 }
 
 /// A short human-readable number for tick labels.
+/// A horizontal grid line at `y` from `x0` to `x1`, with `value`'s label left of the axis.
+fn grid_row(img: &mut RgbImage, x0: f64, x1: f64, y: f64, value: f64) {
+    line(img, (x0, y), (x1, y), GRID, 0);
+    let l = label(value);
+    text(img, x0 as i64 - 8 - text_width(&l), y as i64 - 5, &l, INK);
+}
+
 fn label(v: f64) -> String {
     if v == 0.0 {
         return "0".into();
@@ -213,16 +220,7 @@ pub fn curves(
             if v.log10() > ly1 + 1e-9 || (m != 1.0 && ly1 - ly0 > 3.0) {
                 continue;
             }
-            let y = py(v);
-            line(&mut img, (x0, y), (x1, y), GRID, 0);
-            let l = label(v);
-            text(
-                &mut img,
-                x0 as i64 - 8 - text_width(&l),
-                y as i64 - 5,
-                &l,
-                INK,
-            );
+            grid_row(&mut img, x0, x1, py(v), v);
         }
         d += 1.0;
     }
@@ -347,16 +345,7 @@ pub fn bars(chart: &BarChart) -> Result<Vec<u8>, PlotError> {
     let slot = (x1 - x0) / n as f64;
     for i in 0..=4 {
         let v = hi * i as f64 / 4.0;
-        let y = py(v);
-        line(&mut img, (x0, y), (x1, y), GRID, 0);
-        let l = label(v);
-        text(
-            &mut img,
-            x0 as i64 - 8 - text_width(&l),
-            y as i64 - 5,
-            &l,
-            INK,
-        );
+        grid_row(&mut img, x0, x1, py(v), v);
     }
     let k = chart.series.len().max(1);
     for i in 0..n {
