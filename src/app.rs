@@ -36,8 +36,6 @@ pub enum AppError {
     #[error(transparent)]
     Sql(#[from] sql::SqlError),
     #[error(transparent)]
-    Bench(#[from] crate::bench::BenchError),
-    #[error(transparent)]
     Synth(#[from] crate::sources::synth::SynthError),
     #[error(transparent)]
     Scenario(#[from] crate::sim::scenario::ScenarioError),

@@ -577,7 +577,7 @@ enum Bench {
 fn peer_script(given: Option<PathBuf>, shipped: PeerScript) -> anyhow::Result<PathBuf> {
     match given {
         Some(path) => Ok(path),
-        None => Ok(shipped.path().map_err(app::AppError::from)?),
+        None => Ok(shipped.path()?),
     }
 }
 
@@ -924,7 +924,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 steps_per_episode: steps,
                 threads,
             };
-            let report = flowret::bench::ingest::run(&exe, &o).map_err(app::AppError::from)?;
+            let report = flowret::bench::ingest::run(&exe, &o)?;
             println!("{}", serde_json::to_string_pretty(&report)?);
         }
         Command::Bench(Bench::Scenes {
@@ -957,7 +957,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 python,
                 peer: peer_script(peer, PeerScript::FlowPcaBaseline)?,
             };
-            let report = flowret::bench::scenes::run(&exe, &o).map_err(app::AppError::from)?;
+            let report = flowret::bench::scenes::run(&exe, &o)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&report)?);
             } else {
@@ -980,7 +980,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 vae_steps,
                 threads,
             };
-            let report = flowret::bench::pipeline::run(&exe, &o).map_err(app::AppError::from)?;
+            let report = flowret::bench::pipeline::run(&exe, &o)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&report)?);
             } else {
@@ -998,7 +998,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 datasets: dataset,
                 scratch,
             };
-            let report = flowret::bench::flow_storage::run(&o).map_err(app::AppError::from)?;
+            let report = flowret::bench::flow_storage::run(&o)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&report)?);
             } else {
@@ -1023,7 +1023,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 peer: peer_pair(no_peer, python, peer, PeerScript::DisFlowEval)?,
                 repeat,
             };
-            let report = flowret::bench::flow::run(&o).map_err(app::AppError::from)?;
+            let report = flowret::bench::flow::run(&o)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&report)?);
             } else {
@@ -1051,7 +1051,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 out,
                 peer: peer_pair(no_peer, r.python, r.peer, PeerScript::FaissKnn)?,
             };
-            let rows = flowret::bench::knn::run(&o).map_err(app::AppError::from)?;
+            let rows = flowret::bench::knn::run(&o)?;
             if table {
                 print!("{}", flowret::bench::knn::format(&rows));
             } else {
@@ -1082,7 +1082,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 delta,
                 repeat,
             };
-            let r = flowret::bench::retrieve::run(&o).map_err(app::AppError::from)?;
+            let r = flowret::bench::retrieve::run(&o)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&r)?);
             } else {
@@ -1111,7 +1111,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 threads,
                 peer: peer_pair(no_peer, python, peer, PeerScript::FlaxVae)?,
             };
-            let report = flowret::bench::vae::run(&o).map_err(app::AppError::from)?;
+            let report = flowret::bench::vae::run(&o)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&report)?);
             } else {
