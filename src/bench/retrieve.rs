@@ -245,7 +245,7 @@ pub fn run(o: &RetrieveBenchOptions) -> Result<RetrieveBenchReport, BenchError> 
     let mut query_seconds = f64::INFINITY;
     let mut retrieved = 0;
     // The two sides alternate, each keeping its best, so a machine whose speed drifts between
-    // runs (as shared VMs do) slows both alike instead of only the side timed in its slow spell.
+    // runs (as shared VMs do) slows both alike instead of only the side timed while it is slow.
     let mut kernel_seconds = f64::INFINITY;
     let mut paired = Vec::with_capacity(o.repeat.max(1));
     for _ in 0..o.repeat.max(1) {
