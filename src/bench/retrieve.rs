@@ -65,7 +65,7 @@ pub struct RetrieveBenchReport {
     pub overhead: f64,
     /// The median over the repeats of each whole run's time over the bare kernel's just before
     /// it: the two sides of one pair run seconds apart, so a machine whose speed drifts over
-    /// the benchmark (where the two bests may come from different spells) moves both alike.
+    /// the benchmark (where the two bests may come from runs minutes apart) moves both alike.
     pub paired_overhead_median: f64,
 }
 
