@@ -483,7 +483,14 @@ pub fn format_retrieve(r: &RetrieveReport) -> String {
             s.n_prior.map_or("?".into(), |n| n.to_string()),
             match (s.threshold, s.strategy) {
                 (Some(t), _) => format!("normalised score >= {t}"),
-                (None, crate::stages::retrieve::Strategy::TopDelta) => format!("delta {}", s.delta),
+                (None, crate::stages::retrieve::Strategy::TopDelta) => match s.cut.get("rule") {
+                    Some(rule) => format!(
+                        "delta {:.4} chosen by the {} rule",
+                        s.delta,
+                        rule.as_str().unwrap_or("?")
+                    ),
+                    None => format!("delta {}", s.delta),
+                },
                 (None, crate::stages::retrieve::Strategy::Knn) => format!("{} per target frame", s.k),
             },
             s.eta.map_or("-".into(), |e| format!("{e:.4}")),

@@ -404,6 +404,10 @@ enum Bench {
         k: u32,
         #[arg(long, default_value_t = 0.35)]
         delta: f64,
+        /// Further cuts retrieved on each scene, flowret's rows only: shares and automatic
+        /// rules, comma-separated (`--cuts 0.05,0.2,density-ratio,holdout`).
+        #[arg(long, value_delimiter = ',')]
+        cuts: Vec<flowret::bench::scenes::Cut>,
         /// Motion VAE training steps (the demo's 300).
         #[arg(long, default_value_t = 300)]
         vae_steps: u64,
@@ -540,6 +544,9 @@ enum Bench {
         delta: f64,
         #[arg(long, default_value_t = 2)]
         repeat: usize,
+        /// Also time each `retrieve --delta auto` rule beside top delta (paired runs).
+        #[arg(long)]
+        rules: bool,
         #[arg(long)]
         json: bool,
     },
@@ -935,6 +942,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             adversarial,
             k,
             delta,
+            cuts,
             vae_steps,
             seed,
             threads,
@@ -951,6 +959,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 adversarial,
                 k,
                 delta,
+                cuts,
                 vae_steps,
                 seed,
                 threads,
@@ -1065,6 +1074,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             root,
             delta,
             repeat,
+            rules,
             json,
         }) => {
             let o = flowret::bench::retrieve::RetrieveBenchOptions {
@@ -1081,6 +1091,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 root_dir: root,
                 delta,
                 repeat,
+                rules,
             };
             let r = flowret::bench::retrieve::run(&o)?;
             if json {
@@ -1090,6 +1101,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     "retrieve n = {} x m = {}, d = {}, delta {}: {} retrieved; bare kernel {:.2}s, whole run {:.2}s (query {:.2}s): {:.2}x the kernel (best against best; median of adjacent pairs {:.2}x)",
                     r.n, r.m, r.d, r.delta, r.retrieved, r.kernel_seconds, r.retrieve_seconds, r.query_seconds, r.overhead, r.paired_overhead_median
                 );
+                for a in &r.auto_rules {
+                    println!(
+                        "  --delta auto --auto-rule {}: delta {:.4} ({} retrieved), whole run {:.2}s: {:.2}x top delta's (median of adjacent pairs)",
+                        a.rule, a.delta, a.retrieved, a.seconds, a.paired_ratio_median
+                    );
+                }
             }
         }
         Command::Bench(Bench::Vae {

@@ -24,7 +24,7 @@ use super::{failed, BenchError};
 use crate::retrieval::kernel::{self, TargetSet};
 use crate::retrieval::vectors;
 use crate::schema;
-use crate::stages::retrieve::{Method, RetrieveOptions, Strategy};
+use crate::stages::retrieve::{AutoRule, Delta, Method, RetrieveOptions, Strategy};
 use crate::store::parquet::write_batch;
 use crate::store::{layout, Root};
 
@@ -45,6 +45,22 @@ pub struct RetrieveBenchOptions {
     pub root_dir: PathBuf,
     pub delta: f64,
     pub repeat: usize,
+    /// Also time each `--delta auto` rule's whole run beside top delta's.
+    pub rules: bool,
+}
+
+/// One `--delta auto` rule's whole run beside top delta's on the same root.
+#[derive(Debug, Clone, Serialize)]
+pub struct AutoRuleRun {
+    pub rule: &'static str,
+    /// The share the rule kept.
+    pub delta: f64,
+    pub retrieved: u64,
+    /// Best wall time of the rule's whole run.
+    pub seconds: f64,
+    /// The median over the repeats of the rule's run time over the top-delta run just before
+    /// it (the two run seconds apart).
+    pub paired_ratio_median: f64,
 }
 
 /// The measurement.
@@ -67,6 +83,9 @@ pub struct RetrieveBenchReport {
     /// it: the two sides of one pair run seconds apart, so a machine whose speed drifts over
     /// the benchmark (where the two bests may come from runs minutes apart) moves both alike.
     pub paired_overhead_median: f64,
+    /// With `--rules`: each automatic cut's run beside top delta's.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub auto_rules: Vec<AutoRuleRun>,
 }
 
 fn strings(v: impl Iterator<Item = String>) -> ArrayRef {
@@ -233,13 +252,31 @@ pub fn run(o: &RetrieveBenchOptions) -> Result<RetrieveBenchReport, BenchError> 
     let options = RetrieveOptions {
         target: "bench_target".into(),
         priors: vec!["bench_prior".into()],
-        delta: o.delta,
+        delta: Delta::Share(o.delta),
         method: Method::Flow,
         strategy: Strategy::TopDelta,
         min_flow: Some(0.0),
         model: Some(model),
         run: Some("bench".into()),
         ..Default::default()
+    };
+    // One whole run from a clean slate (no earlier manifest or ledger record to skip on).
+    let whole_run = |options: &RetrieveOptions| {
+        let _ = std::fs::remove_dir_all(dir.join(layout::RETRIEVALS));
+        let _ =
+            std::fs::remove_dir_all(dir.join(layout::JOBS).join(crate::stages::retrieve::STAGE));
+        let t = Instant::now();
+        let report = crate::app::retrieve(
+            &dir.display().to_string(),
+            options,
+            &crate::app::JobSettings::default(),
+        )
+        .map_err(failed)?;
+        let seconds = t.elapsed().as_secs_f64();
+        let s = report
+            .summary
+            .ok_or_else(|| failed("the run wrote no summary"))?;
+        Ok::<_, BenchError>((seconds, s))
     };
     let mut retrieve_seconds = f64::INFINITY;
     let mut query_seconds = f64::INFINITY;
@@ -255,24 +292,40 @@ pub fn run(o: &RetrieveBenchOptions) -> Result<RetrieveBenchReport, BenchError> 
         std::hint::black_box(r);
         let kernel_run = t.elapsed().as_secs_f64();
         kernel_seconds = kernel_seconds.min(kernel_run);
-        let _ = std::fs::remove_dir_all(dir.join(layout::RETRIEVALS));
-        let _ =
-            std::fs::remove_dir_all(dir.join(layout::JOBS).join(crate::stages::retrieve::STAGE));
-        let t = Instant::now();
-        let report = crate::app::retrieve(
-            &dir.display().to_string(),
-            &options,
-            &crate::app::JobSettings::default(),
-        )
-        .map_err(failed)?;
-        let retrieve_run = t.elapsed().as_secs_f64();
+        let (retrieve_run, s) = whole_run(&options)?;
         retrieve_seconds = retrieve_seconds.min(retrieve_run);
         paired.push(retrieve_run / kernel_run);
-        let s = report
-            .summary
-            .ok_or_else(|| failed("the run wrote no summary"))?;
         query_seconds = query_seconds.min(s.query_seconds);
         retrieved = s.retrieved;
+    }
+    let mut auto_rules = Vec::new();
+    for rule in [AutoRule::DensityRatio, AutoRule::Holdout] {
+        if !o.rules {
+            break;
+        }
+        let auto = RetrieveOptions {
+            delta: Delta::Auto,
+            auto_rule: rule,
+            ..options.clone()
+        };
+        let mut best = f64::INFINITY;
+        let mut ratios = Vec::with_capacity(o.repeat.max(1));
+        let mut last = None;
+        for _ in 0..o.repeat.max(1) {
+            let (top, _) = whole_run(&options)?;
+            let (seconds, s) = whole_run(&auto)?;
+            best = best.min(seconds);
+            ratios.push(seconds / top);
+            last = Some(s);
+        }
+        let s = last.ok_or_else(|| failed("no run"))?;
+        auto_rules.push(AutoRuleRun {
+            rule: rule.name(),
+            delta: s.delta,
+            retrieved: s.retrieved,
+            seconds: best,
+            paired_ratio_median: median(&mut ratios),
+        });
     }
     Ok(RetrieveBenchReport {
         n,
@@ -285,6 +338,7 @@ pub fn run(o: &RetrieveBenchOptions) -> Result<RetrieveBenchReport, BenchError> 
         query_seconds,
         overhead: retrieve_seconds / kernel_seconds,
         paired_overhead_median: median(&mut paired),
+        auto_rules,
     })
 }
 

@@ -16,7 +16,61 @@ use std::process::Command;
 use serde::Serialize;
 
 use super::{io, BenchError};
+use crate::records::retrieval::AutoRule;
 use crate::sim::look::Scene;
+
+/// A further retrieval cut measured on each scene's root beside the main `--delta` (flowret's
+/// rows only: the baseline runs at the main delta).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Cut {
+    /// `--delta D`.
+    Share(f64),
+    /// `--delta auto --auto-rule R`.
+    Auto(AutoRule),
+}
+
+impl Cut {
+    fn run_name(self) -> String {
+        match self {
+            Cut::Share(d) => format!("flow-delta-{d}"),
+            Cut::Auto(r) => format!("flow-{}", r.name()),
+        }
+    }
+
+    fn label(self) -> String {
+        match self {
+            Cut::Share(d) => format!("flowret, delta {d}"),
+            Cut::Auto(r) => format!("flowret, auto {}", r.name()),
+        }
+    }
+
+    fn args(self) -> Vec<String> {
+        match self {
+            Cut::Share(d) => vec!["--delta".into(), d.to_string()],
+            Cut::Auto(r) => vec![
+                "--delta".into(),
+                "auto".into(),
+                "--auto-rule".into(),
+                r.name().into(),
+            ],
+        }
+    }
+}
+
+impl std::str::FromStr for Cut {
+    type Err = String;
+
+    /// A share (`0.2`) or an automatic rule's name (`density-ratio`, `holdout`).
+    fn from_str(s: &str) -> Result<Self, String> {
+        use clap::ValueEnum;
+        if let Ok(d) = s.parse::<f64>() {
+            return Ok(Cut::Share(d));
+        }
+        AutoRule::from_str(s, true)
+            .map(Cut::Auto)
+            .map_err(|_| format!("{s:?} is neither a share nor density-ratio / holdout"))
+    }
+}
 
 /// Phases after the grasp: where the useful and the adversarial demos move differently.
 const AFTER_GRASP: [&str; 2] = ["transport", "place"];
@@ -33,6 +87,8 @@ pub struct ScenesBenchOptions {
     /// The flow's frame gap, for flowret and the baseline alike.
     pub k: u32,
     pub delta: f64,
+    /// Further cuts retrieved on each root (flowret's rows only).
+    pub cuts: Vec<Cut>,
     pub vae_steps: u64,
     pub seed: u64,
     pub threads: Option<usize>,
@@ -81,17 +137,36 @@ fn flowret(exe: &Path, args: &[String]) -> Result<String, BenchError> {
     Ok(String::from_utf8_lossy(&out.stdout).into_owned())
 }
 
-/// The retrieved frames' useful share per phase, from the manifest and the frames' labels.
-const SHARES_SQL: &str = "SELECT f.\"steps/label_phase\" AS phase, count(*) AS n, \
+/// The retrieved frames' useful share per phase of run `run`, from the manifest and the
+/// frames' labels.
+fn shares_sql(run: &str) -> String {
+    format!(
+        "SELECT f.\"steps/label_phase\" AS phase, count(*) AS n, \
 avg(CASE WHEN f.\"steps/label_role\" = 'useful' THEN 1.0 ELSE 0.0 END) AS share \
 FROM manifest m JOIN frames f ON f.dataset = m.dataset AND f.split = m.split \
 AND f.episode_id = m.episode_id AND f.step = m.step \
-WHERE m.role = 'retrieved' AND m.run = 'flow' GROUP BY 1 ORDER BY 1";
+WHERE m.role = 'retrieved' AND m.run = {} GROUP BY 1 ORDER BY 1",
+        crate::sql::literal(run)
+    )
+}
 
-fn flowret_row(exe: &Path, scene: Scene, root: &str) -> Result<SceneRow, BenchError> {
+fn flowret_row(
+    exe: &Path,
+    scene: Scene,
+    root: &str,
+    run: &str,
+    method: String,
+) -> Result<SceneRow, BenchError> {
     let text = flowret(
         exe,
-        &["sql", "--root", root, "--format", "json", SHARES_SQL].map(String::from),
+        &[
+            "sql".to_string(),
+            "--root".into(),
+            root.into(),
+            "--format".into(),
+            "json".into(),
+            shares_sql(run),
+        ],
     )?;
     let rows: Vec<serde_json::Value> = serde_json::from_str(text.trim())
         .map_err(|e| BenchError::Failed(format!("{root}: shares are not JSON: {e}: {text}")))?;
@@ -114,7 +189,7 @@ fn flowret_row(exe: &Path, scene: Scene, root: &str) -> Result<SceneRow, BenchEr
     let ratio = |a: f64, b: f64| (b > 0.0).then(|| a / b);
     Ok(SceneRow {
         scene: scene.name().into(),
-        method: "flowret".into(),
+        method,
         retrieved: n as u64,
         useful_share: ratio(useful, n),
         after_grasp: ratio(useful_after, n_after),
@@ -246,8 +321,32 @@ pub fn run(exe: &Path, o: &ScenesBenchOptions) -> Result<ScenesBenchReport, Benc
         ] {
             flowret(exe, &args)?;
         }
-        rows.push(flowret_row(exe, scene, &root)?);
+        rows.push(flowret_row(exe, scene, &root, "flow", "flowret".into())?);
         rows.push(baseline_row(o, scene, &root)?);
+        for cut in &o.cuts {
+            let mut args = with_threads(&[
+                "retrieve",
+                "--root",
+                &root,
+                "--target",
+                "peg_target",
+                "--prior",
+                "peg_prior",
+                "--method",
+                "flow",
+                "--run",
+                &cut.run_name(),
+            ]);
+            args.extend(cut.args());
+            flowret(exe, &args)?;
+            rows.push(flowret_row(
+                exe,
+                scene,
+                &root,
+                &cut.run_name(),
+                cut.label(),
+            )?);
+        }
     }
     Ok(ScenesBenchReport {
         k: o.k,

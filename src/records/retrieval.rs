@@ -62,6 +62,95 @@ impl Strategy {
     }
 }
 
+/// How much of the prior a top-delta run keeps: a fixed share, or `auto` (an [`AutoRule`]
+/// chooses the cut from the data). `--delta 0.35`, `--delta auto`; in a pipeline file
+/// `delta = 0.35` or `delta = "auto"`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Delta {
+    /// The share in (0, 1]: the `ceil(delta * N)` nearest prior frames.
+    Share(f64),
+    /// The cut chosen by the run's [`AutoRule`].
+    Auto,
+}
+
+impl Delta {
+    /// The fixed share, `None` for `auto`.
+    pub fn share(self) -> Option<f64> {
+        match self {
+            Delta::Share(d) => Some(d),
+            Delta::Auto => None,
+        }
+    }
+}
+
+impl std::fmt::Display for Delta {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Delta::Share(d) => write!(f, "{d}"),
+            Delta::Auto => f.write_str("auto"),
+        }
+    }
+}
+
+impl std::str::FromStr for Delta {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        if s.eq_ignore_ascii_case("auto") {
+            return Ok(Delta::Auto);
+        }
+        s.parse::<f64>()
+            .map(Delta::Share)
+            .map_err(|_| format!("{s:?} is neither a share in (0, 1] nor \"auto\""))
+    }
+}
+
+impl Serialize for Delta {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        match self {
+            Delta::Share(d) => s.serialize_f64(*d),
+            Delta::Auto => s.serialize_str("auto"),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for Delta {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(untagged)]
+        enum Raw {
+            Share(f64),
+            Word(String),
+        }
+        match Raw::deserialize(d)? {
+            Raw::Share(x) => Ok(Delta::Share(x)),
+            Raw::Word(w) => w.parse().map_err(serde::de::Error::custom),
+        }
+    }
+}
+
+/// The rules `--delta auto` chooses its cut by.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum AutoRule {
+    /// Importance-weighted retrieval's rule: keep the prior frames where the target's kernel
+    /// density exceeds the prior's (`pipelines/retrieve_flow_density.sql`).
+    DensityRatio,
+    /// Keep the prior frames as near the target as 90% of the target's own frames are to the
+    /// other target demos (`pipelines/retrieve_flow_holdout.sql`).
+    Holdout,
+}
+
+impl AutoRule {
+    /// The label in summaries and run names.
+    pub fn name(self) -> &'static str {
+        match self {
+            AutoRule::DensityRatio => "density-ratio",
+            AutoRule::Holdout => "holdout",
+        }
+    }
+}
+
 /// `retrievals/<run>/summary.json`.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct RetrievalSummary {
@@ -70,6 +159,8 @@ pub struct RetrievalSummary {
     pub strategy: Strategy,
     pub target: String,
     pub priors: Vec<String>,
+    /// The share of the prior kept: the fixed `--delta`, or for `--delta auto` the one the
+    /// rule chose (retrieved / N).
     pub delta: f64,
     pub k: usize,
     /// Behavior Retrieval's cut on the normalised score (br runs only).
@@ -84,6 +175,11 @@ pub struct RetrievalSummary {
     pub retrieved: u64,
     /// The threshold: the largest retrieved distance.
     pub eta: Option<f32>,
+    /// How the cut was chosen, as the SQL reported it (its last statement's `cut_*` columns,
+    /// the prefix dropped): for `--delta auto`, the rule and the values it chose by. Empty for
+    /// a fixed cut.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub cut: BTreeMap<String, serde_json::Value>,
     /// Retrieved rows per prior dataset.
     pub retrieved_per_dataset: BTreeMap<String, u64>,
     /// The SQL as run, parameters bound.

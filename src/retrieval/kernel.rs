@@ -1,8 +1,9 @@
 //! The exact Euclidean distance kernel behind retrieval: for every prior vector its nearest
 //! target ([`nearest`], the FlowRetrieval score) and for every target its `k` nearest prior
-//! vectors ([`knn`], the appendix's k-NN variant).
+//! vectors ([`knn`], the appendix's k-NN variant); [`density`] sums Gaussian kernel values
+//! over the same tiles (the density-ratio cut).
 //!
-//! Both run the same cache-blocked tile: 12 (AVX-512) or 4 (portable / AVX2) prior rows against
+//! All run the same cache-blocked tile: 12 (AVX-512) or 4 (portable / AVX2) prior rows against
 //! 32 targets, accumulating `x . y` with FMAs in registers over the whole dimension, then
 //! `||y||^2 - 2 x . y` (the row's `||x||^2` does not change which target is nearest; the k-NN
 //! side, ranking rows for one target, adds it). Targets
@@ -668,6 +669,9 @@ dispatch!(knn_chunk, knn_chunk_with,
     isa of targets (
     x: &[f32], base: u32, targets: &TargetSet, acc: &mut TopK
 ));
+
+// After `dispatch!`, which it uses.
+pub mod density;
 
 #[cfg(test)]
 mod tests {

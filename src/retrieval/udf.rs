@@ -22,14 +22,16 @@
 //!
 //! - `kth_smallest(value, k)`: an aggregate, the exact k-th smallest value
 //!   ([`super::order_stat`]), registered here with the rest.
+//! - `log_kernel_density`, `scott_bandwidth` and `uniform_hash`: the density-ratio cut's
+//!   functions ([`super::density_udf`]), registered here too.
 //!
 //! Vectors are `FixedSizeList<Float32, D>` read in place, or any list of floats (copied).
 //! NULL vectors and mismatched dimensions are errors naming the function and row.
 
 use std::hash::{Hash, Hasher};
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 
-use arrow::array::{Array, ArrayRef, AsArray, Float32Array, RecordBatch, UInt32Array};
+use arrow::array::{ArrayRef, Float32Array, RecordBatch, UInt32Array};
 use arrow::compute::take;
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use datafusion::catalog::{Session, TableFunctionArgs, TableFunctionImpl};
@@ -43,6 +45,7 @@ use datafusion::logical_expr::{
 use datafusion::prelude::SessionContext;
 
 use super::kernel::{self, TargetSet};
+use super::sets::{is_vector_set_type, is_vector_type, set_argument, SetCache};
 use super::vectors;
 
 /// Registers every function of this module in `ctx`.
@@ -71,29 +74,11 @@ pub fn register_with_pool(ctx: &SessionContext, pool: Option<Arc<rayon::ThreadPo
     ] {
         ctx.register_udf(ScalarUDF::new_from_impl(VectorOp::new(kind)));
     }
+    super::density_udf::register(ctx, pool.clone());
     ctx.register_udtf("knn", Arc::new(KnnFunction { pool }));
     ctx.register_udaf(datafusion::logical_expr::AggregateUDF::new_from_impl(
         super::order_stat::KthSmallest::default(),
     ));
-}
-
-fn is_vector_type(t: &DataType) -> bool {
-    match t {
-        DataType::FixedSizeList(f, _) | DataType::List(f) | DataType::LargeList(f) => {
-            matches!(f.data_type(), DataType::Float32 | DataType::Float64)
-        }
-        _ => false,
-    }
-}
-
-/// A vector set's type: a list whose items are vectors.
-fn is_vector_set_type(t: &DataType) -> bool {
-    match t {
-        DataType::FixedSizeList(f, _) | DataType::List(f) | DataType::LargeList(f) => {
-            is_vector_type(f.data_type())
-        }
-        _ => false,
-    }
 }
 
 fn df_err(function: &str, e: impl std::fmt::Display) -> datafusion::error::DataFusionError {
@@ -121,9 +106,7 @@ fn match_fields() -> arrow::datatypes::Fields {
 struct NearestL2 {
     output: NearestOutput,
     signature: Signature,
-    /// The last target set packed, with the array it came from (kept alive so its address
-    /// identifies it): a scalar subquery's value is the same array for every batch.
-    cache: Mutex<Option<(ArrayRef, Arc<TargetSet>)>>,
+    cache: SetCache,
     pool: Option<Arc<rayon::ThreadPool>>,
 }
 
@@ -140,33 +123,9 @@ impl NearestL2 {
         NearestL2 {
             output,
             signature: Signature::any(2, Volatility::Immutable),
-            cache: Mutex::new(None),
+            cache: SetCache::default(),
             pool,
         }
-    }
-
-    fn targets(&self, set: &ArrayRef) -> Result<Arc<TargetSet>> {
-        let name = self.name();
-        let mut cache = self
-            .cache
-            .lock()
-            .map_err(|_| df_err(name, "cache poisoned"))?;
-        if let Some((a, t)) = cache.as_ref() {
-            if Arc::ptr_eq(a, set) {
-                return Ok(t.clone());
-            }
-        }
-        // `set` is a one-row list array whose value is the vector set.
-        let inner: ArrayRef = match set.data_type() {
-            DataType::List(_) => set.as_list::<i32>().value(0),
-            DataType::LargeList(_) => set.as_list::<i64>().value(0),
-            DataType::FixedSizeList(..) => set.as_fixed_size_list().value(0),
-            t => return exec_err!("{name}: targets must be a list of vectors, got {t}"),
-        };
-        let v = vectors::vectors("targets", inner.as_ref()).map_err(|e| df_err(name, e))?;
-        let packed = Arc::new(TargetSet::new(&v.values, v.dim).map_err(|e| df_err(name, e))?);
-        *cache = Some((set.clone(), packed.clone()));
-        Ok(packed)
     }
 }
 
@@ -219,29 +178,12 @@ impl ScalarUDFImpl for NearestL2 {
 
     fn invoke_with_args(&self, args: ScalarFunctionArgs) -> Result<ColumnarValue> {
         let name = self.name();
-        let set = match &args.args[1] {
-            ColumnarValue::Scalar(s) if s.is_null() => {
-                return exec_err!("{name}: the target set is NULL (an empty target query?)")
-            }
-            ColumnarValue::Scalar(s) => s.to_array()?,
-            ColumnarValue::Array(a) => {
-                // One set repeated per row (e.g. a cross join): accept it when every row holds
-                // the same set, by taking the first; anything else is a correlated use.
-                if a.is_empty() {
-                    return Ok(ColumnarValue::Array(arrow::array::new_empty_array(
-                        args.return_type(),
-                    )));
-                }
-                let first = a.slice(0, 1);
-                if a.len() > 1 && a.slice(1, 1).as_ref() != first.as_ref() {
-                    return exec_err!(
-                        "{name}: the target set must be the same for every row (a scalar subquery)"
-                    );
-                }
-                first
-            }
+        let Some(set) = set_argument(name, &args.args[1])? else {
+            return Ok(ColumnarValue::Array(arrow::array::new_empty_array(
+                args.return_type(),
+            )));
         };
-        let targets = self.targets(&set)?;
+        let targets = self.cache.packed(name, &set)?;
         let z = args.args[0].to_array(args.number_rows)?;
         let v = vectors::vectors("z", z.as_ref()).map_err(|e| df_err(name, e))?;
         if v.rows > 0 && v.dim != targets.dim() {
@@ -610,7 +552,7 @@ impl TableProvider for KnnTable {
 mod tests {
     use super::*;
     use crate::model::rng;
-    use arrow::array::{FixedSizeListArray, Float32Array, UInt32Array};
+    use arrow::array::{Array, AsArray, FixedSizeListArray, Float32Array, UInt32Array};
     use arrow::datatypes::Float32Type;
 
     fn vectors_table(n: usize, d: usize, seed: u64) -> (RecordBatch, Vec<f32>) {

@@ -82,12 +82,17 @@ pub const FLOWS_SCHEMA_VERSION: &str = "1.1";
 /// resolution, the stored grid and precision, which every reader of the field needs.
 pub const META_FLOW: &str = "flowret.flow";
 
+/// Version of the `manifest` table: 1.1 adds `weight`, the sampling weight of a row (NULL in
+/// 1.0 files, which read as weight 1).
+pub const MANIFEST_SCHEMA_VERSION: &str = "1.1";
+
 /// The schema version files of `table` are written with: [`SCHEMA_VERSION`], or a later minor
 /// version of it for a table that has gained one (same major version, so every reader of
 /// major version 1 reads them).
 pub fn table_version(table: &str) -> &'static str {
     match table {
         "flows" => FLOWS_SCHEMA_VERSION,
+        "manifest" => MANIFEST_SCHEMA_VERSION,
         _ => SCHEMA_VERSION,
     }
 }
@@ -242,6 +247,7 @@ pub fn manifest_fields() -> Vec<Field> {
         Field::new("rank", DataType::UInt64, true),
         Field::new("target_episode_id", DataType::Utf8, true),
         Field::new("target_step", DataType::UInt32, true),
+        Field::new("weight", DataType::Float64, true),
     ]
 }
 

@@ -494,6 +494,7 @@ fn retrieval_summaries(root: &Root) -> Result<RecordBatch, SqlError> {
         Field::new("n_target", DataType::UInt64, false),
         Field::new("retrieved", DataType::UInt64, false),
         Field::new("eta", DataType::Float32, true),
+        Field::new("cut_rule", DataType::Utf8, true),
         Field::new("query_seconds", DataType::Float64, false),
         Field::new("sql", DataType::Utf8, false),
     ]));
@@ -531,6 +532,15 @@ fn retrieval_summaries(root: &Root) -> Result<RecordBatch, SqlError> {
             )),
             Arc::new(arrow::array::Float32Array::from(
                 runs.iter().map(|r| r.eta).collect::<Vec<_>>(),
+            )),
+            Arc::new(StringArray::from(
+                runs.iter()
+                    .map(|r| {
+                        r.cut
+                            .get("rule")
+                            .and_then(|v| v.as_str().map(str::to_string))
+                    })
+                    .collect::<Vec<_>>(),
             )),
             Arc::new(arrow::array::Float64Array::from_iter_values(
                 runs.iter().map(|r| r.query_seconds),

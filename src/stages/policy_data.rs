@@ -84,6 +84,25 @@ impl SampleRole {
     }
 }
 
+/// How retrieved samples are drawn in training.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Weighting {
+    /// Every retrieved frame as likely as any other.
+    #[default]
+    Uniform,
+    /// Retrieved frames in proportion to the manifest's `weight` column (the density ratio of
+    /// the density-ratio cut): each is prepared as many times as systematic resampling of the
+    /// weights gives it, so a uniform draw over the samples is a weighted draw over the frames.
+    Manifest,
+}
+
+impl Weighting {
+    fn is_uniform(&self) -> bool {
+        *self == Weighting::Uniform
+    }
+}
+
 /// How samples are cut: part of the samples' identity.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct SampleOptions {
@@ -95,6 +114,10 @@ pub struct SampleOptions {
     pub chunk: usize,
     /// Roles to prepare.
     pub roles: Vec<SampleRole>,
+    /// How retrieved rows are drawn. Left out of the identity when uniform, so samples
+    /// prepared before weighting existed keep their id.
+    #[serde(default, skip_serializing_if = "Weighting::is_uniform")]
+    pub weighting: Weighting,
 }
 
 pub use crate::input::SampleLayout;
@@ -198,8 +221,8 @@ pub type EpisodeKey = (String, String);
 /// A frame's key within a dataset: `(split, episode_id, step)`.
 type FrameKey = (String, String, u32);
 
-/// Per dataset, per episode: the manifest's steps and their role.
-pub type ManifestRows = BTreeMap<String, HashMap<EpisodeKey, Vec<(u32, SampleRole)>>>;
+/// Per dataset, per episode: the manifest's steps, their role and their weight.
+pub type ManifestRows = BTreeMap<String, HashMap<EpisodeKey, Vec<(u32, SampleRole, f64)>>>;
 
 /// The manifest of a retrieval run, reduced to what sampling needs.
 #[derive(Debug, Clone)]
@@ -240,11 +263,18 @@ impl Manifest {
         let mut rows = ManifestRows::new();
         let mut counts = BTreeMap::new();
         let mut method = String::new();
-        for b in file.read(
-            root,
-            None,
-            &["method", "role", "dataset", "split", "episode_id", "step"],
-        )? {
+        // `weight` came with schema 1.1: older manifests weigh every row 1.
+        let has_weight = file
+            .reader(root)?
+            .schema()
+            .fields()
+            .iter()
+            .any(|f| f.name() == "weight");
+        let mut columns = vec!["method", "role", "dataset", "split", "episode_id", "step"];
+        if has_weight {
+            columns.push("weight");
+        }
+        for b in file.read(root, None, &columns)? {
             let b = b?;
             let s = |name: &str| -> Result<StringArray, PolicyDataError> {
                 let c = b.column_by_name(name).ok_or_else(|| {
@@ -270,6 +300,16 @@ impl Manifest {
                 .ok_or_else(|| {
                     PolicyDataError::Bad(format!("{display}: no u32 column \"step\""))
                 })?;
+            let weight = match b.column_by_name("weight") {
+                Some(c) => Some(
+                    arrow::compute::cast(c, &DataType::Float64)
+                        .map_err(|e| PolicyDataError::Bad(format!("{display}: weight: {e}")))?,
+                ),
+                None => None,
+            };
+            let weight = weight
+                .as_ref()
+                .map(|w| arrow::array::AsArray::as_primitive::<arrow::datatypes::Float64Type>(w));
             for i in 0..b.num_rows() {
                 let r = match role.value(i) {
                     "target" => SampleRole::Target,
@@ -283,12 +323,21 @@ impl Manifest {
                 if method.is_empty() {
                     method = m.value(i).to_string();
                 }
+                let w = match weight {
+                    Some(w) if w.is_valid(i) => w.value(i),
+                    _ => 1.0,
+                };
+                if !(w.is_finite() && w >= 0.0) {
+                    return Err(PolicyDataError::Bad(format!(
+                        "{display}: row {i}: weight {w} is not a finite number >= 0"
+                    )));
+                }
                 *counts.entry(r).or_insert(0) += 1;
                 rows.entry(dataset.value(i).to_string())
                     .or_default()
                     .entry((split.value(i).to_string(), ep.value(i).to_string()))
                     .or_default()
-                    .push((step.value(i), r));
+                    .push((step.value(i), r, w));
             }
         }
         Ok(Manifest {
@@ -317,6 +366,8 @@ pub struct SampleStage {
     layout: SampleLayout,
     camera: (String, usize, usize),
     id: String,
+    /// With `--weighting manifest`: how many times each retrieved frame is prepared.
+    copies: Option<HashMap<(String, String, String, u32), u32>>,
 }
 
 impl SampleStage {
@@ -370,6 +421,13 @@ impl SampleStage {
             .to_string(),
         );
         let id = hex::encode(&h.finalize()[..8]);
+        let copies = match options.weighting {
+            Weighting::Uniform => None,
+            Weighting::Manifest => Some(
+                retrieved_copies(&manifest)
+                    .map_err(|m| PolicyDataError::Bad(format!("{}: {m}", manifest.info.rel)))?,
+            ),
+        };
         Ok(SampleStage {
             root: root.clone(),
             manifest,
@@ -379,6 +437,7 @@ impl SampleStage {
             layout,
             camera,
             id,
+            copies,
         })
     }
 
@@ -487,8 +546,8 @@ impl SampleStage {
                 let role = wanted.get(&key).and_then(|steps| {
                     steps
                         .iter()
-                        .find(|(s, r)| *s == step.value(i) && roles.contains(r))
-                        .map(|(_, r)| *r)
+                        .find(|(s, r, _)| *s == step.value(i) && roles.contains(r))
+                        .map(|(_, r, _)| *r)
                 });
                 if let Some(r) = role {
                     todo.push((i, key.clone(), r));
@@ -586,13 +645,30 @@ impl SampleStage {
                     let (_, a) = &episode[(at + j).min(episode.len() - 1)];
                     cols.actions.extend_from_slice(a);
                 }
-                cols.dataset.push(frames.dataset.clone());
-                cols.split.push(split.clone());
-                cols.episode.push(ep.clone());
-                cols.step.push(*step);
-                cols.pixels.push(px.clone());
-                cols.flow.extend_from_slice(field);
-                cols.state.extend_from_slice(state);
+                let times = match (&self.copies, role) {
+                    (Some(c), SampleRole::Retrieved) => c
+                        .get(&(frames.dataset.clone(), split.clone(), ep.clone(), *step))
+                        .copied()
+                        .unwrap_or(0),
+                    _ => 1,
+                };
+                let actions_at = cols.actions.len() - l.chunk * l.action_dim;
+                for copy in 0..times {
+                    if copy > 0 {
+                        cols.actions
+                            .extend_from_within(actions_at..actions_at + l.chunk * l.action_dim);
+                    }
+                    cols.dataset.push(frames.dataset.clone());
+                    cols.split.push(split.clone());
+                    cols.episode.push(ep.clone());
+                    cols.step.push(*step);
+                    cols.pixels.push(px.clone());
+                    cols.flow.extend_from_slice(field);
+                    cols.state.extend_from_slice(state);
+                }
+                if times == 0 {
+                    cols.actions.truncate(actions_at);
+                }
             }
             if cols.step.is_empty() {
                 continue;
@@ -612,6 +688,53 @@ impl SampleStage {
             quarantined: vec![],
         })
     }
+}
+
+/// Copies of each retrieved frame (key `(dataset, split, episode_id, step)`) from the
+/// manifest's weights by systematic resampling: in key order, frame `i` gets
+/// `floor(C_i + 1/2) - floor(C_{i-1} + 1/2)` copies, `C_i` the running sum of the weights
+/// scaled to total the number of retrieved frames. The copies then total that number, each
+/// frame's within one of its share (Kitagawa, 1996), with no random draw to seed.
+fn retrieved_copies(
+    manifest: &Manifest,
+) -> Result<HashMap<(String, String, String, u32), u32>, String> {
+    let mut keyed: Vec<((String, String, String, u32), f64)> = Vec::new();
+    for (dataset, episodes) in &manifest.rows {
+        for ((split, ep), steps) in episodes {
+            for &(step, role, w) in steps {
+                if role == SampleRole::Retrieved {
+                    keyed.push(((dataset.clone(), split.clone(), ep.clone(), step), w));
+                }
+            }
+        }
+    }
+    keyed.sort_by(|a, b| a.0.cmp(&b.0));
+    let weights: Vec<f64> = keyed.iter().map(|(_, w)| *w).collect();
+    let copies = systematic_copies(&weights)
+        .ok_or("--weighting manifest: the retrieved rows' weights sum to 0".to_string())?;
+    Ok(keyed.into_iter().map(|(k, _)| k).zip(copies).collect())
+}
+
+/// Systematic resampling of `weights` into as many whole copies as there are weights (see
+/// [`retrieved_copies`]); `None` when the weights sum to 0.
+fn systematic_copies(weights: &[f64]) -> Option<Vec<u32>> {
+    let total: f64 = weights.iter().sum();
+    if weights.is_empty() {
+        return Some(vec![]);
+    }
+    if !(total > 0.0 && total.is_finite()) {
+        return None;
+    }
+    let n = weights.len() as f64;
+    let mut out = Vec::with_capacity(weights.len());
+    let (mut running, mut before) = (0f64, 0f64);
+    for &w in weights {
+        running += w;
+        let at = (running / total * n + 0.5).floor();
+        out.push((at - before).max(0.0) as u32);
+        before = at;
+    }
+    Some(out)
 }
 
 /// The camera of a frames file with the stored size of its first picture.
@@ -805,5 +928,33 @@ impl Stage for SampleStage {
             .map_err(|e| UnitFailure::Failed(e.to_string()))?;
         ctx.add_rows(out.rows);
         Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn systematic_copies_total_the_rows_and_follow_the_weights() {
+        assert_eq!(systematic_copies(&[1.0, 1.0, 1.0]), Some(vec![1, 1, 1]));
+        // Weights 3 : 1 over four rows, the heavy ones first.
+        assert_eq!(
+            systematic_copies(&[3.0, 3.0, 1.0, 1.0]),
+            Some(vec![2, 1, 1, 0])
+        );
+        let w: Vec<f64> = (0..1000).map(|i| ((i * 7919) % 13) as f64).collect();
+        let c = systematic_copies(&w).unwrap();
+        assert_eq!(c.iter().sum::<u32>(), 1000);
+        let total: f64 = w.iter().sum();
+        for (wi, ci) in w.iter().zip(&c) {
+            let share = wi / total * 1000.0;
+            assert!(
+                (f64::from(*ci) - share).abs() < 1.0,
+                "{wi}: {ci} vs {share}"
+            );
+        }
+        assert_eq!(systematic_copies(&[0.0, 0.0]), None);
+        assert_eq!(systematic_copies(&[]), Some(vec![]));
     }
 }

@@ -19,7 +19,7 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 pub use crate::records::retrieval::{
-    manifest_path, summaries, summary_path, Method, RetrievalSummary, Strategy,
+    manifest_path, summaries, summary_path, AutoRule, Delta, Method, RetrievalSummary, Strategy,
 };
 
 use crate::job::{
@@ -88,6 +88,10 @@ pub const FLOW_KNN_SQL: &str = include_str!("../../pipelines/retrieve_flow_knn.s
 pub const PROPRIO_SQL: &str = include_str!("../../pipelines/retrieve_proprio.sql");
 /// ProprioRetrieval's k-NN variant.
 pub const PROPRIO_KNN_SQL: &str = include_str!("../../pipelines/retrieve_proprio_knn.sql");
+/// FlowRetrieval cut by the density ratio (`--delta auto`).
+pub const FLOW_DENSITY_SQL: &str = include_str!("../../pipelines/retrieve_flow_density.sql");
+/// FlowRetrieval cut where the target's held-out demos fall (`--delta auto --auto-rule holdout`).
+pub const FLOW_HOLDOUT_SQL: &str = include_str!("../../pipelines/retrieve_flow_holdout.sql");
 /// Behavior Retrieval.
 pub const BR_SQL: &str = include_str!("../../pipelines/retrieve_br.sql");
 /// Behavior Retrieval's cut on the min-max normalised score (method.md: "e.g. 0.85").
@@ -126,9 +130,15 @@ pub struct RetrieveOptions {
     /// Prior datasets to retrieve from (`--prior a b` or repeated).
     #[arg(long = "prior", required = true, num_args = 1..)]
     pub priors: Vec<String>,
-    /// Share of the prior kept by top-delta: the ceil(delta * N) nearest frames.
-    #[arg(long, default_value_t = 0.35)]
-    pub delta: f64,
+    /// Share of the prior kept by top-delta: the ceil(delta * N) nearest frames, or `auto`
+    /// (the cut chosen by --auto-rule; flow top-delta only).
+    #[arg(long, default_value = "0.35")]
+    pub delta: Delta,
+    /// The rule `--delta auto` cuts by: density-ratio (keep frames where the target's kernel
+    /// density exceeds the prior's) or holdout (as near as 90% of the target's own frames are
+    /// to its other demos).
+    #[arg(long, value_enum, default_value_t = AutoRule::DensityRatio)]
+    pub auto_rule: AutoRule,
     #[arg(long, value_enum, default_value_t = Method::Flow)]
     pub method: Method,
     #[arg(long, value_enum, default_value_t = Strategy::TopDelta)]
@@ -162,7 +172,8 @@ impl Default for RetrieveOptions {
         RetrieveOptions {
             target: String::new(),
             priors: vec![],
-            delta: 0.35,
+            delta: Delta::Share(0.35),
+            auto_rule: AutoRule::DensityRatio,
             method: Method::Flow,
             strategy: Strategy::TopDelta,
             k: 10,
@@ -241,8 +252,21 @@ impl RetrieveStage {
                 opts.target
             ));
         }
-        if !(opts.delta > 0.0 && opts.delta <= 1.0) {
-            return bad(format!("--delta {}: must be in (0, 1]", opts.delta));
+        match opts.delta {
+            Delta::Share(d) if !(d > 0.0 && d <= 1.0) => {
+                return bad(format!("--delta {d}: must be in (0, 1] or auto"));
+            }
+            Delta::Auto
+                if opts.sql.is_none()
+                    && (opts.method != Method::Flow || opts.strategy != Strategy::TopDelta) =>
+            {
+                return bad(format!(
+                    "--delta auto chooses a top-delta cut of FlowRetrieval (--method flow --strategy top-delta), not of --method {} --strategy {}; run your own rule with --sql FILE",
+                    opts.method.name(),
+                    opts.strategy.name()
+                ));
+            }
+            _ => {}
         }
         if opts.k == 0 {
             return bad("--k: must be at least 1".into());
@@ -265,11 +289,17 @@ impl RetrieveStage {
             ));
         }
         let strategy_name = opts.strategy.name();
-        let run = opts.run.clone().unwrap_or_else(|| match opts.method {
-            // A score cut, not a strategy.
-            Method::Br => format!("br-{}", opts.target),
-            m => format!("{}-{strategy_name}-{}", m.name(), opts.target),
-        });
+        let run = opts
+            .run
+            .clone()
+            .unwrap_or_else(|| match (opts.method, opts.delta) {
+                // A score cut, not a strategy.
+                (Method::Br, _) => format!("br-{}", opts.target),
+                (m, Delta::Auto) => {
+                    format!("{}-{}-{}", m.name(), opts.auto_rule.name(), opts.target)
+                }
+                (m, Delta::Share(_)) => format!("{}-{strategy_name}-{}", m.name(), opts.target),
+            });
         if !layout::valid_dataset_name(&run) {
             return bad(format!(
                 "--run {run:?}: letters, digits, '-', '_' and '.' only"
@@ -280,6 +310,18 @@ impl RetrieveStage {
             None => None,
         };
         let (template, source) = match (&opts.sql, opts.method, opts.strategy) {
+            (None, Method::Flow, Strategy::TopDelta) if opts.delta == Delta::Auto => {
+                match opts.auto_rule {
+                    AutoRule::DensityRatio => (
+                        FLOW_DENSITY_SQL.to_string(),
+                        "pipelines/retrieve_flow_density.sql".into(),
+                    ),
+                    AutoRule::Holdout => (
+                        FLOW_HOLDOUT_SQL.to_string(),
+                        "pipelines/retrieve_flow_holdout.sql".into(),
+                    ),
+                }
+            }
             (Some(p), _, _) => (
                 std::fs::read_to_string(p).map_err(|source| RetrieveError::SqlFile {
                     path: p.display().to_string(),
@@ -319,7 +361,12 @@ impl RetrieveStage {
             ),
             (
                 "delta_ppm",
-                format!("{}", (opts.delta * DELTA_SCALE).round() as u64),
+                // `auto` leaves the share to the SQL's rule; a top-delta file run with it keeps
+                // nothing rather than a share nobody chose.
+                match opts.delta {
+                    Delta::Share(d) => format!("{}", (d * DELTA_SCALE).round() as u64),
+                    Delta::Auto => "NULL".to_string(),
+                },
             ),
             (
                 "threshold_ppm",
@@ -403,13 +450,13 @@ impl RetrieveStage {
     }
 
     /// Runs the SQL's statements in order and hands the last one's batches to `rows` as they
-    /// come; returns N when the SQL reports it or its `prior_frames` view can count it, and
-    /// each statement's seconds.
+    /// come; returns what the SQL reported beside its rows (N when the SQL reports it or its
+    /// `prior_frames` view can count it, and the cut) and each statement's seconds.
     async fn query(
         &self,
         ctx: &datafusion::prelude::SessionContext,
         mut rows: impl FnMut(&RecordBatch) -> Result<(), String>,
-    ) -> Result<(Option<u64>, Vec<f64>), String> {
+    ) -> Result<(Reported, Vec<f64>), String> {
         // The job's thread count bounds the query: as many DataFusion partitions, and the
         // kernel on a pool of that size rather than rayon's global one. (This future is driven
         // by `block_on` on the engine's worker, so the current pool is the job's.)
@@ -447,6 +494,8 @@ impl RetrieveStage {
         let n = statements.len();
         // N as the last statement's rows report it (the largest value of their column).
         let mut reported: Option<u64> = None;
+        // The cut as the first row reports it.
+        let mut cut: Option<BTreeMap<String, serde_json::Value>> = None;
         let mut seconds = Vec::with_capacity(n);
         for (i, st) in statements.into_iter().enumerate() {
             let at = |e: datafusion::error::DataFusionError| {
@@ -477,6 +526,9 @@ impl RetrieveStage {
             while let Some(batch) = rx.recv().await {
                 consumed = batch.map_err(at).and_then(|batch| {
                     reported = reported.max(reported_n_prior(&batch)?);
+                    if cut.is_none() && batch.num_rows() > 0 {
+                        cut = Some(reported_cut(&batch)?);
+                    }
                     rows(&batch)
                 });
                 if consumed.is_err() {
@@ -513,7 +565,13 @@ impl RetrieveStage {
             Some(n) => Some(n),
             None => count("prior_frames").await?,
         };
-        Ok((n_prior, seconds))
+        Ok((
+            Reported {
+                n_prior,
+                cut: cut.unwrap_or_default(),
+            },
+            seconds,
+        ))
     }
 
     /// One batch of the last statement's rows as the manifest schema: columns by name, cast
@@ -531,6 +589,10 @@ impl RetrieveStage {
             let col: ArrayRef = match f.name().as_str() {
                 "run" => Arc::new(StringArray::from(vec![self.run.as_str(); rows])),
                 "method" => Arc::new(StringArray::from(vec![self.opts.method.name(); rows])),
+                // A hard cut's SQL need not say so: every row weighs 1.
+                "weight" if batch.column_by_name("weight").is_none() => {
+                    Arc::new(arrow::array::Float64Array::from(vec![1.0; rows]))
+                }
                 name => {
                     let c = batch.column_by_name(name).ok_or_else(|| {
                         format!(
@@ -573,20 +635,33 @@ impl RetrieveStage {
         RecordBatch::try_new(schema.clone(), cols).map_err(|e| e.to_string())
     }
 
-    fn summarize(&self, tally: ManifestTally, n_prior: Option<u64>) -> RetrievalSummary {
+    fn summarize(&self, tally: ManifestTally, reported: Reported) -> RetrievalSummary {
         let ManifestTally {
             n_target,
             retrieved,
             eta,
             per_dataset: per,
         } = tally;
+        let Reported { n_prior, mut cut } = reported;
+        let delta = match self.opts.delta {
+            Delta::Share(d) => d,
+            Delta::Auto => n_prior.map_or(0.0, |n| retrieved as f64 / n.max(1) as f64),
+        };
+        if self.opts.delta == Delta::Auto {
+            // The SQL's own values first (the holdout rule's eta is its threshold; the largest
+            // distance kept may lie under it).
+            cut.entry("delta".into())
+                .or_insert_with(|| serde_json::json!(delta));
+            cut.entry("eta".into())
+                .or_insert_with(|| serde_json::json!(eta));
+        }
         RetrievalSummary {
             run: self.run.clone(),
             method: self.opts.method,
             strategy: self.opts.strategy,
             target: self.opts.target.clone(),
             priors: self.opts.priors.clone(),
-            delta: self.opts.delta,
+            delta,
             k: self.opts.k,
             threshold: (self.opts.method == Method::Br).then_some(self.opts.threshold),
             min_flow: self.min_flow,
@@ -595,6 +670,7 @@ impl RetrieveStage {
             n_target,
             retrieved,
             eta,
+            cut,
             retrieved_per_dataset: per,
             sql: self.sql.clone(),
             sql_source: self.sql_source.clone(),
@@ -662,6 +738,42 @@ fn frame_key_at(batch: &RecordBatch, row: usize) -> String {
     )
 }
 
+/// What the SQL reports beside the manifest's rows.
+#[derive(Debug, Default)]
+struct Reported {
+    /// N: the optional `n_prior` column, else a count of the `prior_frames` view.
+    n_prior: Option<u64>,
+    /// The `cut_*` columns of the first row, by name without the prefix.
+    cut: BTreeMap<String, serde_json::Value>,
+}
+
+/// Prefix of the last statement's columns that describe the cut for the summary.
+pub const CUT_COLUMN_PREFIX: &str = "cut_";
+
+/// The first row's `cut_*` columns as JSON values (numbers, text, or null).
+fn reported_cut(batch: &RecordBatch) -> Result<BTreeMap<String, serde_json::Value>, String> {
+    use arrow::datatypes::DataType;
+    let mut out = BTreeMap::new();
+    for (f, c) in batch.schema().fields().iter().zip(batch.columns()) {
+        let Some(key) = f.name().strip_prefix(CUT_COLUMN_PREFIX) else {
+            continue;
+        };
+        let value = if c.is_null(0) {
+            serde_json::Value::Null
+        } else if f.data_type().is_numeric() {
+            let v = arrow::compute::cast(&c.slice(0, 1), &DataType::Float64)
+                .map_err(|e| format!("column {:?}: {e}", f.name()))?;
+            serde_json::json!(v.as_primitive::<arrow::datatypes::Float64Type>().value(0))
+        } else {
+            let v = arrow::compute::cast(&c.slice(0, 1), &DataType::Utf8)
+                .map_err(|e| format!("column {:?}: {e}", f.name()))?;
+            serde_json::json!(v.as_string::<i32>().value(0))
+        };
+        out.insert(key.to_string(), value);
+    }
+    Ok(out)
+}
+
 /// The largest value of a result batch's optional `n_prior` column (`None` when it has none
 /// or only NULLs).
 fn reported_n_prior(batch: &RecordBatch) -> Result<Option<u64>, String> {
@@ -723,7 +835,7 @@ impl Stage for RetrieveStage {
         let mut tally = ManifestTally::default();
         let mut group = writer.row_groups_of(MANIFEST_ROW_GROUP_PIECES);
         let mut first_row = 0;
-        let (n_prior, statement_seconds) =
+        let (reported, statement_seconds) =
             crate::store::runtime().block_on(self.query(&session, |batch| {
                 let rows = self.conform_batch(&schema, batch, first_row)?;
                 first_row += batch.num_rows();
@@ -731,6 +843,17 @@ impl Stage for RetrieveStage {
                 tally.add(&rows);
                 Ok(())
             }))?;
+        if self.opts.delta == Delta::Auto
+            && self.opts.auto_rule == AutoRule::Holdout
+            && reported.cut.get("eta").is_some_and(|v| v.is_null())
+        {
+            // Nothing written: the staged manifest is dropped with the writer.
+            return Err(format!(
+                "{}: the holdout rule found no held-out target frames: it needs the target's frames in at least two episodes (use --auto-rule density-ratio or a fixed --delta)",
+                self.sql_source
+            )
+            .into());
+        }
         group.finish().map_err(|e| e.to_string())?;
         let query_seconds = t.elapsed().as_secs_f64();
         if ctx.aborted() {
@@ -738,7 +861,7 @@ impl Stage for RetrieveStage {
         }
         let t = Instant::now();
         let (rows, bytes) = writer.commit().map_err(|e| e.to_string())?;
-        let mut summary = self.summarize(tally, n_prior);
+        let mut summary = self.summarize(tally, reported);
         summary.query_seconds = query_seconds;
         summary.statement_seconds = statement_seconds;
         summary.write_seconds = t.elapsed().as_secs_f64();
@@ -797,7 +920,15 @@ mod tests {
             "k",
         ];
         let p: BTreeMap<&str, String> = names.iter().map(|n| (*n, "1".to_string())).collect();
-        for sql in [FLOW_SQL, FLOW_KNN_SQL, PROPRIO_SQL, PROPRIO_KNN_SQL, BR_SQL] {
+        for sql in [
+            FLOW_SQL,
+            FLOW_KNN_SQL,
+            FLOW_DENSITY_SQL,
+            FLOW_HOLDOUT_SQL,
+            PROPRIO_SQL,
+            PROPRIO_KNN_SQL,
+            BR_SQL,
+        ] {
             bind(sql, "built-in", &p).unwrap();
             datafusion::sql::parser::DFParser::parse_sql(&bind(sql, "built-in", &p).unwrap())
                 .unwrap();

@@ -26,7 +26,9 @@ use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use super::policy_data::{PolicyDataError, SampleLayout, SampleOptions, SampleRole, SampleStage};
+use super::policy_data::{
+    PolicyDataError, SampleLayout, SampleOptions, SampleRole, SampleStage, Weighting,
+};
 use crate::input::{InputSource, StreamConfig, TrainData};
 use crate::job::{
     InputFingerprint, JobError, OutputFile, Stage, UnitContext, UnitFailure, UnitOutcome, UnitSpec,
@@ -98,6 +100,12 @@ pub struct TrainPolicyOptions {
     /// does when the prior's viewpoints differ).
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub retrieved_actions: bool,
+    /// How retrieved frames are drawn: uniform, or in proportion to the manifest's `weight`
+    /// (the density ratio of `retrieve --delta auto`; 1 for a hard cut).
+    // Left out of the run's identity at its default.
+    #[arg(long, value_enum, default_value_t = Weighting::Uniform)]
+    #[serde(skip_serializing_if = "is_uniform")]
+    pub weighting: Weighting,
     /// Feed the frames' `state` vector to the action head (off by default: pictures only).
     #[arg(long)]
     pub use_state: bool,
@@ -158,6 +166,7 @@ impl Default for TrainPolicyOptions {
             target_share: DEFAULT_TARGET_SHARE,
             flow_weight: DEFAULT_FLOW_WEIGHT,
             retrieved_actions: true,
+            weighting: Weighting::Uniform,
             use_state: false,
             camera: None,
             image_side: DEFAULT_IMAGE_SIDE,
@@ -175,6 +184,10 @@ impl Default for TrainPolicyOptions {
             buffer_mib: DEFAULT_BUFFER_MIB,
         }
     }
+}
+
+fn is_uniform(weighting: &Weighting) -> bool {
+    *weighting == Weighting::Uniform
 }
 
 fn is_small(encoder: &EncoderKind) -> bool {
@@ -316,6 +329,7 @@ fn sample_stage(
         flow_side: opts.flow_side,
         chunk: opts.chunk,
         roles,
+        weighting: opts.weighting,
     };
     let samples = SampleStage::new(root, &opts.manifest, sample_opts)?;
     let counts = &samples.manifest().counts;

@@ -1,0 +1,119 @@
+-- FlowRetrieval with the cut chosen by the density ratio of importance-weighted retrieval (IWR,
+-- CoRL 2025): a prior frame is kept where the target's kernel density of motion embeddings
+-- exceeds the prior's, p_target(z) / p_prior(z) > 1, and the ratio is its manifest `weight`.
+-- Run by `flowret retrieve --delta auto` (the default rule, `--auto-rule density-ratio`).
+-- Parameters as in retrieve_flow.sql; {{delta_ppm}} is not used (the rule chooses the cut).
+--
+-- Both densities are Gaussian kernel estimates with one bandwidth h, so their normalising
+-- constants cancel and the ratio is a difference of `log_kernel_density` values:
+--   h            Scott's rule on the target frames (`scott_bandwidth`): the spread of the
+--                distribution the ratio asks about, at its own sample size.
+--   p_target(z)  the mean kernel value over every target frame.
+--   p_prior(z)   the mean over a reference sample of the prior: 4,096 frames in expectation,
+--                chosen by a hash of their key (`uniform_hash`), so the same on every run and
+--                machine. A frame of the sample leaves itself out of its own mean. The sample
+--                bounds the cost at N x (targets + 4,096) kernel values (measured in
+--                docs/retrieval.md); the estimate's error at that size is far below the
+--                ratio's spread between useful and unrelated frames.
+-- The kept frames are ranked by distance to their nearest target as in retrieve_flow.sql, so
+-- the manifest reads the same way; the summary reports the rule, h, the sample size and the
+-- chosen share (its `cut`).
+
+CREATE VIEW target_frames AS
+SELECT dataset, split, episode_id, step, k_effective, z
+FROM embeddings
+WHERE model = {{model}} AND dataset = {{target}} AND max_magnitude >= CAST({{min_flow}} AS REAL);
+
+CREATE VIEW prior_frames AS
+SELECT dataset, split, episode_id, step, k_effective, z
+FROM embeddings
+WHERE model = {{model}} AND dataset IN ({{priors}}) AND max_magnitude >= CAST({{min_flow}} AS REAL);
+
+-- The prior's reference sample, numbered in key order: the positions `log_kernel_density`
+-- leaves out.
+CREATE TABLE reference AS
+SELECT dataset, split, episode_id, step, z,
+       CAST(row_number() OVER (ORDER BY dataset, split, episode_id, step) AS BIGINT) - 1
+         AS position
+FROM prior_frames
+WHERE uniform_hash(dataset, split, episode_id, step)
+      < 4096.0 / (SELECT CAST(count(*) AS DOUBLE) FROM prior_frames);
+
+CREATE TABLE bandwidth AS
+SELECT scott_bandwidth(array_agg(z)) AS h, count(*) AS n_target FROM target_frames;
+
+-- One row per prior frame, on disk as in retrieve_flow.sql: the nearest target and the log
+-- density ratio.
+COPY (
+  SELECT arrow_cast(p.dataset, 'Dictionary(Int32, Utf8)') AS dataset,
+         arrow_cast(p.split, 'Dictionary(Int32, Utf8)') AS split,
+         arrow_cast(p.episode_id, 'Dictionary(Int32, Utf8)') AS episode_id, p.step, p.k_effective,
+         nearest_l2_match(p.z, (SELECT array_agg(z ORDER BY dataset, split, episode_id, step)
+                                FROM target_frames)) AS m,
+         log_kernel_density(p.z, (SELECT array_agg(z ORDER BY dataset, split, episode_id, step)
+                                  FROM target_frames), (SELECT h FROM bandwidth))
+         - log_kernel_density(p.z, (SELECT array_agg(z ORDER BY position) FROM reference),
+                              (SELECT h FROM bandwidth), r.position) AS log_ratio
+  FROM prior_frames p
+  LEFT JOIN reference r
+    ON p.dataset = r.dataset AND p.split = r.split AND p.episode_id = r.episode_id
+   AND p.step = r.step
+) TO 'scratch://run/scored/' STORED AS PARQUET
+OPTIONS ('format.max_row_group_size' '65536');
+CREATE EXTERNAL TABLE scored STORED AS PARQUET LOCATION 'scratch://run/scored/';
+
+-- As in retrieve_flow.sql: the small tables build the joins' hash tables, and the numbered
+-- rows keep their window's one partition.
+SET datafusion.optimizer.join_reordering = false;
+SET datafusion.optimizer.enable_round_robin_repartition = false;
+
+WITH
+cut AS (
+  SELECT count(*) AS n, count(*) FILTER (WHERE log_ratio > 0) AS kept FROM scored
+),
+n_target AS (SELECT count(*) AS n FROM target_frames),
+-- The targets, and the prior frames the rule keeps.
+candidates AS (
+  SELECT 0 AS role_order, dataset, split, episode_id, step, k_effective,
+         CAST(NULL AS REAL) AS distance, CAST(NULL AS INT UNSIGNED) AS target,
+         CAST(1.0 AS DOUBLE) AS weight
+  FROM target_frames
+  UNION ALL
+  SELECT 1, dataset, split, episode_id, step, k_effective, m['distance'], m['target'],
+         exp(log_ratio)
+  FROM scored
+  WHERE log_ratio > 0
+),
+numbered AS (
+  SELECT *,
+         CAST(row_number() OVER (ORDER BY role_order, distance, dataset, split, episode_id, step)
+              AS BIGINT) AS position
+  FROM candidates
+),
+target_keys AS (
+  SELECT episode_id, step,
+         CAST(row_number() OVER (ORDER BY dataset, split, episode_id, step) AS BIGINT) - 1
+           AS target_index
+  FROM target_frames
+),
+matched AS (
+  SELECT k.*, t.episode_id AS target_episode_id, t.step AS target_step
+  FROM target_keys t
+  RIGHT JOIN numbered k ON CAST(k.target AS BIGINT) = t.target_index
+)
+SELECT {{run}} AS run, {{method}} AS method,
+       CASE WHEN x.role_order = 0 THEN 'target' ELSE 'retrieved' END AS role,
+       x.dataset, x.split, x.episode_id, x.step,
+       x.step + x.k_effective AS window_end, e.num_steps AS episode_len, x.distance,
+       CASE WHEN x.role_order = 1 THEN x.position - (SELECT n FROM n_target) END AS rank,
+       x.target_episode_id, x.target_step, x.weight,
+       (SELECT n FROM cut) AS n_prior,
+       -- The summary's `cut` (not manifest columns).
+       'density-ratio' AS cut_rule,
+       (SELECT h FROM bandwidth) AS cut_bandwidth,
+       (SELECT count(*) FROM reference) AS cut_reference_frames
+FROM episodes e
+RIGHT JOIN matched x
+  ON e.dataset = x.dataset AND e.split = x.split AND e.episode_id = x.episode_id
+ AND x.step < e.num_steps
+ORDER BY x.position;
