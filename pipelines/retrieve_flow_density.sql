@@ -30,8 +30,9 @@ FROM embeddings
 WHERE model = {{model}} AND dataset IN ({{priors}}) AND max_magnitude >= CAST({{min_flow}} AS REAL);
 
 -- The prior's reference sample, numbered in key order: the positions `log_kernel_density`
--- leaves out.
-CREATE TABLE reference AS
+-- leaves out. Views, not tables: with the sets below read from in-memory tables, DataFusion
+-- copied a whole set onto every row of a batch (measured at 10^6 prior frames: past 24 GB).
+CREATE VIEW reference AS
 SELECT dataset, split, episode_id, step, z,
        CAST(row_number() OVER (ORDER BY dataset, split, episode_id, step) AS BIGINT) - 1
          AS position
@@ -39,8 +40,8 @@ FROM prior_frames
 WHERE uniform_hash(dataset, split, episode_id, step)
       < 4096.0 / (SELECT CAST(count(*) AS DOUBLE) FROM prior_frames);
 
-CREATE TABLE bandwidth AS
-SELECT scott_bandwidth(array_agg(z)) AS h, count(*) AS n_target FROM target_frames;
+CREATE VIEW bandwidth AS
+SELECT scott_bandwidth(array_agg(z)) AS h FROM target_frames;
 
 -- One row per prior frame, on disk as in retrieve_flow.sql: the nearest target and the log
 -- density ratio.
@@ -50,7 +51,11 @@ COPY (
          arrow_cast(p.episode_id, 'Dictionary(Int32, Utf8)') AS episode_id, p.step, p.k_effective,
          nearest_l2_match(p.z, (SELECT array_agg(z ORDER BY dataset, split, episode_id, step)
                                 FROM target_frames)) AS m,
-         log_kernel_density(p.z, (SELECT array_agg(z ORDER BY dataset, split, episode_id, step)
+         -- The target set in the reverse key order (any fixed order gives the same sum to
+         -- rounding): the same expression twice would be computed once and projected as a
+         -- column, a copy of the set on every row.
+         log_kernel_density(p.z, (SELECT array_agg(z ORDER BY dataset DESC, split DESC,
+                                                   episode_id DESC, step DESC)
                                   FROM target_frames), (SELECT h FROM bandwidth))
          - log_kernel_density(p.z, (SELECT array_agg(z ORDER BY position) FROM reference),
                               (SELECT h FROM bandwidth), r.position) AS log_ratio

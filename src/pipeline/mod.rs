@@ -434,8 +434,10 @@ mod tests {
             let path = e.unwrap().path();
             if path.extension().is_some_and(|x| x == "toml") {
                 let p = Pipeline::from_file(&path).unwrap_or_else(|e| panic!("{e}"));
+                // A pipeline ingests, or follows one that did (demo_cuts.toml retrieves on the
+                // demo's root); every one trains a policy.
                 assert!(
-                    !p.ingest.is_empty() && !p.train_policy.is_empty(),
+                    (!p.ingest.is_empty() || !p.retrieve.is_empty()) && !p.train_policy.is_empty(),
                     "{}",
                     path.display()
                 );

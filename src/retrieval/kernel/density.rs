@@ -108,6 +108,34 @@ fn exp_nonpositive(x: f32) -> f32 {
     }
 }
 
+/// Lanes of the fixed reduction tree below: one AVX2 vector (half an AVX-512 one).
+const REDUCE_LANES: usize = 8;
+
+/// The largest of a tile's 32 values, lane-wise first so the loop vectorises.
+#[inline(always)]
+fn lane_max(v: &[f32; TILE_LANES]) -> f32 {
+    let mut acc = [f32::NEG_INFINITY; REDUCE_LANES];
+    for chunk in v.chunks_exact(REDUCE_LANES) {
+        for (a, &x) in acc.iter_mut().zip(chunk) {
+            *a = a.max(x);
+        }
+    }
+    acc.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x))
+}
+
+/// The sum of a tile's 32 values in a fixed order (lane-wise, then across the lanes), so the
+/// loop vectorises and the result does not depend on the instruction set.
+#[inline(always)]
+fn lane_sum(v: &[f32; TILE_LANES]) -> f32 {
+    let mut acc = [0f32; REDUCE_LANES];
+    for chunk in v.chunks_exact(REDUCE_LANES) {
+        for (a, &x) in acc.iter_mut().zip(chunk) {
+            *a += x;
+        }
+    }
+    acc.iter().sum()
+}
+
 #[inline(always)]
 fn density_chunk_with<const R: usize>(
     x: &[f32],
@@ -153,7 +181,7 @@ fn density_chunk_with<const R: usize>(
                             a[j % TILE_LANES] = f32::NEG_INFINITY;
                         }
                     }
-                    let top = a.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+                    let top = lane_max(&a);
                     if top == f32::NEG_INFINITY || top < max[row] - NEGLIGIBLE_EXPONENT {
                         continue;
                     }
@@ -165,11 +193,11 @@ fn density_chunk_with<const R: usize>(
                         max[row] = top;
                     }
                     let m = max[row];
-                    let mut tile_sum = 0f32;
-                    for v in a {
-                        tile_sum += exp_nonpositive(v - m);
+                    let mut e = [0f32; TILE_LANES];
+                    for l in 0..TILE_LANES {
+                        e[l] = exp_nonpositive(a[l] - m);
                     }
-                    sum[row] += f64::from(tile_sum);
+                    sum[row] += f64::from(lane_sum(&e));
                 }
             }
         });
