@@ -15,21 +15,10 @@ use common::*;
 /// A root with a four-episode target, an eight-episode prior, a one-episode target, a tiny VAE
 /// and every embedding.
 fn root_with_embeddings(work: &Path) -> std::path::PathBuf {
-    let root = work.join("root");
-    add_flow_dataset(&root, work, "tgt", 1, 4, 11);
-    add_flow_dataset(&root, work, "pri", 2, 4, 12);
-    add_flow_dataset(&root, work, "solo", 1, 1, 13);
-    let mut train = vec![
-        "train-vae",
-        "--root",
-        root.to_str().unwrap(),
-        "--steps",
-        "20",
-    ];
-    train.extend_from_slice(TINY_VAE);
-    run_ok(&train);
-    run_ok(&["embed", "--root", root.to_str().unwrap()]);
-    root
+    common::root_with_embeddings(
+        work,
+        &[("tgt", 1, 4, 11), ("pri", 2, 4, 12), ("solo", 1, 1, 13)],
+    )
 }
 
 fn retrieve(root: &Path, target: &str, extra: &[&str]) -> std::process::Output {

@@ -325,6 +325,26 @@ pub fn add_flow_dataset(
     ]);
 }
 
+/// A root under `work` with each `(dataset, shards, episodes per shard, seed)` of `datasets`
+/// ingested with flows ([`add_flow_dataset`]), a tiny VAE trained on them and every embedding.
+pub fn root_with_embeddings(work: &Path, datasets: &[(&str, usize, usize, u64)]) -> PathBuf {
+    let root = work.join("root");
+    for &(name, shards, episodes, seed) in datasets {
+        add_flow_dataset(&root, work, name, shards, episodes, seed);
+    }
+    let mut train = vec![
+        "train-vae",
+        "--root",
+        root.to_str().unwrap(),
+        "--steps",
+        "20",
+    ];
+    train.extend_from_slice(TINY_VAE);
+    run_ok(&train);
+    run_ok(&["embed", "--root", root.to_str().unwrap()]);
+    root
+}
+
 /// `train-vae` options for a tiny network so tests train in seconds: 16x16 inputs (the 32x32
 /// flows of [`add_flow_dataset`] pooled by 2).
 pub const TINY_VAE: &[&str] = &[
