@@ -27,7 +27,7 @@ use datafusion::logical_expr::{
 use datafusion::prelude::SessionContext;
 
 use super::kernel;
-use super::sets::{is_vector_set_type, is_vector_type, set_argument, set_values, SetCache};
+use super::sets::{df_err, is_vector_set_type, is_vector_type, set_argument, set_values, SetCache};
 use super::vectors;
 
 /// Registers this module's functions in `ctx`, the density sums running on `pool` (`None`:
@@ -44,10 +44,6 @@ pub fn register(ctx: &SessionContext, pool: Option<Arc<rayon::ThreadPool>>) {
     ctx.register_udf(ScalarUDF::new_from_impl(UniformHash {
         signature: Signature::variadic_any(Volatility::Immutable),
     }));
-}
-
-fn df_err(function: &str, e: impl std::fmt::Display) -> datafusion::error::DataFusionError {
-    datafusion::error::DataFusionError::Execution(format!("{function}: {e}"))
 }
 
 /// `log_kernel_density(z, set, bandwidth [, exclude])`.

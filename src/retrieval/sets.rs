@@ -12,7 +12,11 @@ use datafusion::logical_expr::ColumnarValue;
 use super::kernel::TargetSet;
 use super::vectors;
 
-fn df_err(function: &str, e: impl std::fmt::Display) -> datafusion::error::DataFusionError {
+/// An execution error naming the SQL function it comes from.
+pub(super) fn df_err(
+    function: &str,
+    e: impl std::fmt::Display,
+) -> datafusion::error::DataFusionError {
     datafusion::error::DataFusionError::Execution(format!("{function}: {e}"))
 }
 

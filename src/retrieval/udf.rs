@@ -45,7 +45,7 @@ use datafusion::logical_expr::{
 use datafusion::prelude::SessionContext;
 
 use super::kernel::{self, TargetSet};
-use super::sets::{is_vector_set_type, is_vector_type, set_argument, SetCache};
+use super::sets::{df_err, is_vector_set_type, is_vector_type, set_argument, SetCache};
 use super::vectors;
 
 /// Registers every function of this module in `ctx`.
@@ -79,10 +79,6 @@ pub fn register_with_pool(ctx: &SessionContext, pool: Option<Arc<rayon::ThreadPo
     ctx.register_udaf(datafusion::logical_expr::AggregateUDF::new_from_impl(
         super::order_stat::KthSmallest::default(),
     ));
-}
-
-fn df_err(function: &str, e: impl std::fmt::Display) -> datafusion::error::DataFusionError {
-    datafusion::error::DataFusionError::Execution(format!("{function}: {e}"))
 }
 
 /// What `nearest_l2*` returns.

@@ -639,12 +639,6 @@ impl SampleStage {
                             flows.display
                         ))
                     })?;
-                let episode = &actions[&(split.clone(), ep.clone())];
-                let at = episode.partition_point(|(s, _)| s < step);
-                for j in 0..l.chunk {
-                    let (_, a) = &episode[(at + j).min(episode.len() - 1)];
-                    cols.actions.extend_from_slice(a);
-                }
                 let times = match (&self.copies, role) {
                     (Some(c), SampleRole::Retrieved) => c
                         .get(&(frames.dataset.clone(), split.clone(), ep.clone(), *step))
@@ -652,11 +646,12 @@ impl SampleStage {
                         .unwrap_or(0),
                     _ => 1,
                 };
-                let actions_at = cols.actions.len() - l.chunk * l.action_dim;
-                for copy in 0..times {
-                    if copy > 0 {
-                        cols.actions
-                            .extend_from_within(actions_at..actions_at + l.chunk * l.action_dim);
+                let episode = &actions[&(split.clone(), ep.clone())];
+                let at = episode.partition_point(|(s, _)| s < step);
+                for _ in 0..times {
+                    for j in 0..l.chunk {
+                        let (_, a) = &episode[(at + j).min(episode.len() - 1)];
+                        cols.actions.extend_from_slice(a);
                     }
                     cols.dataset.push(frames.dataset.clone());
                     cols.split.push(split.clone());
@@ -665,9 +660,6 @@ impl SampleStage {
                     cols.pixels.push(px.clone());
                     cols.flow.extend_from_slice(field);
                     cols.state.extend_from_slice(state);
-                }
-                if times == 0 {
-                    cols.actions.truncate(actions_at);
                 }
             }
             if cols.step.is_empty() {
