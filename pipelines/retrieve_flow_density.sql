@@ -18,16 +18,9 @@
 -- The kept frames are ranked by distance to their nearest target as in retrieve_flow.sql, so
 -- the manifest reads the same way; the summary reports the rule, h, the sample size and the
 -- chosen share (its `cut`).
+-- Composed of parts as retrieve_flow.sql is.
 
-CREATE VIEW target_frames AS
-SELECT dataset, split, episode_id, step, k_effective, z
-FROM embeddings
-WHERE model = {{model}} AND dataset = {{target}} AND max_magnitude >= CAST({{min_flow}} AS REAL);
-
-CREATE VIEW prior_frames AS
-SELECT dataset, split, episode_id, step, k_effective, z
-FROM embeddings
-WHERE model = {{model}} AND dataset IN ({{priors}}) AND max_magnitude >= CAST({{min_flow}} AS REAL);
+{{include parts/flow_frames.sql}}
 
 -- The prior's reference sample, numbered in key order: the positions `log_kernel_density`
 -- leaves out. Views, not tables: with the sets below read from in-memory tables, DataFusion
@@ -67,58 +60,21 @@ COPY (
 OPTIONS ('format.max_row_group_size' '65536');
 CREATE EXTERNAL TABLE scored STORED AS PARQUET LOCATION 'scratch://run/scored/';
 
--- As in retrieve_flow.sql: the small tables build the joins' hash tables, and the numbered
--- rows keep their window's one partition.
-SET datafusion.optimizer.join_reordering = false;
-SET datafusion.optimizer.enable_round_robin_repartition = false;
+-- The cut: the frames whose density ratio exceeds 1, all of them ranked.
+CREATE VIEW cut AS
+SELECT count(*) AS n, count(*) FILTER (WHERE log_ratio > 0) AS kept FROM scored;
 
-WITH
-cut AS (
-  SELECT count(*) AS n, count(*) FILTER (WHERE log_ratio > 0) AS kept FROM scored
-),
-n_target AS (SELECT count(*) AS n FROM target_frames),
--- The targets, and the prior frames the rule keeps.
-candidates AS (
-  SELECT 0 AS role_order, dataset, split, episode_id, step, k_effective,
-         CAST(NULL AS REAL) AS distance, CAST(NULL AS INT UNSIGNED) AS target,
-         CAST(1.0 AS DOUBLE) AS weight
-  FROM target_frames
-  UNION ALL
-  SELECT 1, dataset, split, episode_id, step, k_effective, m['distance'], m['target'],
-         exp(log_ratio)
-  FROM scored
-  WHERE log_ratio > 0
-),
-numbered AS (
-  SELECT *,
-         CAST(row_number() OVER (ORDER BY role_order, distance, dataset, split, episode_id, step)
-              AS BIGINT) AS position
-  FROM candidates
-),
-target_keys AS (
-  SELECT episode_id, step,
-         CAST(row_number() OVER (ORDER BY dataset, split, episode_id, step) AS BIGINT) - 1
-           AS target_index
-  FROM target_frames
-),
-matched AS (
-  SELECT k.*, t.episode_id AS target_episode_id, t.step AS target_step
-  FROM target_keys t
-  RIGHT JOIN numbered k ON CAST(k.target AS BIGINT) = t.target_index
-)
-SELECT {{run}} AS run, {{method}} AS method,
-       CASE WHEN x.role_order = 0 THEN 'target' ELSE 'retrieved' END AS role,
-       x.dataset, x.split, x.episode_id, x.step,
-       x.step + x.k_effective AS window_end, e.num_steps AS episode_len, x.distance,
-       CASE WHEN x.role_order = 1 THEN x.position - (SELECT n FROM n_target) END AS rank,
-       x.target_episode_id, x.target_step, x.weight,
-       (SELECT n FROM cut) AS n_prior,
-       -- The summary's `cut` (not manifest columns).
+CREATE VIEW cut_frames AS
+SELECT dataset, split, episode_id, step, k_effective, m['distance'] AS distance,
+       m['target'] AS target, exp(log_ratio) AS weight
+FROM scored
+WHERE log_ratio > 0;
+
+-- N, and the summary's `cut`.
+CREATE VIEW reported AS
+SELECT (SELECT n FROM cut) AS n_prior,
        'density-ratio' AS cut_rule,
        (SELECT h FROM bandwidth) AS cut_bandwidth,
-       (SELECT count(*) FROM reference) AS cut_reference_frames
-FROM episodes e
-RIGHT JOIN matched x
-  ON e.dataset = x.dataset AND e.split = x.split AND e.episode_id = x.episode_id
- AND x.step < e.num_steps
-ORDER BY x.position;
+       (SELECT count(*) FROM reference) AS cut_reference_frames;
+
+{{include parts/manifest_ranked.sql}}

@@ -7,16 +7,9 @@
 -- retrieve_flow.sql; {{delta_ppm}} is not used (the rule chooses the cut). The target needs
 -- frames in at least two episodes (with one, nothing is held out and eta is NULL: flowret
 -- refuses the run).
+-- Composed of parts as retrieve_flow.sql is.
 
-CREATE VIEW target_frames AS
-SELECT dataset, split, episode_id, step, k_effective, z
-FROM embeddings
-WHERE model = {{model}} AND dataset = {{target}} AND max_magnitude >= CAST({{min_flow}} AS REAL);
-
-CREATE VIEW prior_frames AS
-SELECT dataset, split, episode_id, step, k_effective, z
-FROM embeddings
-WHERE model = {{model}} AND dataset IN ({{priors}}) AND max_magnitude >= CAST({{min_flow}} AS REAL);
+{{include parts/flow_frames.sql}}
 
 -- The recall the cut aims at on frames distributed like the target's, in parts per million.
 CREATE VIEW recall AS SELECT 900000 AS ppm;
@@ -37,64 +30,24 @@ SELECT kth_smallest(distance, (SELECT (count(*) * (SELECT ppm FROM recall) + 999
        count(*) AS n_held_out
 FROM held_out;
 
--- One row per prior frame, on disk, as in retrieve_flow.sql.
-COPY (
-  SELECT arrow_cast(dataset, 'Dictionary(Int32, Utf8)') AS dataset,
-         arrow_cast(split, 'Dictionary(Int32, Utf8)') AS split,
-         arrow_cast(episode_id, 'Dictionary(Int32, Utf8)') AS episode_id, step, k_effective,
-         nearest_l2_match(z, (SELECT array_agg(z ORDER BY dataset, split, episode_id, step)
-                              FROM target_frames)) AS m
-  FROM prior_frames
-) TO 'scratch://run/scored/' STORED AS PARQUET
-OPTIONS ('format.max_row_group_size' '65536');
-CREATE EXTERNAL TABLE scored STORED AS PARQUET LOCATION 'scratch://run/scored/';
+{{include parts/score_nearest.sql}}
 
-SET datafusion.optimizer.join_reordering = false;
-SET datafusion.optimizer.enable_round_robin_repartition = false;
+-- The cut: every prior frame at or under eta, all of them ranked.
+CREATE VIEW cut_frames AS
+SELECT dataset, split, episode_id, step, k_effective, m['distance'] AS distance,
+       m['target'] AS target, CAST(1.0 AS DOUBLE) AS weight
+FROM scored
+WHERE m['distance'] <= (SELECT eta FROM threshold);
 
-WITH
-cut AS (SELECT count(*) AS n FROM scored),
-n_target AS (SELECT count(*) AS n FROM target_frames),
-candidates AS (
-  SELECT 0 AS role_order, dataset, split, episode_id, step, k_effective,
-         CAST(NULL AS REAL) AS distance, CAST(NULL AS INT UNSIGNED) AS target
-  FROM target_frames
-  UNION ALL
-  SELECT 1, dataset, split, episode_id, step, k_effective, m['distance'], m['target']
-  FROM scored
-  WHERE m['distance'] <= (SELECT eta FROM threshold)
-),
-numbered AS (
-  SELECT *,
-         CAST(row_number() OVER (ORDER BY role_order, distance, dataset, split, episode_id, step)
-              AS BIGINT) AS position
-  FROM candidates
-),
-target_keys AS (
-  SELECT episode_id, step,
-         CAST(row_number() OVER (ORDER BY dataset, split, episode_id, step) AS BIGINT) - 1
-           AS target_index
-  FROM target_frames
-),
-matched AS (
-  SELECT k.*, t.episode_id AS target_episode_id, t.step AS target_step
-  FROM target_keys t
-  RIGHT JOIN numbered k ON CAST(k.target AS BIGINT) = t.target_index
-)
-SELECT {{run}} AS run, {{method}} AS method,
-       CASE WHEN x.role_order = 0 THEN 'target' ELSE 'retrieved' END AS role,
-       x.dataset, x.split, x.episode_id, x.step,
-       x.step + x.k_effective AS window_end, e.num_steps AS episode_len, x.distance,
-       CASE WHEN x.role_order = 1 THEN x.position - (SELECT n FROM n_target) END AS rank,
-       x.target_episode_id, x.target_step,
-       (SELECT n FROM cut) AS n_prior,
-       -- The summary's `cut` (not manifest columns).
+CREATE VIEW cut AS
+SELECT (SELECT count(*) FROM scored) AS n, (SELECT count(*) FROM cut_frames) AS kept;
+
+-- N, and the summary's `cut`.
+CREATE VIEW reported AS
+SELECT (SELECT n FROM cut) AS n_prior,
        'holdout' AS cut_rule,
        (SELECT eta FROM threshold) AS cut_eta,
        (SELECT n_held_out FROM threshold) AS cut_held_out_frames,
-       (SELECT ppm FROM recall) / 1e6 AS cut_recall
-FROM episodes e
-RIGHT JOIN matched x
-  ON e.dataset = x.dataset AND e.split = x.split AND e.episode_id = x.episode_id
- AND x.step < e.num_steps
-ORDER BY x.position;
+       (SELECT ppm FROM recall) / 1e6 AS cut_recall;
+
+{{include parts/manifest_ranked.sql}}

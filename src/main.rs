@@ -163,7 +163,7 @@ enum Command {
         root: String,
         #[command(flatten)]
         options: flowret::stages::retrieve::RetrieveOptions,
-        /// Print the bound SQL and exit.
+        /// Print the SQL as run (its parts included, its parameters bound) and exit.
         #[arg(long)]
         print_sql: bool,
         #[command(flatten)]

@@ -146,6 +146,70 @@ fn top_delta_keeps_exactly_ceil_delta_n_nearest_frames_and_reruns_are_no_ops() {
     assert_eq!(other["run"]["units_run"], 1);
     assert_eq!(other["summary"]["retrieved"], n.div_ceil(2));
 
+    // The built-in file copied elsewhere runs as it is (its parts are the built-in ones) and
+    // gives the same manifest; a part of the same name beside the copy replaces the built-in
+    // one: here a cut that keeps the nearest half whatever --delta says.
+    let mine = tmp.path().join("mine");
+    std::fs::create_dir_all(mine.join("parts")).unwrap();
+    let copy = mine.join("retrieve_flow.sql");
+    std::fs::copy(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/retrieve_flow.sql"),
+        &copy,
+    )
+    .unwrap();
+    let copy_arg = copy.to_str().unwrap();
+    let copied = retrieve(
+        &root,
+        &[
+            "--delta",
+            "0.5",
+            "--min-flow",
+            "0.5",
+            "--run",
+            "copied",
+            "--sql",
+            copy_arg,
+        ],
+    );
+    assert_eq!(copied["summary"]["retrieved"], n.div_ceil(2));
+    let rows = |run: &str| {
+        scalar(
+            &root,
+            &format!(
+                "SELECT string_agg(episode_id || ':' || step || ':' || coalesce(rank, 0), ',' \
+                 ORDER BY role, rank, episode_id, step) FROM manifest WHERE run = '{run}'"
+            ),
+        )
+    };
+    assert_eq!(rows("copied"), rows("t"));
+    let cut = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/parts/cut_top_delta.sql"),
+    )
+    .unwrap()
+    .replace("{{delta_ppm}}", "500000");
+    std::fs::write(mine.join("parts/cut_top_delta.sql"), cut).unwrap();
+    let edited = retrieve(
+        &root,
+        &[
+            "--delta",
+            "0.1",
+            "--min-flow",
+            "0.5",
+            "--run",
+            "edited",
+            "--sql",
+            copy_arg,
+        ],
+    );
+    assert_eq!(edited["summary"]["retrieved"], n.div_ceil(2));
+    assert_eq!(rows("edited"), rows("t"));
+    // The summary records the text as run: the parts spliced in, no directive left.
+    let sql = edited["summary"]["sql"].as_str().unwrap();
+    assert!(
+        sql.contains("* 500000 + 999999") && !sql.contains("\n{{include"),
+        "{sql}"
+    );
+
     if let Some(py) = python_with_readers() {
         let path = root.join("retrievals/t/manifest.parquet");
         let out = std::process::Command::new(py)

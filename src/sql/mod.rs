@@ -32,6 +32,7 @@ use crate::job::ledger;
 use crate::schema::{self, SchemaError};
 use crate::store::{layout, Root, StoreError};
 
+pub mod compose;
 mod vector_table;
 
 /// Footers read at once when building table schemas.

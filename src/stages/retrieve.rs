@@ -94,6 +94,35 @@ pub const FLOW_DENSITY_SQL: &str = include_str!("../../pipelines/retrieve_flow_d
 pub const FLOW_HOLDOUT_SQL: &str = include_str!("../../pipelines/retrieve_flow_holdout.sql");
 /// Behavior Retrieval.
 pub const BR_SQL: &str = include_str!("../../pipelines/retrieve_br.sql");
+/// The parts the built-in files include (`{{include NAME}}`), by name relative to
+/// `pipelines/`: a user's file copied anywhere finds them here when no file of that name
+/// stands beside it.
+pub const BUILT_IN_PARTS: &[(&str, &str)] = &[
+    (
+        "parts/flow_frames.sql",
+        include_str!("../../pipelines/parts/flow_frames.sql"),
+    ),
+    (
+        "parts/proprio_frames.sql",
+        include_str!("../../pipelines/parts/proprio_frames.sql"),
+    ),
+    (
+        "parts/score_nearest.sql",
+        include_str!("../../pipelines/parts/score_nearest.sql"),
+    ),
+    (
+        "parts/cut_top_delta.sql",
+        include_str!("../../pipelines/parts/cut_top_delta.sql"),
+    ),
+    (
+        "parts/manifest_ranked.sql",
+        include_str!("../../pipelines/parts/manifest_ranked.sql"),
+    ),
+    (
+        "parts/manifest_knn.sql",
+        include_str!("../../pipelines/parts/manifest_knn.sql"),
+    ),
+];
 /// Behavior Retrieval's cut on the min-max normalised score (method.md: "e.g. 0.85").
 pub const DEFAULT_BR_THRESHOLD: f64 = 0.85;
 
@@ -113,6 +142,8 @@ pub enum RetrieveError {
         name: String,
         known: String,
     },
+    #[error(transparent)]
+    Compose(#[from] crate::sql::compose::ComposeError),
     #[error(transparent)]
     Model(#[from] models::ModelStoreError),
     #[error(transparent)]
@@ -203,6 +234,12 @@ pub fn bind(
             break;
         };
         let name = after[..j].trim();
+        // An include that is not a line of its own (a comment naming one) stays text.
+        if crate::sql::compose::is_include(name) {
+            out.push_str(&rest[i..i + 2 + j + 2]);
+            rest = &after[j + 2..];
+            continue;
+        }
         match params.get(name) {
             Some(v) => out.push_str(v),
             None => {
@@ -217,6 +254,54 @@ pub fn bind(
     }
     out.push_str(rest);
     Ok(out)
+}
+
+/// `template` (from `source`) with its includes spliced in. A user's file (`user_file`) finds a
+/// part beside it first, then among [`BUILT_IN_PARTS`]; a built-in file only among those, so
+/// what it runs does not depend on the working folder.
+pub fn compose_sql(
+    template: &str,
+    source: &str,
+    user_file: Option<&std::path::Path>,
+) -> Result<String, crate::sql::compose::ComposeError> {
+    use crate::sql::compose::{compose, Part};
+    let beside = user_file.map(|f| f.parent().unwrap_or(std::path::Path::new("")).to_path_buf());
+    let resolve = |name: &str| -> Result<Part, String> {
+        if let Some(dir) = &beside {
+            let path = dir.join(name);
+            match std::fs::read_to_string(&path) {
+                Ok(text) => {
+                    return Ok(Part {
+                        text,
+                        source: path.display().to_string(),
+                    })
+                }
+                Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                    return Err(format!("{}: {e}", path.display()))
+                }
+                Err(_) => {}
+            }
+        }
+        BUILT_IN_PARTS
+            .iter()
+            .find(|(n, _)| *n == name)
+            .map(|(n, text)| Part {
+                text: text.to_string(),
+                source: format!("pipelines/{n}"),
+            })
+            .ok_or_else(|| {
+                let known: Vec<&str> = BUILT_IN_PARTS.iter().map(|(n, _)| *n).collect();
+                let beside = beside
+                    .as_ref()
+                    .map(|d| format!("no file {} and ", d.join(name).display()))
+                    .unwrap_or_default();
+                format!(
+                    "{beside}no built-in part of that name ({})",
+                    known.join(", ")
+                )
+            })
+    };
+    compose(template, source, &resolve)
 }
 
 /// A retrieval run as a one-unit job.
@@ -375,7 +460,8 @@ impl RetrieveStage {
             ("min_flow", format!("{min_flow:?}")),
             ("k", opts.k.to_string()),
         ]);
-        let sql = bind(&template, &source, &params)?;
+        let composed = compose_sql(&template, &source, opts.sql.as_deref())?;
+        let sql = bind(&composed, &source, &params)?;
         // The files the SQL reads are the unit's inputs. Every named dataset must have what
         // the method reads: a typo in a prior's name would otherwise retrieve from nothing
         // without a word.
@@ -929,9 +1015,53 @@ mod tests {
             PROPRIO_KNN_SQL,
             BR_SQL,
         ] {
-            bind(sql, "built-in", &p).unwrap();
-            datafusion::sql::parser::DFParser::parse_sql(&bind(sql, "built-in", &p).unwrap())
-                .unwrap();
+            let composed = compose_sql(sql, "built-in", None).unwrap();
+            assert!(!composed
+                .lines()
+                .any(|l| crate::sql::compose::included_name(l).is_some()));
+            let bound = bind(&composed, "built-in", &p).unwrap();
+            datafusion::sql::parser::DFParser::parse_sql(&bound).unwrap();
         }
+        // Every built-in part is used by some built-in file.
+        for (name, _) in BUILT_IN_PARTS {
+            let line = format!("{{{{include {name}}}}}");
+            assert!(
+                [
+                    FLOW_SQL,
+                    FLOW_KNN_SQL,
+                    FLOW_DENSITY_SQL,
+                    FLOW_HOLDOUT_SQL,
+                    PROPRIO_SQL,
+                    PROPRIO_KNN_SQL
+                ]
+                .iter()
+                .any(|f| f.lines().any(|l| l.trim() == line)),
+                "{name} is included by no built-in file"
+            );
+        }
+    }
+
+    #[test]
+    fn a_user_file_finds_a_part_beside_it_before_the_built_in_one() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::create_dir_all(dir.path().join("parts")).unwrap();
+        std::fs::write(
+            dir.path().join("parts/cut_top_delta.sql"),
+            "SELECT 'mine';\n",
+        )
+        .unwrap();
+        let file = dir.path().join("mine.sql");
+        let text = "{{include parts/cut_top_delta.sql}}\n{{include parts/flow_frames.sql}}\n";
+        let out = compose_sql(text, "mine.sql", Some(&file)).unwrap();
+        assert!(out.starts_with("SELECT 'mine';\n"), "{out}");
+        assert!(out.contains("CREATE VIEW target_frames"), "{out}");
+        let e = compose_sql("{{include parts/nope.sql}}\n", "mine.sql", Some(&file)).unwrap_err();
+        let e = e.to_string();
+        assert!(
+            e.contains("mine.sql, line 1")
+                && e.contains("nope.sql")
+                && e.contains("parts/flow_frames.sql"),
+            "{e}"
+        );
     }
 }
