@@ -334,7 +334,8 @@ pub fn train_policy(
     options: crate::stages::train_policy::TrainPolicyOptions,
     job: &JobSettings,
 ) -> Result<PolicyReport, AppError> {
-    use crate::stages::train_policy::{load_policy, prepare};
+    use crate::records::policy::load_policy;
+    use crate::stages::train_policy::prepare;
     let root = Root::open_existing(root)?.with_fsync(job.fsync);
     let name = options.policy_name().to_string();
     let run_opts = job.run_options()?;
@@ -774,7 +775,10 @@ pub fn policy_results(
         let Some(eval) = crate::stages::eval_policy::read_report(root, &e.policy, e.env)? else {
             continue;
         };
-        let Some(info) = crate::stages::train_policy::read_info(root, &e.policy)? else {
+        let Some(info) = crate::records::policy::read_info::<
+            crate::stages::train_policy::TrainPolicyOptions,
+        >(root, &e.policy)?
+        else {
             continue;
         };
         let co_trained = info.options.target_share < 1.0;

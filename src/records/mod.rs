@@ -1,4 +1,5 @@
 //! The typed records flowret writes beside its tables (JSON summaries), each with one home: the
 //! stage that writes a record and every reader share its type and its reader.
 
+pub mod policy;
 pub mod retrieval;

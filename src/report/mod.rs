@@ -225,7 +225,7 @@ fn policies(
         else {
             continue;
         };
-        let Some(info) = crate::stages::train_policy::read_info(root, name)
+        let Some(info) = crate::records::policy::read_info(root, name)
             .map_err(|e| ReportError::Data(e.to_string()))?
         else {
             continue;

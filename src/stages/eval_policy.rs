@@ -8,6 +8,7 @@
 //! thread count. The success rate comes with a Wilson 95% interval; the first few rollouts are
 //! saved as PNG strips.
 
+use serde::de::IgnoredAny;
 use serde::{Deserialize, Serialize};
 
 use rayon::prelude::*;
@@ -154,7 +155,7 @@ pub fn wilson(k: usize, n: usize, z: f64) -> (f64, f64) {
 pub fn evaluate(root: &Root, options: &EvalOptions) -> Result<EvalReport, EvalError> {
     // The reuse check reads the summary only, not the weights.
     if let (Some(info), Some(r)) = (
-        crate::stages::train_policy::read_info(root, &options.policy)?,
+        crate::records::policy::read_info::<IgnoredAny>(root, &options.policy)?,
         read_report(root, &options.policy, options.env)?,
     ) {
         if r.policy_run == info.run_id
@@ -170,7 +171,7 @@ pub fn evaluate(root: &Root, options: &EvalOptions) -> Result<EvalReport, EvalEr
             return Ok(r);
         }
     }
-    let (policy, info) = crate::stages::train_policy::load_policy(root, &options.policy)?;
+    let (policy, info) = crate::records::policy::load_policy::<IgnoredAny>(root, &options.policy)?;
     let c = &policy.config;
     if options.episodes == 0 || options.execute == 0 || options.execute > c.chunk {
         return Err(EvalError::Options(format!(

@@ -4,7 +4,6 @@ pub mod embed;
 pub mod eval_policy;
 pub mod flow;
 pub mod ingest;
-pub mod policy_data;
 pub mod retrieve;
 pub mod train_policy;
 pub mod train_vae;

@@ -1,7 +1,7 @@
 //! `flowret train-policy`: flow-guided co-training (method.md stage 3) from a retrieval
 //! manifest, checkpointed and resumable like `train-vae`.
 //!
-//! Two jobs run in order: `policy-samples` ([`super::policy_data`]) prepares the manifest's
+//! Two jobs run in order: `policy-samples` ([`samples`]) prepares the manifest's
 //! samples once; `train-policy`, one unit per training run, streams them. Each batch draws
 //! `round(target_share * batch)` target samples and the rest from the retrieved samples, from
 //! two seeded streams with bounded buffers, so the composition is exact at every step and
@@ -26,9 +26,8 @@ use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use super::policy_data::{
-    PolicyDataError, SampleLayout, SampleOptions, SampleRole, SampleStage, Weighting,
-};
+pub mod samples;
+
 use crate::input::{InputSource, StreamConfig, TrainData};
 use crate::job::{
     InputFingerprint, JobError, OutputFile, Stage, UnitContext, UnitFailure, UnitOutcome, UnitSpec,
@@ -46,6 +45,7 @@ use crate::model::trainer::Trainer;
 use crate::model::vae::PIXEL_OFFSET;
 use crate::model::{mean_std, ModelError};
 use crate::store::{layout, Root};
+use samples::{PolicyDataError, SampleLayout, SampleOptions, SampleRole, SampleStage, Weighting};
 
 /// Stage name, the ledger folder.
 pub const STAGE: &str = "train-policy";
@@ -63,8 +63,7 @@ pub const DEFAULT_TARGET_SHARE: f64 = 0.5;
 pub const DEFAULT_EVERY: u64 = 100;
 /// Default memory for buffered samples per stream, MiB.
 pub const DEFAULT_BUFFER_MIB: usize = 256;
-/// Key of the weights' metadata holding the config.
-pub const META_POLICY: &str = "flowret.policy_config";
+pub use crate::records::policy::META_POLICY;
 /// Key of the checkpoint's metadata holding its state.
 const META_CHECKPOINT: &str = "flowret.policy_checkpoint";
 /// Seed offset of the retrieved stream (the target stream uses the run's seed).
@@ -226,26 +225,8 @@ pub enum TrainPolicyError {
     Options(String),
 }
 
-/// The training summary stored as `policies/<name>/policy.json`.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-pub struct PolicyInfo {
-    pub policy: String,
-    pub run_id: String,
-    pub manifest: String,
-    /// The retrieval method of the manifest (`flow`, `proprio`, `br`).
-    pub method: String,
-    pub samples_id: String,
-    pub config: PolicyConfig,
-    pub options: TrainPolicyOptions,
-    pub adam: AdamConfig,
-    pub parameters: usize,
-    pub forward_flops_per_sample: u64,
-    pub target_samples: usize,
-    pub retrieved_samples: usize,
-    /// Means of the last tenth of the training log.
-    pub final_bc_mse: f64,
-    pub final_flow_mse: f64,
-}
+/// The training summary `policies/<name>/policy.json` as train-policy writes it.
+pub type PolicyInfo = crate::records::policy::PolicyInfo<TrainPolicyOptions>;
 
 /// One row of the loss log.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -383,7 +364,7 @@ pub fn prepare(
         return bad(format!(
             "{} of the manifest's frames files could not be prepared (see `flowret status` and _jobs/{}/errors.jsonl)",
             summary.units_failed,
-            super::policy_data::STAGE
+            samples::STAGE
         ));
     }
     let target = samples.prepared(SampleRole::Target)?.files;
@@ -946,48 +927,4 @@ impl Stage for TrainPolicyStage {
     fn run_unit(&self, _unit: &UnitSpec, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
         self.train(ctx)
     }
-}
-
-/// Loads `policies/<name>/`: the weights with their config, and the training summary.
-pub fn load_policy(
-    root: &Root,
-    name: &str,
-) -> Result<(Policy, PolicyInfo), models::ModelStoreError> {
-    let dir = format!("{}/{name}", layout::POLICIES);
-    let display = |rel: &str| format!("{}/{rel}", root.display().trim_end_matches('/'));
-    let weights_rel = format!("{dir}/policy.safetensors");
-    let missing = || models::ModelStoreError::Bad {
-        path: display(&weights_rel),
-        problem: format!("no trained policy {name:?} (run `flowret train-policy --name {name}`)"),
-    };
-    let bytes = root.read(&weights_rel)?.ok_or_else(missing)?;
-    let (tensors, meta) = models::from_safetensors(&bytes, &display(&weights_rel))?;
-    let bad = |p: String| models::ModelStoreError::Bad {
-        path: display(&weights_rel),
-        problem: p,
-    };
-    let config: PolicyConfig = meta
-        .get(META_POLICY)
-        .and_then(|s| serde_json::from_str(s).ok())
-        .ok_or_else(|| bad(format!("no {META_POLICY} metadata")))?;
-    let policy = Policy::from_tensors(config, &tensors).map_err(|e| bad(e.to_string()))?;
-    let info = read_info(root, name)?.ok_or_else(|| models::ModelStoreError::Bad {
-        path: display(&format!("{dir}/policy.json")),
-        problem: "missing".into(),
-    })?;
-    Ok((policy, info))
-}
-
-/// The training summary `policies/<name>/policy.json`, if the policy exists (no weights read).
-pub fn read_info(root: &Root, name: &str) -> Result<Option<PolicyInfo>, models::ModelStoreError> {
-    let rel = format!("{}/{name}/policy.json", layout::POLICIES);
-    let Some(bytes) = root.read(&rel)? else {
-        return Ok(None);
-    };
-    serde_json::from_slice(&bytes)
-        .map(Some)
-        .map_err(|e| models::ModelStoreError::Bad {
-            path: format!("{}/{rel}", root.display().trim_end_matches('/')),
-            problem: e.to_string(),
-        })
 }
