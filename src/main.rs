@@ -1,10 +1,13 @@
 //! The `flowret` command line: parses arguments and calls [`flowret::app`].
 
+mod cli;
+
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
+use cli::output::{emit, Gc, Status};
 use flowret::app;
 use flowret::bench::PeerScript;
 use flowret::job::OnError;
@@ -630,11 +633,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             for m in &report.missing_shards {
                 eprintln!("warning: listed in dataset_info.json but not present: {m}");
             }
-            if json {
-                println!("{}", serde_json::to_string_pretty(&report)?);
-            } else {
-                print!("{}", app::format_ingest(&report));
-            }
+            emit(&report, json)?;
         }
         Command::Flow {
             root,
@@ -668,11 +667,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 fsync: job.fsync,
             };
             let run = app::flow(&args)?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&run)?);
-            } else {
-                print!("{}", app::format_run(&run));
-            }
+            emit(&run, json)?;
         }
         Command::TrainVae {
             root,
@@ -690,20 +685,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 ..Default::default()
             };
             let report = app::train_vae(&root, options, &settings)?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&report)?);
-            } else {
-                print!("{}", app::format_train(&report));
-            }
+            emit(&report, json)?;
         }
         Command::PolicySamples { root, options, job } => {
             let json = job.json;
             let run = app::policy_samples(&root, &options, &job.settings())?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&run)?);
-            } else {
-                print!("{}", app::format_run(&run));
-            }
+            emit(&run, json)?;
         }
         Command::TrainPolicy {
             root,
@@ -720,11 +707,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 ..Default::default()
             };
             let report = app::train_policy(&root, options, &settings)?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&report)?);
-            } else {
-                print!("{}", app::format_policy(&report));
-            }
+            emit(&report, json)?;
         }
         Command::EvalPolicy {
             root,
@@ -732,11 +715,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             json,
         } => {
             let report = app::eval_policy(&root, &options)?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&report)?);
-            } else {
-                print!("{}", app::format_eval(&report));
-            }
+            emit(&report, json)?;
         }
         Command::Report { root, runs } => {
             println!("{}", app::report(&root, &runs)?);
@@ -750,11 +729,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         } => {
             let json = job.json;
             let run = app::embed(&root, model.as_deref(), input, &dataset, &job.settings())?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&run)?);
-            } else {
-                print!("{}", app::format_run(&run));
-            }
+            emit(&run, json)?;
         }
         Command::Retrieve {
             root,
@@ -768,11 +743,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             let json = job.json;
             let report = app::retrieve(&root, &options, &job.settings())?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&report)?);
-            } else {
-                print!("{}", app::format_retrieve(&report));
-            }
+            emit(&report, json)?;
         }
         Command::Gc {
             root,
@@ -780,19 +751,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             dry_run,
             json,
         } => {
-            let s = app::gc(&root, &keep_model, dry_run)?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&s)?);
-            } else {
-                let verb = if dry_run { "would remove" } else { "removed" };
-                println!(
-                    "kept embeddings of {:?}; {verb} {} files ({} bytes) and {} ledger records",
-                    s.kept_models,
-                    s.removed_files.len(),
-                    s.bytes,
-                    s.removed_records
-                );
-            }
+            let summary = app::gc(&root, &keep_model, dry_run)?;
+            emit(
+                &Gc {
+                    summary: &summary,
+                    dry_run,
+                },
+                json,
+            )?;
         }
         Command::Sql {
             root,
@@ -819,16 +785,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         },
         Command::Status { root, json } => {
             let stages = app::status(&root)?;
-            if json {
-                println!(
-                    "{}",
-                    serde_json::to_string_pretty(
-                        &serde_json::json!({ "root": root, "stages": stages })
-                    )?
-                );
-            } else {
-                print!("{}", app::format_status(&root, &stages));
-            }
+            emit(
+                &Status {
+                    root: &root,
+                    stages: &stages,
+                },
+                json,
+            )?;
         }
         Command::SynthRlds {
             out,
@@ -967,11 +930,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 peer: peer_script(peer, PeerScript::FlowPcaBaseline)?,
             };
             let report = flowret::bench::scenes::run(&exe, &o)?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&report)?);
-            } else {
-                print!("{}", flowret::bench::scenes::format(&report));
-            }
+            emit(&report, json)?;
         }
         Command::Bench(Bench::Pipeline {
             frames,
@@ -990,11 +949,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 threads,
             };
             let report = flowret::bench::pipeline::run(&exe, &o)?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&report)?);
-            } else {
-                print!("{}", flowret::bench::pipeline::format(&report));
-            }
+            emit(&report, json)?;
         }
         Command::Bench(Bench::FlowStorage {
             root,
@@ -1008,11 +963,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 scratch,
             };
             let report = flowret::bench::flow_storage::run(&o)?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&report)?);
-            } else {
-                print!("{}", flowret::bench::flow_storage::format(&report));
-            }
+            emit(&report, json)?;
         }
         Command::Bench(Bench::Flow {
             pairs,
@@ -1033,11 +984,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 repeat,
             };
             let report = flowret::bench::flow::run(&o)?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&report)?);
-            } else {
-                print!("{}", flowret::bench::flow::format(&report));
-            }
+            emit(&report, json)?;
         }
         Command::Bench(Bench::Knn {
             prior,
@@ -1094,20 +1041,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 rules,
             };
             let r = flowret::bench::retrieve::run(&o)?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&r)?);
-            } else {
-                println!(
-                    "retrieve n = {} x m = {}, d = {}, delta {}: {} retrieved; bare kernel {:.2}s, whole run {:.2}s (query {:.2}s): {:.2}x the kernel (best against best; median of adjacent pairs {:.2}x)",
-                    r.n, r.m, r.d, r.delta, r.retrieved, r.kernel_seconds, r.retrieve_seconds, r.query_seconds, r.overhead, r.paired_overhead_median
-                );
-                for a in &r.auto_rules {
-                    println!(
-                        "  --delta auto --auto-rule {}: delta {:.4} ({} retrieved), whole run {:.2}s: {:.2}x top delta's (median of adjacent pairs)",
-                        a.rule, a.delta, a.retrieved, a.seconds, a.paired_ratio_median
-                    );
-                }
-            }
+            emit(&r, json)?;
         }
         Command::Bench(Bench::Vae {
             sizes,
@@ -1129,11 +1063,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 peer: peer_pair(no_peer, python, peer, PeerScript::FlaxVae)?,
             };
             let report = flowret::bench::vae::run(&o)?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&report)?);
-            } else {
-                print!("{}", flowret::bench::vae::format(&report));
-            }
+            emit(&report, json)?;
         }
     }
     Ok(())

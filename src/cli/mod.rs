@@ -1,0 +1,3 @@
+//! The binary's own modules: what the command line needs and the library does not.
+
+pub mod output;
