@@ -65,13 +65,15 @@ pub enum AppError {
     Size(String),
 }
 
-/// Scale of the peg-world demo data.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum Scale {
-    /// 10 target, 40 useful, 40 adversarial demos: the pipeline in minutes on 2 cores.
-    Small,
-    /// The paper's composition: 10 target, 200 useful, 200 adversarial demos.
-    Full,
+crate::choice_enum! {
+    /// Scale of the peg-world demo data.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+    pub enum Scale {
+        /// 10 target, 40 useful, 40 adversarial demos: the pipeline in minutes on 2 cores.
+        Small = "small",
+        /// The paper's composition: 10 target, 200 useful, 200 adversarial demos.
+        Full = "full",
+    }
 }
 
 /// `flowret demo-data`: writes the peg-world scenario as RLDS under `out`.
@@ -847,39 +849,29 @@ pub fn format_results(rows: &[PolicyResult]) -> String {
 
 /// Optical-flow estimator options shared by the flow commands and the `flow` stage: a preset,
 /// and overrides of its parameters.
-#[derive(Debug, Clone, clap::Args)]
+#[derive(Debug, Clone)]
 pub struct DisArgs {
     /// Named setting the overrides below start from.
-    #[arg(long, value_enum, default_value_t = crate::flow::dis::Preset::Default)]
     pub preset: crate::flow::dis::Preset,
     /// Pyramid level the patch search stops at (0: full resolution).
-    #[arg(long)]
     pub finest_level: Option<usize>,
     /// Patch side, pixels.
-    #[arg(long)]
     pub patch: Option<usize>,
     /// Distance between patch origins, pixels.
-    #[arg(long)]
     pub stride: Option<usize>,
     /// Gauss-Newton iterations per patch on the coarser levels.
-    #[arg(long)]
     pub iterations: Option<usize>,
     /// Variational refinement fixed-point iterations per level (0: off).
-    #[arg(long)]
     pub refine_iterations: Option<usize>,
     /// SOR sweeps per fixed-point iteration of the variational refinement.
-    #[arg(long)]
     pub sor_iterations: Option<usize>,
     /// Gauss-Newton iterations per patch on the finest level searched.
-    #[arg(long)]
     pub finest_iterations: Option<usize>,
     /// Consecutive Gauss-Newton steps whose SSD does not fall after which a patch stops (0:
     /// never; 1 is OpenCV's rule).
-    #[arg(long)]
     pub patience: Option<usize>,
     /// Share of the first minimum's SSD a displacement found after the SSD rose must get under
     /// to replace it (1: the least SSD visited wins; 0: the first minimum always stays).
-    #[arg(long)]
     pub escape_ratio: Option<f32>,
 }
 

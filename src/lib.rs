@@ -19,6 +19,7 @@
 //! - [`sim`]: peg world, the simulator behind the embedded demo data.
 //! - [`pipeline`]: pipeline files (`pipelines/*.toml`) run by `flowret run`.
 //! - [`bench`]: benchmarks run beside a peer in the same run.
+//! - [`choice`]: closed sets of named values (a flag's or a pipeline file's choices).
 //! - [`chart`]: PNG charts and panel grids (a leaf: stages and the report draw with it).
 //! - [`report`]: the HTML retrieval report.
 //! - [`app`]: one function per CLI command, called by `main`.
@@ -26,6 +27,7 @@
 pub mod app;
 pub mod bench;
 pub mod chart;
+pub mod choice;
 pub mod flow;
 pub mod input;
 pub mod job;

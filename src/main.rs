@@ -36,7 +36,7 @@ enum Command {
         #[arg(long)]
         dataset: String,
         /// Source format.
-        #[arg(long, value_enum)]
+        #[arg(long, value_parser = cli::flags::choice::<SourceFormat>())]
         format: SourceFormat,
         /// Mapping to canonical columns (droid, bridge, generic); default: from the dataset's name.
         #[arg(long)]
@@ -74,10 +74,10 @@ enum Command {
         #[arg(long)]
         store_pool: Option<u32>,
         /// Number format of the stored field.
-        #[arg(long, value_enum, default_value_t = flowret::stages::flow::Precision::F16)]
+        #[arg(long, value_parser = cli::flags::choice::<flowret::stages::flow::Precision>(), default_value_t = flowret::stages::flow::Precision::F16)]
         precision: flowret::stages::flow::Precision,
         #[command(flatten)]
-        dis: app::DisArgs,
+        dis: cli::flags::dis::DisFlags,
         #[command(flatten)]
         job: JobArgs,
     },
@@ -88,7 +88,7 @@ enum Command {
         #[arg(long)]
         root: String,
         #[command(flatten)]
-        options: flowret::stages::train_vae::TrainVaeOptions,
+        options: cli::flags::train_vae::TrainVaeFlags,
         /// Threads (default: every core).
         #[arg(long)]
         threads: Option<usize>,
@@ -104,7 +104,7 @@ enum Command {
         #[arg(long)]
         root: String,
         #[command(flatten)]
-        options: flowret::stages::train_policy::TrainPolicyOptions,
+        options: cli::flags::train_policy::TrainPolicyFlags,
         #[command(flatten)]
         job: JobArgs,
     },
@@ -114,7 +114,7 @@ enum Command {
         #[arg(long)]
         root: String,
         #[command(flatten)]
-        options: flowret::stages::train_policy::TrainPolicyOptions,
+        options: cli::flags::train_policy::TrainPolicyFlags,
         /// Threads (default: every core).
         #[arg(long)]
         threads: Option<usize>,
@@ -129,7 +129,7 @@ enum Command {
         #[arg(long)]
         root: String,
         #[command(flatten)]
-        options: flowret::stages::eval_policy::EvalOptions,
+        options: cli::flags::eval_policy::EvalFlags,
         #[arg(long)]
         json: bool,
     },
@@ -150,7 +150,7 @@ enum Command {
         #[arg(long)]
         model: Option<String>,
         /// Without --model: embed with the latest model of this input kind.
-        #[arg(long, value_enum)]
+        #[arg(long, value_parser = cli::flags::choice::<flowret::model::vae::InputKind>())]
         input: Option<flowret::model::vae::InputKind>,
         /// Datasets to embed (`--dataset a b` or repeated; default: every dataset with flows,
         /// or frames for image-action models).
@@ -165,7 +165,7 @@ enum Command {
         #[arg(long)]
         root: String,
         #[command(flatten)]
-        options: flowret::stages::retrieve::RetrieveOptions,
+        options: cli::flags::retrieve::RetrieveFlags,
         /// Print the SQL as run (its parts included, its parameters bound) and exit.
         #[arg(long)]
         print_sql: bool,
@@ -189,7 +189,7 @@ enum Command {
     Sql {
         #[arg(long)]
         root: String,
-        #[arg(long, value_enum, default_value_t = OutputFormat::Table)]
+        #[arg(long, value_parser = cli::flags::choice::<OutputFormat>(), default_value_t = OutputFormat::Table)]
         format: OutputFormat,
         /// Write the result to this file (required for --format parquet).
         #[arg(long)]
@@ -226,7 +226,7 @@ enum Command {
         out: PathBuf,
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        #[arg(long, value_enum, default_value_t = app::Scale::Small)]
+        #[arg(long, value_parser = cli::flags::choice::<app::Scale>(), default_value_t = app::Scale::Small)]
         scale: app::Scale,
         /// Camera size in pixels (square).
         #[arg(long, default_value_t = 128)]
@@ -261,7 +261,7 @@ enum Command {
         #[arg(long)]
         size: Option<String>,
         #[command(flatten)]
-        dis: app::DisArgs,
+        dis: cli::flags::dis::DisFlags,
     },
     /// One stored flow as a PNG: frame t, frame t+k, the flow laid over frame t, the flow alone.
     FlowVis {
@@ -287,7 +287,7 @@ enum Command {
         #[arg(long, default_value_t = 3)]
         repeat: usize,
         #[command(flatten)]
-        dis: app::DisArgs,
+        dis: cli::flags::dis::DisFlags,
     },
     /// Run every stage of a pipeline file, skipping what is done.
     Run {
@@ -305,7 +305,7 @@ enum Command {
         root: String,
         /// small: 10 target / 40 useful / 40 adversarial demos, minutes on 2 cores; full: the
         /// paper's 10 / 200 / 200 (pipelines/square_like.toml).
-        #[arg(long, value_enum, default_value_t = app::Scale::Small)]
+        #[arg(long, value_parser = cli::flags::choice::<app::Scale>(), default_value_t = app::Scale::Small)]
         scale: app::Scale,
     },
     /// Benchmarks, each beside a peer in the same run.
@@ -347,7 +347,7 @@ struct JobArgs {
     shard: Option<String>,
     /// What to do with bad input (a record, a picture): quarantine it with its episode and go
     /// on, or stop.
-    #[arg(long, value_enum, default_value_t = OnError::Skip)]
+    #[arg(long, value_parser = cli::flags::choice::<OnError>(), default_value_t = OnError::Skip)]
     on_error: OnError,
     /// Worker threads (default: every core).
     #[arg(long)]
@@ -659,7 +659,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                         .unwrap_or_else(|| flowret::stages::flow::default_store_pool(size)),
                     precision,
                 },
-                dis,
+                dis: dis.into(),
                 shard: job.shard,
                 on_error: job.on_error,
                 threads: job.threads,
@@ -684,12 +684,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 on_error: flowret::job::OnError::Fail,
                 ..Default::default()
             };
-            let report = app::train_vae(&root, options, &settings)?;
+            let report = app::train_vae(&root, options.into(), &settings)?;
             emit(&report, json)?;
         }
         Command::PolicySamples { root, options, job } => {
             let json = job.json;
-            let run = app::policy_samples(&root, &options, &job.settings())?;
+            let run = app::policy_samples(&root, &options.into(), &job.settings())?;
             emit(&run, json)?;
         }
         Command::TrainPolicy {
@@ -706,7 +706,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 on_error: flowret::job::OnError::Fail,
                 ..Default::default()
             };
-            let report = app::train_policy(&root, options, &settings)?;
+            let report = app::train_policy(&root, options.into(), &settings)?;
             emit(&report, json)?;
         }
         Command::EvalPolicy {
@@ -714,7 +714,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             options,
             json,
         } => {
-            let report = app::eval_policy(&root, &options)?;
+            let report = app::eval_policy(&root, &options.into())?;
             emit(&report, json)?;
         }
         Command::Report { root, runs } => {
@@ -738,11 +738,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             job,
         } => {
             if print_sql {
-                print!("{}", app::retrieve_sql(&root, &options)?);
+                print!("{}", app::retrieve_sql(&root, &options.clone().into())?);
                 return Ok(());
             }
             let json = job.json;
-            let report = app::retrieve(&root, &options, &job.settings())?;
+            let report = app::retrieve(&root, &options.into(), &job.settings())?;
             emit(&report, json)?;
         }
         Command::Gc {
@@ -844,7 +844,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             dis,
         } => {
             let size = size.as_deref().map(app::parse_size).transpose()?;
-            let dis = dis.build()?;
+            let dis = app::DisArgs::from(dis).build()?;
             let f = flowret::flow::eval::flow_pair(&dis, &a, &b, &out, png.as_deref(), size)
                 .map_err(app::AppError::from)?;
             println!("wrote {} ({}x{})", out.display(), f.width, f.height);
@@ -867,7 +867,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             dis,
         } => {
             let size = size.as_deref().map(app::parse_size).transpose()?;
-            let dis = dis.build()?;
+            let dis = app::DisArgs::from(dis).build()?;
             let r = flowret::flow::eval::evaluate(&dis, &pairs, size, threads, repeat)
                 .map_err(app::AppError::from)?;
             println!("{}", serde_json::to_string(&r)?);

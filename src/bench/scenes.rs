@@ -62,11 +62,10 @@ impl std::str::FromStr for Cut {
 
     /// A share (`0.2`) or an automatic rule's name (`density-ratio`, `holdout`).
     fn from_str(s: &str) -> Result<Self, String> {
-        use clap::ValueEnum;
         if let Ok(d) = s.parse::<f64>() {
             return Ok(Cut::Share(d));
         }
-        AutoRule::from_str(s, true)
+        <AutoRule as crate::choice::Choice>::from_name(s)
             .map(Cut::Auto)
             .map_err(|_| format!("{s:?} is neither a share nor density-ratio / holdout"))
     }

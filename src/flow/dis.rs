@@ -97,16 +97,18 @@ impl Default for Dis {
     }
 }
 
-/// The named settings: where the patch search stops, everything else as [`Dis::default`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Preset {
-    /// Search stops two pyramid levels above full resolution.
-    Fast,
-    /// Search stops one level above full resolution.
-    Default,
-    /// Search runs to full resolution.
-    Accurate,
+crate::choice_enum! {
+    /// The named settings: where the patch search stops, everything else as [`Dis::default`].
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize)]
+    #[serde(rename_all = "lowercase")]
+    pub enum Preset {
+        /// Search stops two pyramid levels above full resolution.
+        Fast = "fast",
+        /// Search stops one level above full resolution.
+        Default = "default",
+        /// Search runs to full resolution.
+        Accurate = "accurate",
+    }
 }
 
 impl Preset {

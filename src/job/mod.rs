@@ -22,15 +22,17 @@ use crate::store::{layout, Root, StoreError};
 pub use ledger::{InputFingerprint, LedgerRecord, OutputFile, Quarantined, UnitStatus};
 pub use shard::ShardSpec;
 
-/// What to do with a bad record or episode.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum OnError {
-    /// Quarantine it into `_jobs/<stage>/errors.jsonl` and keep going.
-    #[default]
-    Skip,
-    /// Stop the job with the error and a non-zero exit.
-    Fail,
+crate::choice_enum! {
+    /// What to do with a bad record or episode.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+    #[serde(rename_all = "lowercase")]
+    pub enum OnError {
+        /// Quarantine it into `_jobs/<stage>/errors.jsonl` and keep going.
+        Skip = "skip",
+        /// Stop the job with the error and a non-zero exit.
+        Fail = "fail",
+    }
+    default Skip;
 }
 
 /// One unit of work as a stage lists it.

@@ -39,28 +39,32 @@ pub const DEFAULT_FLOW_SIDE: usize = 32;
 /// Residual blocks of the diffusion head's noise predictor (an MLP-ResNet, method.md stage 3).
 pub const DIFFUSION_BLOCKS: usize = 3;
 
-/// How the action head turns observation features into a chunk.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum HeadKind {
-    /// Two ReLU layers regressing the standardised chunk (MSE): cheap, the CPU default.
-    #[default]
-    Mlp,
-    /// A DDPM over the standardised chunk with an MLP-ResNet noise predictor (the authors').
-    Diffusion,
+crate::choice_enum! {
+    /// How the action head turns observation features into a chunk.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+    #[serde(rename_all = "lowercase")]
+    pub enum HeadKind {
+        /// Two ReLU layers regressing the standardised chunk (MSE): cheap, the CPU default.
+        Mlp = "mlp",
+        /// A DDPM over the standardised chunk with an MLP-ResNet noise predictor (the authors').
+        Diffusion = "diffusion",
+    }
+    default Mlp;
 }
 
-/// The visual encoder `phi_enc`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum EncoderKind {
-    /// One fused stride-2 3x3 convolution per width (CPU only): the CPU default.
-    #[default]
-    Small,
-    /// ResNet-18 with GroupNorm (the VAE's trunk, [`super::resnet`]: Diffusion Policy's
-    /// BatchNorm-free ResNet), on candle's own convolutions so it runs on accelerators; its
-    /// flow decoder is candle's nearest upsample + conv too.
-    Resnet18,
+crate::choice_enum! {
+    /// The visual encoder `phi_enc`.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+    #[serde(rename_all = "lowercase")]
+    pub enum EncoderKind {
+        /// One fused stride-2 3x3 convolution per width (CPU only): the CPU default.
+        Small = "small",
+        /// ResNet-18 with GroupNorm (the VAE's trunk, [`super::resnet`]: Diffusion Policy's
+        /// BatchNorm-free ResNet), on candle's own convolutions so it runs on accelerators; its
+        /// flow decoder is candle's nearest upsample + conv too.
+        Resnet18 = "resnet18",
+    }
+    default Small;
 }
 
 fn default_diffusion_steps() -> usize {

@@ -78,15 +78,17 @@ impl VaeInput {
     }
 }
 
-/// The kinds of [`VaeInput`], as users name them.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "kebab-case")]
-pub enum InputKind {
-    /// Optical flow (FlowRetrieval's motion VAE).
-    #[default]
-    Flow,
-    /// (image, action) pairs (Behavior Retrieval's state-action VAE).
-    ImageAction,
+crate::choice_enum! {
+    /// The kinds of [`VaeInput`], as users name them.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+    #[serde(rename_all = "kebab-case")]
+    pub enum InputKind {
+        /// Optical flow (FlowRetrieval's motion VAE).
+        Flow = "flow",
+        /// (image, action) pairs (Behavior Retrieval's state-action VAE).
+        ImageAction = "image-action",
+    }
+    default Flow;
 }
 
 impl InputKind {
@@ -99,15 +101,17 @@ impl InputKind {
     }
 }
 
-/// Network architecture.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum Arch {
-    /// Four-level conv encoder / upsample+conv decoder, sized for CPUs (the JAX peer's).
-    Small,
-    /// The authors' ResNet-18 / GroupNorm encoder and upsampling decoder
-    /// ([`super::resnet`]), for accelerators.
-    Resnet18,
+crate::choice_enum! {
+    /// Network architecture.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+    #[serde(rename_all = "lowercase")]
+    pub enum Arch {
+        /// Four-level conv encoder / upsample+conv decoder, sized for CPUs (the JAX peer's).
+        Small = "small",
+        /// The authors' ResNet-18 / GroupNorm encoder and upsampling decoder
+        /// ([`super::resnet`]), for accelerators.
+        Resnet18 = "resnet18",
+    }
 }
 
 impl Arch {

@@ -9,17 +9,19 @@ use serde::{Deserialize, Serialize};
 use crate::model::vae::InputKind;
 use crate::store::{layout, Root};
 
-/// The retrieval methods.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum Method {
-    /// FlowRetrieval: motion VAE embeddings.
-    Flow,
-    /// ProprioRetrieval: `(state_t, ee_pos_{t+k} - ee_pos_t)`.
-    Proprio,
-    /// Behavior Retrieval: `concat(mu, action)` of an image-action VAE, min-max normalised
-    /// score cut at `--threshold`.
-    Br,
+crate::choice_enum! {
+    /// The retrieval methods.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+    #[serde(rename_all = "lowercase")]
+    pub enum Method {
+        /// FlowRetrieval: motion VAE embeddings.
+        Flow = "flow",
+        /// ProprioRetrieval: `(state_t, ee_pos_{t+k} - ee_pos_t)`.
+        Proprio = "proprio",
+        /// Behavior Retrieval: `concat(mu, action)` of an image-action VAE, min-max normalised
+        /// score cut at `--threshold`.
+        Br = "br",
+    }
 }
 
 impl Method {
@@ -42,14 +44,16 @@ impl Method {
     }
 }
 
-/// How prior frames are selected.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "kebab-case")]
-pub enum Strategy {
-    /// The top `delta` of the prior by distance to the nearest target frame.
-    TopDelta,
-    /// The `k` nearest prior frames of every target frame.
-    Knn,
+crate::choice_enum! {
+    /// How prior frames are selected.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+    #[serde(rename_all = "kebab-case")]
+    pub enum Strategy {
+        /// The top `delta` of the prior by distance to the nearest target frame.
+        TopDelta = "top-delta",
+        /// The `k` nearest prior frames of every target frame.
+        Knn = "knn",
+    }
 }
 
 impl Strategy {
@@ -129,16 +133,18 @@ impl<'de> Deserialize<'de> for Delta {
     }
 }
 
-/// The rules `--delta auto` chooses its cut by.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "kebab-case")]
-pub enum AutoRule {
-    /// Importance-weighted retrieval's rule: keep the prior frames where the target's kernel
-    /// density exceeds the prior's (`pipelines/retrieve_flow_density.sql`).
-    DensityRatio,
-    /// Keep the prior frames as near the target as 90% of the target's own frames are to the
-    /// other target demos (`pipelines/retrieve_flow_holdout.sql`).
-    Holdout,
+crate::choice_enum! {
+    /// The rules `--delta auto` chooses its cut by.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+    #[serde(rename_all = "kebab-case")]
+    pub enum AutoRule {
+        /// Importance-weighted retrieval's rule: keep the prior frames where the target's kernel
+        /// density exceeds the prior's (`pipelines/retrieve_flow_density.sql`).
+        DensityRatio = "density-ratio",
+        /// Keep the prior frames as near the target as 90% of the target's own frames are to the
+        /// other target demos (`pipelines/retrieve_flow_holdout.sql`).
+        Holdout = "holdout",
+    }
 }
 
 impl AutoRule {

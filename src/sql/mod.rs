@@ -63,19 +63,21 @@ pub enum SqlError {
     Format { format: String, problem: String },
 }
 
-/// Output formats of `flowret sql`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum OutputFormat {
-    /// Aligned text table.
-    Table,
-    /// CSV with a header row.
-    Csv,
-    /// A JSON array of row objects.
-    Json,
-    /// Newline-delimited JSON, one object per row.
-    Ndjson,
-    /// Parquet (with `--out FILE`).
-    Parquet,
+crate::choice_enum! {
+    /// Output formats of `flowret sql`.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+    pub enum OutputFormat {
+        /// Aligned text table.
+        Table = "table",
+        /// CSV with a header row.
+        Csv = "csv",
+        /// A JSON array of row objects.
+        Json = "json",
+        /// Newline-delimited JSON, one object per row.
+        Ndjson = "ndjson",
+        /// Parquet (with `--out FILE`).
+        Parquet = "parquet",
+    }
 }
 
 /// Merges two datasets' versions of a column; `None` when they cannot share one column.

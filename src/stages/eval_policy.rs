@@ -41,13 +41,15 @@ pub enum EvalError {
     Options(String),
 }
 
-/// Simulators a policy can be evaluated in.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum, Default)]
-#[serde(rename_all = "kebab-case")]
-pub enum Env {
-    /// Peg world's target task: background A, the nut onto the square peg.
-    #[default]
-    PegWorld,
+crate::choice_enum! {
+    /// Simulators a policy can be evaluated in.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+    #[serde(rename_all = "kebab-case")]
+    pub enum Env {
+        /// Peg world's target task: background A, the nut onto the square peg.
+        PegWorld = "peg-world",
+    }
+    default PegWorld;
 }
 
 impl Env {
@@ -60,26 +62,19 @@ impl Env {
 }
 
 /// The `flowret eval-policy` flags and the keys of `[[eval_policy]]` in a pipeline file.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, clap::Args)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct EvalOptions {
     /// The policy's name (its folder under `policies/`).
-    #[arg(long)]
     pub policy: String,
-    #[arg(long, value_enum, default_value_t = Env::PegWorld)]
     pub env: Env,
-    #[arg(long, default_value_t = DEFAULT_EPISODES)]
     pub episodes: usize,
-    #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Actions of each predicted chunk executed before observing again (at most the chunk).
-    #[arg(long, default_value_t = DEFAULT_EXECUTE)]
     pub execute: usize,
     /// Steps after which an episode counts as failed.
-    #[arg(long, default_value_t = MAX_STEPS)]
     pub max_steps: usize,
     /// Rollouts saved as PNG strips.
-    #[arg(long, default_value_t = DEFAULT_STRIPS)]
     pub strips: usize,
 }
 

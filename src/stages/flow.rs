@@ -52,15 +52,17 @@ const F16_WRITER_BYTES_PER_VALUE: usize = 32;
 /// Rows read from a frames file per batch (one batch of encoded pictures in memory at a time).
 const READ_BATCH_ROWS: usize = 256;
 
-/// Number format of the stored field.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Precision {
-    /// IEEE half precision: half the storage (steps of 1/32 px below 64 px of motion); slower
-    /// to write (Parquet stores it as 2-byte fixed-length byte arrays).
-    F16,
-    /// Single precision (the default): exact, fastest to write and read.
-    F32,
+crate::choice_enum! {
+    /// Number format of the stored field.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
+    #[serde(rename_all = "lowercase")]
+    pub enum Precision {
+        /// IEEE half precision: half the storage (steps of 1/32 px below 64 px of motion); slower
+        /// to write (Parquet stores it as 2-byte fixed-length byte arrays).
+        F16 = "f16",
+        /// Single precision (the default): exact, fastest to write and read.
+        F32 = "f32",
+    }
 }
 
 /// Errors setting up a flow job.

@@ -152,49 +152,37 @@ pub enum RetrieveError {
 
 /// A retrieval run's parameters: the `flowret retrieve` flags and the keys of `[[retrieve]]`
 /// in a pipeline file (one declaration for both).
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, clap::Args)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct RetrieveOptions {
     /// The target dataset (the few demos of the new task).
-    #[arg(long)]
     pub target: String,
     /// Prior datasets to retrieve from (`--prior a b` or repeated).
-    #[arg(long = "prior", required = true, num_args = 1..)]
     pub priors: Vec<String>,
     /// Share of the prior kept by top-delta: the ceil(delta * N) nearest frames, or `auto`
     /// (the cut chosen by --auto-rule; flow top-delta only).
-    #[arg(long, default_value = "0.35")]
     pub delta: Delta,
     /// The rule `--delta auto` cuts by: density-ratio (keep frames where the target's kernel
     /// density exceeds the prior's) or holdout (as near as 90% of the target's own frames are
     /// to its other demos).
-    #[arg(long, value_enum, default_value_t = AutoRule::DensityRatio)]
     pub auto_rule: AutoRule,
-    #[arg(long, value_enum, default_value_t = Method::Flow)]
     pub method: Method,
-    #[arg(long, value_enum, default_value_t = Strategy::TopDelta)]
     pub strategy: Strategy,
     /// Neighbours per target frame (knn).
-    #[arg(long, default_value_t = 10)]
     pub k: usize,
     /// Behavior Retrieval's cut: prior frames whose min-max normalised score is at least this
     /// are kept (br only; top-delta is not used).
-    #[arg(long, default_value_t = DEFAULT_BR_THRESHOLD)]
     pub threshold: f64,
     /// Small-motion filter in px of largest flow (default 1 for flow, 0 = off for proprio
     /// and br).
-    #[arg(long)]
     pub min_flow: Option<f32>,
     /// The VAE whose embeddings are compared (default: the latest trained of the method's
     /// kind: flow for flow, image-action for br).
-    #[arg(long)]
     pub model: Option<String>,
     /// Run name, the folder under retrievals/ (default: <method>-<strategy>-<target>;
     /// br-<target> for br).
-    #[arg(long)]
     pub run: Option<String>,
     /// Run this SQL file instead of the built-in one (copy pipelines/retrieve_*.sql to start).
-    #[arg(long)]
     pub sql: Option<PathBuf>,
 }
 

@@ -46,69 +46,48 @@ const META_CHECKPOINT: &str = "flowret.checkpoint";
 /// What the user asks of a training run: the `flowret train-vae` flags and the keys of
 /// `[[train_vae]]` in a pipeline file (one declaration for both; missing keys default).
 /// Everything here is part of the run's identity.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, clap::Args)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrainVaeOptions {
     /// Datasets to train on (`--dataset a b` or repeated; default: every dataset with flows,
     /// or with frames for image-action models).
-    #[arg(long = "dataset", num_args = 1..)]
     pub datasets: Vec<String>,
     /// What the model reads: flow (FlowRetrieval's motion VAE) or image-action (Behavior
     /// Retrieval's VAE over a camera's pictures and the actions).
-    #[arg(long, value_enum, default_value_t = InputKind::Flow)]
     pub input: InputKind,
     /// Camera of image-action models (default: each frames file's primary camera).
-    #[arg(long)]
     pub camera: Option<String>,
     /// Side image-action pictures are resized to (the model input is side x side).
-    #[arg(long, default_value_t = CPU_INPUT_SIDE)]
     pub image_side: usize,
-    #[arg(long, default_value_t = DEFAULT_STEPS)]
     pub steps: u64,
-    #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    #[arg(long, default_value_t = DEFAULT_BATCH)]
     pub batch: usize,
-    #[arg(long, value_enum, default_value_t = Arch::Small)]
     pub arch: Arch,
     /// Latent dimension D of the embedding.
-    #[arg(long, default_value_t = DEFAULT_LATENT)]
     pub latent: usize,
     /// Encoder widths, comma-separated (default: small 32,64,128,256; resnet18's stage widths
     /// 64,128,256,512; the decoder mirrors them).
-    #[arg(long, value_delimiter = ',')]
     pub channels: Option<Vec<usize>>,
     /// Average-pooling factor from stored flows to the model input (default: down to
     /// [`CPU_INPUT_SIDE`] px).
-    #[arg(long)]
     pub pool: Option<usize>,
     /// Multiplier of flow values before the encoder (default: 1 / RMS of the first chunk's
     /// training flows).
-    #[arg(long)]
     pub input_scale: Option<f32>,
-    #[arg(long, default_value_t = AdamConfig::default().lr)]
     pub lr: f64,
     /// Linear warm-up steps (default: 5% of --steps, at most the authors' 2,000).
-    #[arg(long)]
     pub warmup_steps: Option<u64>,
     /// Decoupled weight decay (AdamW; 0 = Adam).
-    #[arg(long, default_value_t = 0.0)]
     pub weight_decay: f64,
     /// KL weight.
-    #[arg(long, default_value_t = DEFAULT_BETA)]
     pub beta: f64,
-    #[arg(long, default_value_t = DEFAULT_EVERY)]
     pub checkpoint_every: u64,
-    #[arg(long, default_value_t = DEFAULT_EVERY)]
     pub eval_every: u64,
     /// Share of episodes held out for validation.
-    #[arg(long, default_value_t = DEFAULT_VAL_FRACTION)]
     pub val_fraction: f64,
     /// Most validation rows evaluated.
-    #[arg(long, default_value_t = DEFAULT_VAL_ROWS)]
     pub val_rows: usize,
     /// Memory for buffered training rows, in MiB.
-    #[arg(long, default_value_t = DEFAULT_BUFFER_MIB)]
     pub buffer_mib: usize,
 }
 

@@ -25,16 +25,18 @@ pub const INGEST_OUTPUT_VERSION: u32 = 1;
 /// Stage name, the ledger folder.
 pub const STAGE: &str = "ingest";
 
-/// Source formats `flowret ingest` reads.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum SourceFormat {
-    /// RLDS / TFDS TFRecord shards (DROID, Bridge-V2, any Open X-Embodiment dataset).
-    Rlds,
-    /// LIBERO `*_demo.hdf5` files (or folders of them).
-    Libero,
-    /// robomimic HDF5 files (or folders of them).
-    Robomimic,
+crate::choice_enum! {
+    /// Source formats `flowret ingest` reads.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+    #[serde(rename_all = "lowercase")]
+    pub enum SourceFormat {
+        /// RLDS / TFDS TFRecord shards (DROID, Bridge-V2, any Open X-Embodiment dataset).
+        Rlds = "rlds",
+        /// LIBERO `*_demo.hdf5` files (or folders of them).
+        Libero = "libero",
+        /// robomimic HDF5 files (or folders of them).
+        Robomimic = "robomimic",
+    }
 }
 
 /// Errors setting up an ingest job.

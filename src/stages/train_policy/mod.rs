@@ -73,84 +73,60 @@ const DIFFUSION_NOISE_STREAM: u64 = 0x6464_706d;
 
 /// What the user asks of a policy training run: the `flowret train-policy` flags and the keys
 /// of `[[train_policy]]` in a pipeline file. Everything here is part of the run's identity.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, clap::Args)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrainPolicyOptions {
     /// The retrieval run whose manifest to train on (`retrievals/<run>/manifest.parquet`).
-    #[arg(long)]
     pub manifest: String,
     /// The policy's name, its folder under `policies/` (default: the manifest's run).
-    #[arg(long)]
     pub name: Option<String>,
-    #[arg(long, default_value_t = DEFAULT_STEPS)]
     pub steps: u64,
-    #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    #[arg(long, default_value_t = DEFAULT_BATCH)]
     pub batch: usize,
     /// Share of each batch drawn from the target rows, the rest from the retrieved rows
     /// (1: the target alone, plain BC).
-    #[arg(long, default_value_t = DEFAULT_TARGET_SHARE)]
     pub target_share: f64,
     /// lambda, the weight of the auxiliary flow loss (0: no flow decoder loss).
-    #[arg(long, default_value_t = DEFAULT_FLOW_WEIGHT)]
     pub flow_weight: f64,
     /// Whether retrieved samples enter the action loss (false: flow loss only, as the paper
     /// does when the prior's viewpoints differ).
-    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub retrieved_actions: bool,
     /// How retrieved frames are drawn: uniform, or in proportion to the manifest's `weight`
     /// (the density ratio of `retrieve --delta auto`; 1 for a hard cut).
     // Left out of the run's identity at its default.
-    #[arg(long, value_enum, default_value_t = Weighting::Uniform)]
     #[serde(skip_serializing_if = "is_uniform")]
     pub weighting: Weighting,
     /// Feed the frames' `state` vector to the action head (off by default: pictures only).
-    #[arg(long)]
     pub use_state: bool,
     /// Camera (default: each frames file's primary camera).
-    #[arg(long)]
     pub camera: Option<String>,
-    #[arg(long, default_value_t = DEFAULT_IMAGE_SIDE)]
     pub image_side: usize,
-    #[arg(long, default_value_t = DEFAULT_FLOW_SIDE)]
     pub flow_side: usize,
     /// Actions predicted per observation.
-    #[arg(long, default_value_t = DEFAULT_CHUNK)]
     pub chunk: usize,
     /// The visual encoder: `small` (fused CPU convolutions) or `resnet18` (GroupNorm
     /// ResNet-18 on candle's convolutions, for accelerators; it has ResNet-18's own widths).
     // Left out of the run's identity at its default, like `head`.
-    #[arg(long, value_enum, default_value_t = EncoderKind::Small)]
     #[serde(skip_serializing_if = "is_small")]
     pub encoder: EncoderKind,
     /// Widths of the small encoder, comma-separated (one stride-2 layer each).
-    #[arg(long, value_delimiter = ',', default_values_t = DEFAULT_CHANNELS.to_vec())]
     pub channels: Vec<usize>,
-    #[arg(long, default_value_t = DEFAULT_HIDDEN)]
     pub hidden: usize,
     /// The action head: `mlp` regression, or `diffusion` (DDPM over the chunk, the authors').
     // Left out of the run's identity at its default, so runs from before the switch keep their
     // ids (and their trained policies).
-    #[arg(long, value_enum, default_value_t = HeadKind::Mlp)]
     #[serde(skip_serializing_if = "is_mlp")]
     pub head: HeadKind,
     /// Denoising steps of the diffusion head (training and sampling).
-    #[arg(long, default_value_t = DEFAULT_DIFFUSION_STEPS)]
     #[serde(skip_serializing_if = "is_default_diffusion_steps")]
     pub diffusion_steps: usize,
-    #[arg(long, default_value_t = AdamConfig::default().lr)]
     pub lr: f64,
     /// Linear warm-up steps (default: 5% of --steps).
-    #[arg(long)]
     pub warmup_steps: Option<u64>,
     /// Decoupled weight decay (AdamW; 0 = Adam).
-    #[arg(long, default_value_t = 0.0)]
     pub weight_decay: f64,
-    #[arg(long, default_value_t = DEFAULT_EVERY)]
     pub checkpoint_every: u64,
     /// Memory for buffered samples of each stream, in MiB.
-    #[arg(long, default_value_t = DEFAULT_BUFFER_MIB)]
     pub buffer_mib: usize,
 }
 

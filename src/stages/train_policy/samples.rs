@@ -84,17 +84,19 @@ impl SampleRole {
     }
 }
 
-/// How retrieved samples are drawn in training.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum Weighting {
-    /// Every retrieved frame as likely as any other.
-    #[default]
-    Uniform,
-    /// Retrieved frames in proportion to the manifest's `weight` column (the density ratio of
-    /// the density-ratio cut): each is prepared as many times as systematic resampling of the
-    /// weights gives it, so a uniform draw over the samples is a weighted draw over the frames.
-    Manifest,
+crate::choice_enum! {
+    /// How retrieved samples are drawn in training.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+    #[serde(rename_all = "lowercase")]
+    pub enum Weighting {
+        /// Every retrieved frame as likely as any other.
+        Uniform = "uniform",
+        /// Retrieved frames in proportion to the manifest's `weight` column (the density ratio of
+        /// the density-ratio cut): each is prepared as many times as systematic resampling of the
+        /// weights gives it, so a uniform draw over the samples is a weighted draw over the frames.
+        Manifest = "manifest",
+    }
+    default Uniform;
 }
 
 impl Weighting {
