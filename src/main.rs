@@ -550,6 +550,9 @@ enum Bench {
         /// Also time each `retrieve --delta auto` rule beside top delta (paired runs).
         #[arg(long)]
         rules: bool,
+        /// Also time `retrieve --unit subtrajectory` beside top delta (paired runs).
+        #[arg(long)]
+        subtrajectory: bool,
         #[arg(long)]
         json: bool,
     },
@@ -1022,6 +1025,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             delta,
             repeat,
             rules,
+            subtrajectory,
             json,
         }) => {
             let o = flowret::bench::retrieve::RetrieveBenchOptions {
@@ -1039,6 +1043,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 delta,
                 repeat,
                 rules,
+                subtrajectory,
             };
             let r = flowret::bench::retrieve::run(&o)?;
             emit(&r, json)?;

@@ -658,3 +658,95 @@ fn ties_at_the_threshold_are_cut_by_the_frame_key_as_a_full_ranking_cuts_them() 
     );
     assert_eq!(last, "pri 0");
 }
+
+#[test]
+fn subtrajectory_retrieval_ranks_frames_by_their_best_dtw_window() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = root_with_embeddings(tmp.path());
+    let r = retrieve(
+        &root,
+        &[
+            "--unit",
+            "subtrajectory",
+            "--delta",
+            "0.3",
+            "--min-flow",
+            "0.5",
+        ],
+    );
+    let s = &r["summary"];
+    assert_eq!(s["run"], "flow-subtrajectory-tgt");
+    let n: u64 = scalar(
+        &root,
+        "SELECT count(*) FROM embeddings WHERE dataset = 'pri' AND max_magnitude >= 0.5",
+    )
+    .parse()
+    .unwrap();
+    assert_eq!(s["n_prior"], n);
+    assert_eq!(s["retrieved"], (3 * n).div_ceil(10));
+    // Ranked by distance; a kept frame inside a matched window (a finite distance) names the
+    // target frame that starts its segment.
+    let rows = sql_csv(
+        &root,
+        "SELECT episode_id, step, distance, target_episode_id IS NOT NULL FROM manifest \
+         WHERE run = 'flow-subtrajectory-tgt' AND role = 'retrieved' ORDER BY rank",
+    );
+    let rows: Vec<Vec<String>> = rows
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').map(str::to_string).collect())
+        .collect();
+    let distances: Vec<f64> = rows.iter().map(|r| r[2].parse().unwrap()).collect();
+    assert!(distances.windows(2).all(|w| w[0] <= w[1]), "{distances:?}");
+    assert!(
+        rows.iter()
+            .all(|r| r[3] == "true" || r[2].parse::<f64>().unwrap().is_infinite()),
+        "{rows:?}"
+    );
+    // The same frames in the same order from the definition, recomputed in numpy.
+    let Some(py) = python_with_readers() else {
+        return;
+    };
+    let model = s["model_id"].as_str().unwrap();
+    let out = std::process::Command::new(py)
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/oracles/subtrajectory.py"))
+        .args([root.to_str().unwrap(), model, "tgt", "pri", "0.5", "300000"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let want: Vec<(String, u64, f64)> = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(want.len(), rows.len());
+    let want: Vec<(String, u64, f64)> = want
+        .into_iter()
+        .map(|(e, s, d)| (e, s, if d < 0.0 { f64::INFINITY } else { d }))
+        .collect();
+    for (i, ((e, step, d), got)) in want.iter().zip(&rows).enumerate() {
+        let got_d: f64 = got[2].parse().unwrap();
+        if d.is_infinite() {
+            assert!(
+                got_d.is_infinite(),
+                "rank {}: {got_d} where no window holds the frame",
+                i + 1
+            );
+            continue;
+        }
+        assert!(
+            (got_d - d).abs() <= 1e-4 * d.max(1.0),
+            "rank {}: distance {got_d} against {d}",
+            i + 1
+        );
+        // Frames may swap places only where their distances tie to rounding.
+        if (e, step.to_string()) != (&got[0], got[1].clone()) {
+            let near = |j: usize| j < want.len() && (want[j].2 - d).abs() <= 1e-4 * d.max(1.0);
+            assert!(
+                near(i + 1) || (i > 0 && near(i - 1)),
+                "rank {}: {e}/{step} against {got:?}",
+                i + 1
+            );
+        }
+    }
+}

@@ -24,7 +24,7 @@ use super::{failed, BenchError};
 use crate::retrieval::kernel::{self, TargetSet};
 use crate::retrieval::vectors;
 use crate::schema;
-use crate::stages::retrieve::{AutoRule, Delta, Method, RetrieveOptions, Strategy};
+use crate::stages::retrieve::{AutoRule, Delta, Method, RetrieveOptions, Strategy, Unit};
 use crate::store::parquet::write_batch;
 use crate::store::{layout, Root};
 
@@ -47,11 +47,15 @@ pub struct RetrieveBenchOptions {
     pub repeat: usize,
     /// Also time each `--delta auto` rule's whole run beside top delta's.
     pub rules: bool,
+    /// Also time `--unit subtrajectory`'s whole run beside top delta's.
+    pub subtrajectory: bool,
 }
 
-/// One `--delta auto` rule's whole run beside top delta's on the same root.
+/// Another retrieval's whole run beside top delta's on the same root: a `--delta auto` rule,
+/// or sub-trajectory retrieval.
 #[derive(Debug, Clone, Serialize)]
-pub struct AutoRuleRun {
+pub struct PairedRun {
+    /// The rule's name, or `subtrajectory`.
     pub rule: &'static str,
     /// The share the rule kept.
     pub delta: f64,
@@ -85,7 +89,10 @@ pub struct RetrieveBenchReport {
     pub paired_overhead_median: f64,
     /// With `--rules`: each automatic cut's run beside top delta's.
     #[serde(skip_serializing_if = "Vec::is_empty")]
-    pub auto_rules: Vec<AutoRuleRun>,
+    pub auto_rules: Vec<PairedRun>,
+    /// With `--subtrajectory`: `--unit subtrajectory`'s run beside top delta's.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub subtrajectory: Option<PairedRun>,
 }
 
 fn strings(v: impl Iterator<Item = String>) -> ArrayRef {
@@ -298,6 +305,27 @@ pub fn run(o: &RetrieveBenchOptions) -> Result<RetrieveBenchReport, BenchError> 
         query_seconds = query_seconds.min(s.query_seconds);
         retrieved = s.retrieved;
     }
+    // `other`'s whole run, each repeat right after a top-delta run.
+    let paired_run = |rule: &'static str, other: &RetrieveOptions| {
+        let mut best = f64::INFINITY;
+        let mut ratios = Vec::with_capacity(o.repeat.max(1));
+        let mut last = None;
+        for _ in 0..o.repeat.max(1) {
+            let (top, _) = whole_run(&options)?;
+            let (seconds, s) = whole_run(other)?;
+            best = best.min(seconds);
+            ratios.push(seconds / top);
+            last = Some(s);
+        }
+        let s = last.ok_or_else(|| failed("no run"))?;
+        Ok::<_, BenchError>(PairedRun {
+            rule,
+            delta: s.delta,
+            retrieved: s.retrieved,
+            seconds: best,
+            paired_ratio_median: median(&mut ratios),
+        })
+    };
     let mut auto_rules = Vec::new();
     for rule in [AutoRule::DensityRatio, AutoRule::Holdout] {
         if !o.rules {
@@ -308,25 +336,18 @@ pub fn run(o: &RetrieveBenchOptions) -> Result<RetrieveBenchReport, BenchError> 
             auto_rule: rule,
             ..options.clone()
         };
-        let mut best = f64::INFINITY;
-        let mut ratios = Vec::with_capacity(o.repeat.max(1));
-        let mut last = None;
-        for _ in 0..o.repeat.max(1) {
-            let (top, _) = whole_run(&options)?;
-            let (seconds, s) = whole_run(&auto)?;
-            best = best.min(seconds);
-            ratios.push(seconds / top);
-            last = Some(s);
-        }
-        let s = last.ok_or_else(|| failed("no run"))?;
-        auto_rules.push(AutoRuleRun {
-            rule: rule.name(),
-            delta: s.delta,
-            retrieved: s.retrieved,
-            seconds: best,
-            paired_ratio_median: median(&mut ratios),
-        });
+        auto_rules.push(paired_run(rule.name(), &auto)?);
     }
+    let subtrajectory = match o.subtrajectory {
+        true => Some(paired_run(
+            "subtrajectory",
+            &RetrieveOptions {
+                unit: Unit::Subtrajectory,
+                ..options.clone()
+            },
+        )?),
+        false => None,
+    };
     Ok(RetrieveBenchReport {
         n,
         m,
@@ -339,6 +360,7 @@ pub fn run(o: &RetrieveBenchOptions) -> Result<RetrieveBenchReport, BenchError> 
         overhead: retrieve_seconds / kernel_seconds,
         paired_overhead_median: median(&mut paired),
         auto_rules,
+        subtrajectory,
     })
 }
 

@@ -116,5 +116,11 @@ fn retrieve_bench_table(r: &RetrieveBenchReport) -> String {
             a.rule, a.delta, a.retrieved, a.seconds, a.paired_ratio_median
         ));
     }
+    if let Some(a) = &r.subtrajectory {
+        out.push_str(&format!(
+            "  --unit subtrajectory: {} retrieved, whole run {:.2}s: {:.2}x top delta's (median of adjacent pairs)\n",
+            a.retrieved, a.seconds, a.paired_ratio_median
+        ));
+    }
     out
 }

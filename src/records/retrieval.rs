@@ -66,6 +66,21 @@ impl Strategy {
     }
 }
 
+crate::choice_enum! {
+    /// What a retrieval matches against the target demos.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+    #[serde(rename_all = "lowercase")]
+    pub enum Unit {
+        /// Single frames: each prior frame by its nearest target frame.
+        Frame = "frame",
+        /// Stretches of frames: the target demos cut into segments where their motion slows,
+        /// each matched inside every prior episode by subsequence DTW
+        /// (`pipelines/retrieve_flow_subtrajectory.sql`).
+        Subtrajectory = "subtrajectory",
+    }
+    default Frame;
+}
+
 /// How much of the prior a top-delta run keeps: a fixed share, or `auto` (an [`AutoRule`]
 /// chooses the cut from the data). `--delta 0.35`, `--delta auto`; in a pipeline file
 /// `delta = 0.35` or `delta = "auto"`.

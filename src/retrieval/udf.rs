@@ -75,6 +75,7 @@ pub fn register_with_pool(ctx: &SessionContext, pool: Option<Arc<rayon::ThreadPo
         ctx.register_udf(ScalarUDF::new_from_impl(VectorOp::new(kind)));
     }
     super::density_udf::register(ctx, pool.clone());
+    super::dtw_udf::register(ctx, pool.clone());
     ctx.register_udtf("knn", Arc::new(KnnFunction { pool }));
     ctx.register_udaf(datafusion::logical_expr::AggregateUDF::new_from_impl(
         super::order_stat::KthSmallest::default(),

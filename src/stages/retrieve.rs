@@ -20,6 +20,7 @@ use sha2::{Digest, Sha256};
 
 pub use crate::records::retrieval::{
     manifest_path, summaries, summary_path, AutoRule, Delta, Method, RetrievalSummary, Strategy,
+    Unit,
 };
 
 use crate::job::{
@@ -92,6 +93,9 @@ pub const PROPRIO_KNN_SQL: &str = include_str!("../../pipelines/retrieve_proprio
 pub const FLOW_DENSITY_SQL: &str = include_str!("../../pipelines/retrieve_flow_density.sql");
 /// FlowRetrieval cut where the target's held-out demos fall (`--delta auto --auto-rule holdout`).
 pub const FLOW_HOLDOUT_SQL: &str = include_str!("../../pipelines/retrieve_flow_holdout.sql");
+/// FlowRetrieval of sub-trajectories (`--unit subtrajectory`).
+pub const FLOW_SUBTRAJECTORY_SQL: &str =
+    include_str!("../../pipelines/retrieve_flow_subtrajectory.sql");
 /// Behavior Retrieval.
 pub const BR_SQL: &str = include_str!("../../pipelines/retrieve_br.sql");
 /// The parts the built-in files include (`{{include NAME}}`), by name relative to
@@ -168,6 +172,10 @@ pub struct RetrieveOptions {
     pub auto_rule: AutoRule,
     pub method: Method,
     pub strategy: Strategy,
+    /// What is matched: frames, or the target's segments inside prior episodes (flow top-delta
+    /// with a share only). Left out of the run's identity at its default.
+    #[serde(skip_serializing_if = "is_frame")]
+    pub unit: Unit,
     /// Neighbours per target frame (knn).
     pub k: usize,
     /// Behavior Retrieval's cut: prior frames whose min-max normalised score is at least this
@@ -195,6 +203,7 @@ impl Default for RetrieveOptions {
             auto_rule: AutoRule::DensityRatio,
             method: Method::Flow,
             strategy: Strategy::TopDelta,
+            unit: Unit::Frame,
             k: 10,
             threshold: DEFAULT_BR_THRESHOLD,
             min_flow: None,
@@ -203,6 +212,10 @@ impl Default for RetrieveOptions {
             sql: None,
         }
     }
+}
+
+fn is_frame(unit: &Unit) -> bool {
+    *unit == Unit::Frame
 }
 
 /// Replaces every `{{name}}` of `template` by its value; unknown names are errors.
@@ -341,6 +354,16 @@ impl RetrieveStage {
             }
             _ => {}
         }
+        if opts.unit == Unit::Subtrajectory
+            && opts.sql.is_none()
+            && (opts.method != Method::Flow
+                || opts.strategy != Strategy::TopDelta
+                || opts.delta == Delta::Auto)
+        {
+            return bad(
+                "--unit subtrajectory matches FlowRetrieval's embeddings with a top-delta share (--method flow --strategy top-delta --delta SHARE); run your own with --sql FILE".into(),
+            );
+        }
         if opts.k == 0 {
             return bad("--k: must be at least 1".into());
         }
@@ -370,6 +393,9 @@ impl RetrieveStage {
                 (Method::Br, _) => format!("br-{}", opts.target),
                 (m, Delta::Auto) => {
                     format!("{}-{}-{}", m.name(), opts.auto_rule.name(), opts.target)
+                }
+                (m, Delta::Share(_)) if opts.unit == Unit::Subtrajectory => {
+                    format!("{}-subtrajectory-{}", m.name(), opts.target)
                 }
                 (m, Delta::Share(_)) => format!("{}-{strategy_name}-{}", m.name(), opts.target),
             });
@@ -401,6 +427,10 @@ impl RetrieveStage {
                     source,
                 })?,
                 p.display().to_string(),
+            ),
+            (None, Method::Flow, Strategy::TopDelta) if opts.unit == Unit::Subtrajectory => (
+                FLOW_SUBTRAJECTORY_SQL.to_string(),
+                "pipelines/retrieve_flow_subtrajectory.sql".into(),
             ),
             (None, Method::Flow, Strategy::TopDelta) => {
                 (FLOW_SQL.to_string(), "pipelines/retrieve_flow.sql".into())
@@ -999,6 +1029,7 @@ mod tests {
             FLOW_KNN_SQL,
             FLOW_DENSITY_SQL,
             FLOW_HOLDOUT_SQL,
+            FLOW_SUBTRAJECTORY_SQL,
             PROPRIO_SQL,
             PROPRIO_KNN_SQL,
             BR_SQL,

@@ -25,6 +25,10 @@ pub struct RetrieveFlags {
     method: Method,
     #[arg(long, value_parser = crate::cli::flags::choice::<Strategy>(), default_value_t = Strategy::TopDelta)]
     strategy: Strategy,
+    /// What is matched: single frames, or the target demos' segments inside prior episodes by
+    /// subsequence DTW (flow top-delta with a share).
+    #[arg(long, value_parser = crate::cli::flags::choice::<Unit>(), default_value_t = Unit::Frame)]
+    unit: Unit,
     /// Neighbours per target frame (knn).
     #[arg(long, default_value_t = 10)]
     k: usize,
@@ -58,6 +62,7 @@ impl From<RetrieveFlags> for RetrieveOptions {
             auto_rule: f.auto_rule,
             method: f.method,
             strategy: f.strategy,
+            unit: f.unit,
             k: f.k,
             threshold: f.threshold,
             min_flow: f.min_flow,
