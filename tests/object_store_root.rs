@@ -50,9 +50,53 @@ fn http(port: u16, method: &str, path: &str) -> std::io::Result<String> {
     Ok(out.lines().next().unwrap_or("").to_string())
 }
 
+/// The credentials every command gets: recognisable, so a test can look for them in
+/// everything flowret prints and writes (moto accepts any).
+const ACCESS_KEY_ID: &str = "FLOWRETKEYID7Q2W9E4R";
+const SECRET_ACCESS_KEY: &str = "flowret+SECRET/9x8c7v6b5n4m3l2k";
+
+/// Every byte the commands run through [`flowret_s3`] printed, stdout and stderr.
+static PRINTED: std::sync::Mutex<Vec<u8>> = std::sync::Mutex::new(Vec::new());
+
+/// Every object of the bucket under `prefix`, hidden ones included, by key, with its bytes:
+/// read with a client of the test's own, so no environment is shared with other tests.
+fn bucket_objects(port: u16, prefix: &str) -> Vec<(String, Vec<u8>)> {
+    use futures::TryStreamExt;
+    use object_store::{ObjectStore, ObjectStoreExt};
+    let store = object_store::aws::AmazonS3Builder::new()
+        .with_endpoint(format!("http://127.0.0.1:{port}"))
+        .with_allow_http(true)
+        .with_bucket_name("flowret-ci")
+        .with_region("us-east-1")
+        .with_access_key_id(ACCESS_KEY_ID)
+        .with_secret_access_key(SECRET_ACCESS_KEY)
+        .build()
+        .unwrap();
+    flowret::store::runtime().block_on(async {
+        let prefix = object_store::path::Path::from(prefix);
+        let listed: Vec<_> = store.list(Some(&prefix)).try_collect().await.unwrap();
+        let mut out = Vec::new();
+        for meta in listed {
+            let bytes = store.get(&meta.location).await.unwrap().bytes().await.unwrap();
+            out.push((meta.location.to_string(), bytes.to_vec()));
+        }
+        out
+    })
+}
+
 fn flowret_s3(port: u16, args: &[&str]) -> std::process::Output {
     let mut cmd = flowret();
-    s3_env(&mut cmd, port).args(args).output().unwrap()
+    let out = s3_env(&mut cmd, port).args(args).output().unwrap();
+    let mut printed = PRINTED.lock().unwrap_or_else(|e| e.into_inner());
+    printed.extend_from_slice(&out.stdout);
+    printed.extend_from_slice(&out.stderr);
+    out
+}
+
+/// Where `secret` (or its first half, as a cut-off print would show it) occurs in `bytes`.
+fn leaks(bytes: &[u8], secret: &str) -> bool {
+    let half = &secret.as_bytes()[..secret.len() / 2];
+    bytes.windows(half.len()).any(|w| w == half)
 }
 
 fn ok(out: std::process::Output) -> String {
@@ -94,8 +138,8 @@ fn start_moto(exe: &str) -> (Server, u16) {
 fn s3_env(cmd: &mut Command, port: u16) -> &mut Command {
     cmd.env("AWS_ENDPOINT", format!("http://127.0.0.1:{port}"))
         .env("AWS_ALLOW_HTTP", "true")
-        .env("AWS_ACCESS_KEY_ID", "flowret-test")
-        .env("AWS_SECRET_ACCESS_KEY", "flowret-test")
+        .env("AWS_ACCESS_KEY_ID", ACCESS_KEY_ID)
+        .env("AWS_SECRET_ACCESS_KEY", SECRET_ACCESS_KEY)
         .env("AWS_REGION", "us-east-1")
 }
 
@@ -416,8 +460,8 @@ fn four_workers_a_kill_and_a_twin_on_one_s3_root_equal_one_local_worker() {
     for (k, v) in [
         ("AWS_ENDPOINT", format!("http://127.0.0.1:{port}")),
         ("AWS_ALLOW_HTTP", "true".into()),
-        ("AWS_ACCESS_KEY_ID", "flowret-test".into()),
-        ("AWS_SECRET_ACCESS_KEY", "flowret-test".into()),
+        ("AWS_ACCESS_KEY_ID", ACCESS_KEY_ID.into()),
+        ("AWS_SECRET_ACCESS_KEY", SECRET_ACCESS_KEY.into()),
         ("AWS_REGION", "us-east-1".into()),
     ] {
         std::env::set_var(k, v);
@@ -630,7 +674,54 @@ fn s3_root_ingests_queries_and_resumes() {
     assert_eq!(ingest["done"], 3);
     assert_eq!(ingest["rows"], 27);
 
-    // Credentials never appear in what flowret prints.
-    let bad = flowret_s3(port, &["sql", "--root", root, "SELECT nope FROM frames"]);
-    assert!(!String::from_utf8_lossy(&bad.stderr).contains("flowret-test"));
+    // A copy of the DROID fixture with its second shard cut short: a unit that fails.
+    let bad_rlds = tempfile::tempdir().unwrap();
+    for e in std::fs::read_dir(&droid).unwrap().flatten() {
+        let to = bad_rlds.path().join(e.file_name());
+        std::fs::copy(e.path(), &to).unwrap();
+        if to.to_string_lossy().ends_with("00001-of-00002") {
+            let bytes = std::fs::read(&to).unwrap();
+            std::fs::write(&to, &bytes[..bytes.len() / 2]).unwrap();
+        }
+    }
+    // Credentials never appear in anything flowret prints or writes: the outputs above, the
+    // errors of failing commands (a bad query, a bucket that does not exist, a refused name,
+    // a unit that fails on bad input), and every object under the root, ledgers, quarantine
+    // logs and summaries included.
+    let failing: [&[&str]; 4] = [
+        &["sql", "--root", root, "SELECT nope FROM frames"],
+        &["status", "--root", "s3://no-such-bucket/root", "--json"],
+        &[
+            "retrieve", "--root", root, "--target", "tgt", "--prior", "../droid",
+        ],
+        &[
+            "ingest",
+            "--root",
+            root,
+            "--dataset",
+            "broken",
+            "--format",
+            "rlds",
+            "--json",
+            bad_rlds.path().to_str().unwrap(),
+        ],
+    ];
+    for args in failing {
+        let out = flowret_s3(port, args);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!stderr.contains("panicked"), "{args:?}: {stderr}");
+    }
+    let printed = PRINTED.lock().unwrap_or_else(|e| e.into_inner()).clone();
+    assert!(printed.len() > 1000, "the commands' output was captured");
+    let written = bucket_objects(port, "datasets/root");
+    assert!(
+        written.iter().any(|(key, _)| key.contains("/_jobs/")),
+        "ledgers listed"
+    );
+    for secret in [ACCESS_KEY_ID, SECRET_ACCESS_KEY] {
+        assert!(!leaks(&printed, secret), "{secret} printed");
+        for (key, bytes) in &written {
+            assert!(!leaks(bytes, secret), "{secret} written to {key}");
+        }
+    }
 }

@@ -148,6 +148,12 @@ pub fn wilson(k: usize, n: usize, z: f64) -> (f64, f64) {
 /// An evaluation of the same weights with the same options already on disk is returned as it
 /// is (episodes are deterministic), so a re-run pipeline does no work.
 pub fn evaluate(root: &Root, options: &EvalOptions) -> Result<EvalReport, EvalError> {
+    if let Some(problem) = layout::name_problem(&options.policy) {
+        return Err(EvalError::Options(format!(
+            "--policy {:?}: the policy name {problem}",
+            options.policy
+        )));
+    }
     // The reuse check reads the summary only, not the weights.
     if let (Some(info), Some(r)) = (
         crate::records::policy::read_info::<IgnoredAny>(root, &options.policy)?,

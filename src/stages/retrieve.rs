@@ -328,8 +328,8 @@ impl RetrieveStage {
             return bad("--prior: at least one prior dataset is required".into());
         }
         for d in std::iter::once(&opts.target).chain(&opts.priors) {
-            if !layout::valid_dataset_name(d) {
-                return bad(format!("{d:?} is not a dataset name"));
+            if let Some(problem) = layout::name_problem(d) {
+                return bad(format!("{d:?} is not a dataset name: it {problem}"));
             }
         }
         if opts.priors.contains(&opts.target) {
@@ -399,10 +399,8 @@ impl RetrieveStage {
                 }
                 (m, Delta::Share(_)) => format!("{}-{strategy_name}-{}", m.name(), opts.target),
             });
-        if !layout::valid_dataset_name(&run) {
-            return bad(format!(
-                "--run {run:?}: letters, digits, '-', '_' and '.' only"
-            ));
+        if let Some(problem) = layout::name_problem(&run) {
+            return bad(format!("--run {run:?}: the run name {problem}"));
         }
         let model_id = match opts.method.input_kind() {
             Some(kind) => Some(models::resolve(root, opts.model.as_deref(), Some(kind))?),

@@ -44,14 +44,38 @@ pub fn is_table_file(file_name: &str) -> bool {
     file_name.ends_with(".parquet") && !file_name.starts_with(['.', '_'])
 }
 
-/// True for names a dataset (partition value) may take: letters, digits, `_`, `-`, `.`, not
-/// starting with `.` or `_` (which readers treat as hidden).
+/// The longest name a dataset, retrieval run or policy may take, in bytes. A name becomes one
+/// path segment (`dataset=<name>`, `retrievals/<name>/`) and sits inside staged file names with
+/// a prefix and a suffix; 255 bytes is the longest file name ext4, XFS, APFS and NTFS allow, so
+/// 128 leaves room for the rest of the segment.
+pub const MAX_NAME_BYTES: usize = 128;
+
+/// Why `name` cannot name a dataset, a retrieval run or a policy, `None` when it can: one to
+/// [`MAX_NAME_BYTES`] letters, digits, `_`, `-` and `.`, not starting with `.` or `_` (which
+/// readers treat as hidden). So a name never leaves its folder (`/`, `..`), never needs quoting
+/// in a path or a Hive partition (`=`, `%`), and reaches SQL only as a bound literal.
+pub fn name_problem(name: &str) -> Option<String> {
+    if name.is_empty() {
+        return Some("is empty".into());
+    }
+    if name.len() > MAX_NAME_BYTES {
+        return Some(format!(
+            "is {} bytes long; at most {MAX_NAME_BYTES}",
+            name.len()
+        ));
+    }
+    if name.starts_with(['.', '_']) {
+        return Some("starts with '.' or '_', which readers hide".into());
+    }
+    name.chars()
+        .find(|c| !(c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.')))
+        .map(|c| format!("holds {c:?}: letters, digits, '_', '-' and '.' only"))
+}
+
+/// True for names a dataset (partition value), a retrieval run or a policy may take: those
+/// [`name_problem`] finds nothing wrong with.
 pub fn valid_dataset_name(name: &str) -> bool {
-    !name.is_empty()
-        && !name.starts_with(['.', '_'])
-        && name
-            .chars()
-            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.'))
+    name_problem(name).is_none()
 }
 
 /// `<table>/dataset=<name>/part-<unit>.parquet`.
@@ -116,6 +140,25 @@ mod tests {
         assert!(valid_dataset_name("bridge_dataset-1.0"));
         assert!(
             !valid_dataset_name("a/b") && !valid_dataset_name("_x") && !valid_dataset_name("a=b")
+        );
+    }
+
+    #[test]
+    fn names_that_would_escape_or_need_quoting_are_refused_with_a_reason() {
+        for bad in [
+            "..", "../x", "a/../b", "a;b", "a'b", "a\"b", "a\0b", "a b", "a%2e", "\u{e9}",
+        ] {
+            assert!(name_problem(bad).is_some(), "{bad:?}");
+        }
+        let long = "a".repeat(MAX_NAME_BYTES + 1);
+        assert_eq!(
+            name_problem(&long).as_deref(),
+            Some("is 129 bytes long; at most 128")
+        );
+        assert!(valid_dataset_name(&long[1..]));
+        assert_eq!(
+            name_problem("a;b").as_deref(),
+            Some("holds ';': letters, digits, '_', '-' and '.' only")
         );
     }
 }

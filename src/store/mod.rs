@@ -38,6 +38,11 @@ pub enum StoreError {
         path: String,
         source: object_store::Error,
     },
+    /// A path that would leave the root or name no object: a `.` or `..` segment, a NUL, or
+    /// a leading `/`. Names from outside are checked before they become paths
+    /// ([`layout::name_problem`]); this is the root's own guard.
+    #[error("{root}: {rel:?} is not a path inside the root")]
+    Escape { root: String, rel: String },
 }
 
 /// The shared runtime that drives object-store I/O for the synchronous stages. Stages call
@@ -218,12 +223,26 @@ impl Root {
         self.local.as_deref()
     }
 
-    fn path(&self, rel: &str) -> ObjectPath {
+    /// `rel` checked to stay inside the root (see [`StoreError::Escape`]).
+    fn inside<'a>(&self, rel: &'a str) -> Result<&'a str, StoreError> {
+        let escapes = rel.starts_with('/')
+            || rel.contains('\0')
+            || rel.split('/').any(|part| part == "." || part == "..");
+        if escapes {
+            return Err(StoreError::Escape {
+                root: self.display.clone(),
+                rel: rel.to_string(),
+            });
+        }
+        Ok(rel)
+    }
+
+    fn path(&self, rel: &str) -> Result<ObjectPath, StoreError> {
         let mut p = self.prefix.clone();
-        for part in rel.split('/').filter(|s| !s.is_empty()) {
+        for part in self.inside(rel)?.split('/').filter(|s| !s.is_empty()) {
             p = p.join(part);
         }
-        p
+        Ok(p)
     }
 
     fn rel_of(&self, p: &ObjectPath) -> String {
@@ -252,7 +271,7 @@ impl Root {
 
     /// One whole-object GET: `None` for a missing object.
     async fn get_opt(&self, rel: &str) -> Result<Option<Bytes>, StoreError> {
-        match self.store.get(&self.path(rel)).await {
+        match self.store.get(&self.path(rel)?).await {
             Ok(r) => r.bytes().await.map(Some).map_err(self.obj_err(rel)),
             Err(object_store::Error::NotFound { .. }) => Ok(None),
             Err(e) => Err(self.obj_err(rel)(e)),
@@ -283,7 +302,7 @@ impl Root {
             })?;
             return staged.commit();
         }
-        let path = self.path(rel);
+        let path = self.path(rel)?;
         runtime()
             .block_on(self.store.put(&path, PutPayload::from(data)))
             .map_err(self.obj_err(rel))?;
@@ -298,7 +317,7 @@ impl Root {
     /// put are then two steps).
     pub fn write_new(&self, rel: &str, data: Bytes) -> Result<bool, StoreError> {
         if let Some(local) = &self.local {
-            let final_path = local.join(rel);
+            let final_path = local.join(self.inside(rel)?);
             let staged = self.stage(rel)?;
             std::fs::write(staged.path(), &data).map_err(io_error_at(staged.path()))?;
             if self.fsync {
@@ -316,7 +335,7 @@ impl Root {
                 Err(e) => Err(io_error_at(&final_path)(e)),
             };
         }
-        let path = self.path(rel);
+        let path = self.path(rel)?;
         let opts = object_store::PutOptions {
             mode: object_store::PutMode::Create,
             ..Default::default()
@@ -342,7 +361,7 @@ impl Root {
 
     /// Deletes an object; a missing object is not an error.
     pub fn delete(&self, rel: &str) -> Result<(), StoreError> {
-        let path = self.path(rel);
+        let path = self.path(rel)?;
         match runtime().block_on(self.store.delete(&path)) {
             Ok(()) | Err(object_store::Error::NotFound { .. }) => Ok(()),
             Err(e) => Err(self.obj_err(rel)(e)),
@@ -351,7 +370,7 @@ impl Root {
 
     /// Lists every object under `rel` (recursively), sorted by path.
     pub fn list(&self, rel: &str) -> Result<Vec<ObjectInfo>, StoreError> {
-        let path = self.path(rel);
+        let path = self.path(rel)?;
         if let Some(local) = &self.local {
             // LocalFileSystem errors on a missing folder; an empty listing is what callers mean.
             if !local.join(rel).exists() {
@@ -384,7 +403,7 @@ impl Root {
         let pid = std::process::id();
         let temp = match &self.local {
             Some(local) => {
-                let final_path = local.join(rel);
+                let final_path = local.join(self.inside(rel)?);
                 let dir = final_path.parent().expect("rel has a parent").to_path_buf();
                 std::fs::create_dir_all(&dir).map_err(|source| StoreError::Io {
                     path: dir.display().to_string(),
@@ -417,7 +436,7 @@ impl Root {
             return Ok(0);
         };
         let mut removed = 0;
-        for p in local_files(&local.join(rel)) {
+        for p in local_files(&local.join(self.inside(rel)?)) {
             let Some(name) = p.file_name().and_then(|s| s.to_str()) else {
                 continue;
             };
@@ -510,7 +529,7 @@ impl StagedFile {
                 }
             }
             None => {
-                let path = self.root.path(&self.rel);
+                let path = self.root.path(&self.rel)?;
                 let store = self.root.object_store();
                 let temp = self.temp.clone();
                 runtime()
@@ -552,5 +571,47 @@ impl Drop for StagedFile {
         if !self.committed {
             let _ = std::fs::remove_file(&self.temp);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn paths_that_leave_the_root_are_refused_before_any_io() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = Root::open(dir.path().join("root").to_str().unwrap()).unwrap();
+        for rel in [
+            "../x",
+            "a/../../x",
+            "./a",
+            "/etc/passwd",
+            "a/\0b",
+            "policies/../../p",
+        ] {
+            let escaped = |r: Result<(), StoreError>| matches!(r, Err(StoreError::Escape { .. }));
+            assert!(escaped(root.read(rel).map(drop)), "read {rel:?}");
+            assert!(
+                escaped(root.write(rel, Bytes::from_static(b"x"))),
+                "write {rel:?}"
+            );
+            assert!(
+                escaped(root.write_new(rel, Bytes::from_static(b"x")).map(drop)),
+                "{rel:?}"
+            );
+            assert!(escaped(root.list(rel).map(drop)), "list {rel:?}");
+            assert!(escaped(root.stage(rel).map(drop)), "stage {rel:?}");
+            assert!(escaped(root.delete(rel)), "delete {rel:?}");
+        }
+        // Nothing was written beside the root.
+        let beside: Vec<_> = std::fs::read_dir(dir.path()).unwrap().flatten().collect();
+        assert_eq!(beside.len(), 1);
+        // Names with dots inside a segment are ordinary names.
+        root.write("a..b/c.d", Bytes::from_static(b"x")).unwrap();
+        assert_eq!(
+            root.read("a..b/c.d").unwrap().unwrap(),
+            Bytes::from_static(b"x")
+        );
     }
 }

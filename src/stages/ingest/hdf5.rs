@@ -76,8 +76,11 @@ impl Hdf5Ingest {
         flip_images: bool,
         paths: &[PathBuf],
     ) -> Result<Self, IngestError> {
-        if !layout::valid_dataset_name(dataset) {
-            return Err(IngestError::DatasetName(dataset.to_string()));
+        if let Some(problem) = layout::name_problem(dataset) {
+            return Err(IngestError::DatasetName {
+                name: dataset.to_string(),
+                problem,
+            });
         }
         Ok(Hdf5Ingest {
             root: root.clone(),

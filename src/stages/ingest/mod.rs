@@ -44,8 +44,9 @@ crate::choice_enum! {
 pub enum IngestError {
     #[error(transparent)]
     Dataset(#[from] DatasetError),
-    #[error("invalid dataset name {0:?}: use letters, digits, '_', '-' and '.', not starting with '.' or '_'")]
-    DatasetName(String),
+    /// The name, and what is wrong with it ([`layout::name_problem`]).
+    #[error("invalid dataset name {name:?}: it {problem}")]
+    DatasetName { name: String, problem: String },
     #[error("{path}: no shard files found (dataset_info.json lists {listed}, none present)")]
     NoShards { path: PathBuf, listed: usize },
     #[error("shard file name {file} appears in two source folders ({a} and {b}); ingest them as separate datasets")]
@@ -104,8 +105,11 @@ impl RldsIngest {
         dirs: &[PathBuf],
         mapping: Option<&str>,
     ) -> Result<Self, IngestError> {
-        if !layout::valid_dataset_name(dataset) {
-            return Err(IngestError::DatasetName(dataset.to_string()));
+        if let Some(problem) = layout::name_problem(dataset) {
+            return Err(IngestError::DatasetName {
+                name: dataset.to_string(),
+                problem,
+            });
         }
         let mut sources = Vec::new();
         let mut shards: Vec<SourceShard> = Vec::new();

@@ -257,9 +257,9 @@ fn sample_stage(
     if opts.manifest.is_empty() {
         return bad("--manifest (a retrieval run) is required".into());
     }
-    if !layout::valid_dataset_name(opts.policy_name()) {
+    if let Some(problem) = layout::name_problem(opts.policy_name()) {
         return bad(format!(
-            "policy name {:?} must be letters, digits, '-' and '_'",
+            "policy name {:?}: it {problem}",
             opts.policy_name()
         ));
     }
