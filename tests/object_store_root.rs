@@ -77,7 +77,13 @@ fn bucket_objects(port: u16, prefix: &str) -> Vec<(String, Vec<u8>)> {
         let listed: Vec<_> = store.list(Some(&prefix)).try_collect().await.unwrap();
         let mut out = Vec::new();
         for meta in listed {
-            let bytes = store.get(&meta.location).await.unwrap().bytes().await.unwrap();
+            let bytes = store
+                .get(&meta.location)
+                .await
+                .unwrap()
+                .bytes()
+                .await
+                .unwrap();
             out.push((meta.location.to_string(), bytes.to_vec()));
         }
         out

@@ -501,7 +501,8 @@ fn check_field<'a>(
     let key = spec.key.as_str();
     let per_item = spec
         .entries_per_item()
-        .ok_or_else(|| field_err(key, "dynamic shape"))?;
+        .filter(|&n| n > 0)
+        .ok_or_else(|| field_err(key, "dynamic or empty shape"))?;
     let expected = expected_list(spec);
     let empty = (Values::F32(&[]), 0);
     let Some(list) = list else { return Ok(empty) };

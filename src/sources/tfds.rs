@@ -154,9 +154,9 @@ impl FeatureSpec {
                 encoding: Encoding::Bytes | Encoding::Zlib,
                 ..
             } => Some(1),
-            FeatureType::Tensor { shape, .. } => {
-                shape.iter().try_fold(1usize, |acc, d| d.map(|d| acc * d))
-            }
+            FeatureType::Tensor { shape, .. } => shape
+                .iter()
+                .try_fold(1usize, |acc, d| d.and_then(|d| acc.checked_mul(d))),
         }
     }
 }
@@ -236,7 +236,12 @@ fn parse_shape(node: &Value, key: &str) -> Result<Vec<Option<usize>>, String> {
                     .ok_or_else(|| format!("{key}: bad dimension {n}"))?,
                 other => return Err(format!("{key}: bad dimension {other}")),
             };
-            Ok(if n < 0 { None } else { Some(n as usize) })
+            if n == 0 {
+                return Err(format!(
+                    "{key}: dimension 0 (a tensor that holds no values)"
+                ));
+            }
+            Ok(usize::try_from(n).ok())
         })
         .collect()
 }
@@ -319,6 +324,14 @@ fn walk(node: &Value, key: &str, level: Level, out: &mut Vec<FeatureSpec>) -> Re
         ty,
         description,
     };
+    if let FeatureType::Tensor { shape, .. } = &spec.ty {
+        if shape.iter().all(Option::is_some) && spec.entries_per_item().is_none() {
+            return Err(format!(
+                "{name}: shape {:?} holds more values per step than can be addressed",
+                shape.iter().flatten().collect::<Vec<_>>()
+            ));
+        }
+    }
     if spec.entries_per_item().is_none() {
         return Err(format!(
             "{name}: tensor with a dynamic dimension and encoding 'none' cannot be split into steps"
@@ -542,6 +555,21 @@ mod tests {
         let err = FeaturesSpec::from_json(br#"{"type":"x","content":{}}"#, Path::new("f.json"))
             .unwrap_err();
         assert!(err.to_string().contains("legacy"), "{err}");
+        // Dimensions no record can hold are refused when the file is read, not divided by or
+        // multiplied out later (found by tests/hostile_bytes.rs: a 0 panicked on a remainder).
+        for (dims, want) in [
+            (r#"["7", "0"]"#, "a: dimension 0"),
+            (
+                r#"["99999999999999", "99999999999999"]"#,
+                "holds more values per step than can be addressed",
+            ),
+        ] {
+            let json = format!(
+                r#"{{"featuresDict":{{"features":{{"a":{{"tensor":{{"shape":{{"dimensions":{dims}}},"dtype":"float32","encoding":"none"}}}}}}}}}}"#
+            );
+            let err = FeaturesSpec::from_json(json.as_bytes(), Path::new("f.json")).unwrap_err();
+            assert!(err.to_string().contains(want), "{dims}: {err}");
+        }
     }
 }
 

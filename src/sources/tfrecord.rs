@@ -17,6 +17,11 @@ pub const HEADER_LEN: usize = 12;
 pub const FOOTER_LEN: usize = 4;
 /// The constant added when masking a CRC (`tensorflow/tsl/lib/hash/crc32c.h: kMaskDelta`).
 const CRC_MASK_DELTA: u32 = 0xa282_ead8;
+/// The most a record's buffer is given before its bytes arrive when the stream's length is
+/// unknown: a length field passes its CRC whenever the writer computed one, so without a
+/// length to check it against, the buffer grows (doubling) with the data actually read, and a
+/// record claiming terabytes costs what the stream holds, not what it claims.
+const UNTRUSTED_FIRST_READ: usize = 1 << 20;
 
 /// Masks a CRC-32C the way TensorFlow stores it, so CRCs of data that itself holds CRCs stay
 /// well distributed.
@@ -193,20 +198,36 @@ impl<R: Read> RecordReader<R> {
                 available: 0,
             }));
         };
-        // Payload and footer in one read: one syscall per record on an unbuffered file.
+        // Payload and footer in one read (one syscall per record on an unbuffered file) when
+        // the length was checked against the stream's; else in reads that grow with the data.
+        let want = len_usize.saturating_add(FOOTER_LEN);
         let mut data = std::mem::take(&mut self.buf);
         data.clear();
-        data.resize(len_usize + FOOTER_LEN, 0);
-        match self.read_full(&mut data, offset) {
-            Ok(n) if n == len_usize + FOOTER_LEN => {}
-            Ok(n) => {
-                return Some(Err(FramingError::Truncated {
-                    offset,
-                    needed,
-                    available: n as u64,
-                }))
+        data.resize(
+            match self.total_len {
+                Some(_) => want,
+                None => want.min(UNTRUSTED_FIRST_READ),
+            },
+            0,
+        );
+        let mut filled = 0;
+        loop {
+            match self.read_full(&mut data[filled..], offset) {
+                Ok(n) => filled += n,
+                Err(e) => return Some(Err(e)),
             }
-            Err(e) => return Some(Err(e)),
+            if filled < data.len() || data.len() == want {
+                break;
+            }
+            let grown = data.len().saturating_mul(2).min(want);
+            data.resize(grown, 0);
+        }
+        if filled != want {
+            return Some(Err(FramingError::Truncated {
+                offset,
+                needed,
+                available: filled as u64,
+            }));
         }
         let footer = data.split_off(len_usize);
         let stored = u32::from_le_bytes(footer[..].try_into().expect("4-byte footer"));
@@ -354,6 +375,23 @@ mod tests {
         assert!(matches!(
             items[1],
             Err(FramingError::Truncated { offset: 21, .. })
+        ));
+
+        // A length of 2^40 bytes with a valid CRC over a stream of unknown length: refused as
+        // truncated at what the stream holds, without a buffer of the claimed size.
+        let claimed = (1u64 << 40).to_le_bytes();
+        let mut huge = claimed.to_vec();
+        huge.extend_from_slice(&masked_crc32c(&claimed).to_le_bytes());
+        huge.extend_from_slice(&[7u8; 100]);
+        let items: Vec<_> = RecordReader::new(&huge[..], None).collect();
+        assert_eq!(items.len(), 1);
+        assert!(matches!(
+            items[0],
+            Err(FramingError::Truncated {
+                offset: 0,
+                available: 100,
+                ..
+            })
         ));
 
         let mut bad = bytes.clone();

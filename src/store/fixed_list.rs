@@ -128,7 +128,10 @@ pub fn decode(
     let whole = chunk.clone();
     let reader = Arc::new(FetchedRanges::new(vec![(offset, chunk)], offset + len));
     let mut pages = SerializedPageReader::new(reader, meta, rows, None)?;
-    let total = rows * width;
+    // `rows` comes from the file's metadata: a product that overflows is no chunk to decode.
+    let Some(total) = rows.checked_mul(width) else {
+        return Ok(None);
+    };
     let mut values = Gathered::InChunk(Vec::new());
     // Levels seen so far in the chunk: a page may start anywhere in a list.
     let mut position = 0usize;
@@ -201,6 +204,12 @@ pub fn decode(
     Ok(Some(values.finish(whole, total, pool)))
 }
 
+/// The most values reserved on the strength of a chunk's metadata alone (64 MiB of f32): a
+/// row group's `num_rows` is whatever the writer, or a corrupt file, says, and a buffer sized
+/// by it before any page has been read would let a few bytes of footer claim any memory.
+/// Real chunks (65,536 rows of 64 floats: 4 Mi values) stay under it and reserve once.
+const UNCHECKED_RESERVE: usize = 1 << 24;
+
 /// A chunk's values as its pages are read: where they lie in the chunk (uncompressed pages
 /// are slices of it), or, once a page lies elsewhere (decompressed), copied out.
 enum Gathered {
@@ -227,7 +236,9 @@ impl Gathered {
         match (&mut *self, at) {
             (Gathered::InChunk(pages), Some(at)) => pages.push((at, plain.len())),
             (Gathered::InChunk(pages), None) => {
-                let mut out = Vec::with_capacity(total);
+                // `total` is the metadata's claim, not yet backed by pages: reserve at most
+                // UNCHECKED_RESERVE values for it, and let the pages' data grow the rest.
+                let mut out = Vec::with_capacity(total.min(UNCHECKED_RESERVE));
                 for &(at, len) in pages.iter() {
                     extend_f32(&mut out, &chunk[at..at + len]);
                 }
@@ -604,6 +615,29 @@ mod tests {
             .set_write_batch_size(page_rows.min(1024))
             .set_max_row_group_row_count(Some(3_000))
             .build()
+    }
+
+    #[test]
+    fn a_row_count_the_pages_do_not_hold_is_declined_without_reserving_for_it() {
+        let (file, _) = write(
+            500,
+            8,
+            false,
+            None,
+            props(WriterVersion::PARQUET_2_0, Compression::SNAPPY, 100),
+        );
+        let builder = ParquetRecordBatchReaderBuilder::try_new(file.clone()).unwrap();
+        let meta = builder.metadata().clone();
+        let descr = meta.file_metadata().schema_descr().column(0);
+        let col = meta.row_groups()[0].column(0);
+        let (start, len) = col.byte_range();
+        let chunk = file.slice(start as usize..(start + len) as usize);
+        // Rows claimed far beyond the chunk (a corrupt footer): no panic, no overflow, no
+        // buffer of the claimed size (2^58 x 8 floats would abort the process).
+        for rows in [1usize << 40, 1 << 58, usize::MAX / 2] {
+            let got = decode(&descr, col, chunk.clone(), rows, 8, None);
+            assert!(matches!(got, Ok(None) | Err(_)), "{rows}");
+        }
     }
 
     #[test]
