@@ -30,7 +30,7 @@ use datafusion::prelude::SessionContext;
 use rayon::prelude::*;
 
 use super::dtw;
-use super::sets::{df_err, is_vector_set_type, set_argument, set_values};
+use super::sets::{df_err, is_vector_set_type, list_row, set_argument, set_values};
 use super::vectors;
 
 const BEST_DTW_WINDOW: &str = "best_dtw_window";
@@ -73,12 +73,13 @@ fn list_value(column: &ArrayRef, i: usize, side: &str) -> Result<Option<ArrayRef
     if column.is_null(i) {
         return Ok(None);
     }
-    Ok(Some(match column.data_type() {
-        DataType::List(_) => column.as_list::<i32>().value(i),
-        DataType::LargeList(_) => column.as_list::<i64>().value(i),
-        DataType::FixedSizeList(..) => column.as_fixed_size_list().value(i),
-        t => return exec_err!("{BEST_DTW_WINDOW}: {side} must be a list, got {t}"),
-    }))
+    match list_row(column, i) {
+        Some(items) => Ok(Some(items)),
+        None => exec_err!(
+            "{BEST_DTW_WINDOW}: {side} must be a list, got {}",
+            column.data_type()
+        ),
+    }
 }
 
 /// The query sequences: the vectors of each, flattened, with their common dimension.

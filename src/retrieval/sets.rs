@@ -72,14 +72,25 @@ impl SetCache {
     }
 }
 
+/// Row `i`'s items of a list column of any list layout; `None` when the column is no list.
+pub(super) fn list_row(column: &ArrayRef, i: usize) -> Option<ArrayRef> {
+    Some(match column.data_type() {
+        DataType::List(_) => column.as_list::<i32>().value(i),
+        DataType::LargeList(_) => column.as_list::<i64>().value(i),
+        DataType::FixedSizeList(..) => column.as_fixed_size_list().value(i),
+        _ => return None,
+    })
+}
+
 /// The vectors of a one-row list array whose value is a vector set.
 pub(super) fn set_values(function: &str, set: &ArrayRef) -> Result<ArrayRef> {
-    Ok(match set.data_type() {
-        DataType::List(_) => set.as_list::<i32>().value(0),
-        DataType::LargeList(_) => set.as_list::<i64>().value(0),
-        DataType::FixedSizeList(..) => set.as_fixed_size_list().value(0),
-        t => return exec_err!("{function}: the set must be a list of vectors, got {t}"),
-    })
+    match list_row(set, 0) {
+        Some(values) => Ok(values),
+        None => exec_err!(
+            "{function}: the set must be a list of vectors, got {}",
+            set.data_type()
+        ),
+    }
 }
 
 /// A vector-set argument as one row: a scalar (a scalar subquery's value), or an array that
