@@ -57,6 +57,8 @@ pub enum AppError {
     TrainPolicy(#[from] crate::stages::train_policy::TrainPolicyError),
     #[error(transparent)]
     EvalPolicy(#[from] crate::stages::eval_policy::EvalError),
+    #[error(transparent)]
+    Export(#[from] crate::export::ExportError),
     #[error("{0}")]
     Estimator(String),
     #[error("flow-vis: {0}")]
@@ -519,6 +521,48 @@ pub fn gc(
 ) -> Result<crate::stages::embed::GcSummary, AppError> {
     let root = Root::open_existing(root)?;
     Ok(crate::stages::embed::gc(&root, keep, dry_run)?)
+}
+
+/// `flowret export --format lerobot`: the run's manifest as a LeRobot v3.0 dataset.
+pub fn export_lerobot(
+    root: &str,
+    options: &crate::export::lerobot::LeRobotOptions,
+) -> Result<crate::export::lerobot::LeRobotReport, AppError> {
+    let root = Root::open_existing(root)?;
+    let mut report = crate::export::lerobot::export(&root, options)?;
+    report.out = options.out.display().to_string();
+    Ok(report)
+}
+
+/// The table of an export: what was written where.
+pub fn format_export(r: &crate::export::lerobot::LeRobotReport) -> String {
+    let roles: Vec<String> = r
+        .frames_by_role
+        .iter()
+        .map(|(k, v)| format!("{k} {v}"))
+        .collect();
+    format!(
+        "run {} ({}) exported as LeRobot v3.0 to {}: {} frames ({}) in {} episodes ({} target, {} retrieved), {} tasks, {} data files ({} bytes); camera {:?} at {} fps, state {} / action {} values{}; {:.1}s\n",
+        r.run,
+        r.method,
+        r.out,
+        r.frames,
+        roles.join(", "),
+        r.episodes,
+        r.target_episodes,
+        r.retrieved_episodes,
+        r.tasks,
+        r.data_files,
+        r.bytes,
+        r.camera,
+        r.fps,
+        r.state_dim,
+        r.action_dim,
+        r.flow_side
+            .map(|s| format!(", flow {s}x{s}x2"))
+            .unwrap_or_default(),
+        r.seconds
+    )
 }
 
 /// `flowret flow-vis`: one stored flow as a PNG of four panels side by side: frame `t`, frame

@@ -6,6 +6,7 @@
 //!   framing, `tf.train.Example`, TFDS metadata, RLDS episodes, per-dataset mappings.
 //! - [`schema`]: the canonical table schemas and their versioning.
 //! - [`store`]: the dataset root (local or object store), layout and atomic Parquet writes.
+//! - [`export`]: a retrieval run in the formats other trainers read (LeRobot v3.0).
 //! - [`flow`]: dense optical flow (DIS), `.flo` files, the Middlebury colour coding.
 //! - [`job`]: the resumable, shardable job engine and its ledger.
 //! - [`model`]: the motion VAE on candle, with its fused CPU convolution and optimiser.
@@ -28,6 +29,7 @@ pub mod app;
 pub mod bench;
 pub mod chart;
 pub mod choice;
+pub mod export;
 pub mod flow;
 pub mod input;
 pub mod job;

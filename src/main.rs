@@ -172,6 +172,16 @@ enum Command {
         #[command(flatten)]
         job: JobArgs,
     },
+    /// Write a retrieval run's manifest (its target frames and retrieved windows, with where
+    /// each came from) as a dataset other trainers load: LeRobot v3.0.
+    Export {
+        #[arg(long)]
+        root: String,
+        #[command(flatten)]
+        flags: cli::flags::export::ExportFlags,
+        #[arg(long)]
+        json: bool,
+    },
     /// Remove the embeddings of models other than the kept ones (default: the latest trained).
     Gc {
         #[arg(long)]
@@ -746,6 +756,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             let json = job.json;
             let report = app::retrieve(&root, &options.into(), &job.settings())?;
+            emit(&report, json)?;
+        }
+        Command::Export { root, flags, json } => {
+            let report = match flags.format {
+                flowret::export::Format::Lerobot => app::export_lerobot(&root, &flags.into())?,
+            };
             emit(&report, json)?;
         }
         Command::Gc {

@@ -8,6 +8,7 @@ use flowret::bench::pipeline::PipelineBenchReport;
 use flowret::bench::retrieve::RetrieveBenchReport;
 use flowret::bench::scenes::ScenesBenchReport;
 use flowret::bench::vae::VaeBenchReport;
+use flowret::export::lerobot::LeRobotReport;
 use flowret::job::{RunSummary, StageStatus};
 use flowret::stages::embed::GcSummary;
 use flowret::stages::eval_policy::EvalReport;
@@ -57,6 +58,7 @@ output! {
     FlowBenchReport => flowret::bench::flow::format,
     VaeBenchReport => flowret::bench::vae::format,
     RetrieveBenchReport => retrieve_bench_table,
+    LeRobotReport => flowret::app::format_export,
 }
 
 /// `flowret status`: the root and its stages.

@@ -4,6 +4,7 @@
 
 pub mod dis;
 pub mod eval_policy;
+pub mod export;
 pub mod retrieve;
 pub mod train_policy;
 pub mod train_vae;

@@ -52,37 +52,16 @@ pub enum PolicyDataError {
     Data(#[from] VaeDataError),
     #[error(transparent)]
     Store(#[from] crate::store::StoreError),
-    #[error(
-        "{root}: no retrieval run {run:?} (runs: {available:?}); run `flowret retrieve` first"
-    )]
-    NoManifest {
-        root: String,
-        run: String,
-        available: Vec<String>,
-    },
+    #[error(transparent)]
+    Manifest(#[from] crate::records::manifest::ManifestError),
     /// A manifest, frames or flows file that does not hold what training needs; the message
     /// names the file and the row.
     #[error("{0}")]
     Bad(String),
 }
 
-/// A manifest row's role.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum SampleRole {
-    Target,
-    Retrieved,
-}
-
-impl SampleRole {
-    /// The name in the manifest and in sample paths.
-    pub fn name(self) -> &'static str {
-        match self {
-            SampleRole::Target => "target",
-            SampleRole::Retrieved => "retrieved",
-        }
-    }
-}
+/// A manifest row's role (the manifest record's).
+pub use crate::records::manifest::Role as SampleRole;
 
 crate::choice_enum! {
     /// How retrieved samples are drawn in training.
@@ -239,113 +218,23 @@ pub struct Manifest {
 }
 
 impl Manifest {
-    /// Reads `retrievals/<run>/manifest.parquet`.
+    /// Reads `retrievals/<run>/manifest.parquet` ([`crate::records::manifest::read`]).
     pub fn read(root: &Root, run: &str) -> Result<Self, PolicyDataError> {
-        let rel = format!("{}/{run}/manifest.parquet", layout::RETRIEVALS);
-        let listed = root.list(layout::RETRIEVALS)?;
-        let Some(info) = listed.iter().find(|o| o.rel == rel).cloned() else {
-            let mut available: Vec<String> = listed
-                .iter()
-                .filter_map(|o| {
-                    o.rel
-                        .strip_prefix(&format!("{}/", layout::RETRIEVALS))?
-                        .strip_suffix("/manifest.parquet")
-                        .map(str::to_string)
-                })
-                .collect();
-            available.sort();
-            return Err(PolicyDataError::NoManifest {
-                root: root.display().to_string(),
-                run: run.to_string(),
-                available,
-            });
-        };
-        let file = InputFile::listed(root, info.clone(), "", run);
-        let display = file.display.clone();
+        let file = crate::records::manifest::read(root, run)?;
         let mut rows = ManifestRows::new();
         let mut counts = BTreeMap::new();
-        let mut method = String::new();
-        // `weight` came with schema 1.1: older manifests weigh every row 1.
-        let has_weight = file
-            .reader(root)?
-            .schema()
-            .fields()
-            .iter()
-            .any(|f| f.name() == "weight");
-        let mut columns = vec!["method", "role", "dataset", "split", "episode_id", "step"];
-        if has_weight {
-            columns.push("weight");
-        }
-        for b in file.read(root, None, &columns)? {
-            let b = b?;
-            let s = |name: &str| -> Result<StringArray, PolicyDataError> {
-                let c = b.column_by_name(name).ok_or_else(|| {
-                    PolicyDataError::Bad(format!("{display}: no column {name:?}"))
-                })?;
-                let c = arrow::compute::cast(c, &DataType::Utf8)
-                    .map_err(|e| PolicyDataError::Bad(format!("{display}: {name}: {e}")))?;
-                Ok(c.as_any()
-                    .downcast_ref::<StringArray>()
-                    .cloned()
-                    .unwrap_or_else(|| StringArray::from(Vec::<&str>::new())))
-            };
-            let (m, role, dataset, split, ep) = (
-                s("method")?,
-                s("role")?,
-                s("dataset")?,
-                s("split")?,
-                s("episode_id")?,
-            );
-            let step = b
-                .column_by_name("step")
-                .and_then(|c| c.as_any().downcast_ref::<UInt32Array>())
-                .ok_or_else(|| {
-                    PolicyDataError::Bad(format!("{display}: no u32 column \"step\""))
-                })?;
-            let weight = match b.column_by_name("weight") {
-                Some(c) => Some(
-                    arrow::compute::cast(c, &DataType::Float64)
-                        .map_err(|e| PolicyDataError::Bad(format!("{display}: weight: {e}")))?,
-                ),
-                None => None,
-            };
-            let weight = weight
-                .as_ref()
-                .map(|w| arrow::array::AsArray::as_primitive::<arrow::datatypes::Float64Type>(w));
-            for i in 0..b.num_rows() {
-                let r = match role.value(i) {
-                    "target" => SampleRole::Target,
-                    "retrieved" => SampleRole::Retrieved,
-                    other => {
-                        return Err(PolicyDataError::Bad(format!(
-                            "{display}: row {i}: role {other:?} is neither target nor retrieved"
-                        )))
-                    }
-                };
-                if method.is_empty() {
-                    method = m.value(i).to_string();
-                }
-                let w = match weight {
-                    Some(w) if w.is_valid(i) => w.value(i),
-                    _ => 1.0,
-                };
-                if !(w.is_finite() && w >= 0.0) {
-                    return Err(PolicyDataError::Bad(format!(
-                        "{display}: row {i}: weight {w} is not a finite number >= 0"
-                    )));
-                }
-                *counts.entry(r).or_insert(0) += 1;
-                rows.entry(dataset.value(i).to_string())
-                    .or_default()
-                    .entry((split.value(i).to_string(), ep.value(i).to_string()))
-                    .or_default()
-                    .push((step.value(i), r, w));
-            }
+        for r in file.rows {
+            *counts.entry(r.role).or_insert(0) += 1;
+            rows.entry(r.dataset)
+                .or_default()
+                .entry((r.split, r.episode_id))
+                .or_default()
+                .push((r.step, r.role, r.weight));
         }
         Ok(Manifest {
             run: run.to_string(),
-            method,
-            info,
+            method: file.method,
+            info: file.info,
             rows,
             counts,
         })
