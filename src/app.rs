@@ -180,6 +180,14 @@ pub fn ingest(args: &IngestArgs) -> Result<IngestReport, AppError> {
                 Hdf5Ingest::new(&root, &args.dataset, layout, args.flip_images, &args.paths)?;
             (job::run(&root, &stage, &opts)?, vec![])
         }
+        SourceFormat::Lerobot => {
+            let stage = crate::stages::ingest::lerobot::LeRobotIngest::new(
+                &root,
+                &args.dataset,
+                &args.paths,
+            )?;
+            (job::run(&root, &stage, &opts)?, vec![])
+        }
     };
     Ok(IngestReport {
         run,

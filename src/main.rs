@@ -27,7 +27,7 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Ingest source files (RLDS TFRecord shards, LIBERO / robomimic HDF5) into frames/ and episodes/ Parquet.
+    /// Ingest source files (RLDS TFRecord shards, LIBERO / robomimic HDF5, LeRobot v3.0 datasets) into frames/ and episodes/ Parquet.
     Ingest {
         /// Dataset root: a local folder or file://, s3://, gs://, az:// URL.
         #[arg(long)]
@@ -48,7 +48,7 @@ enum Command {
         #[command(flatten)]
         job: JobArgs,
         /// RLDS: TFDS version folders (dataset_info.json, features.json, shards). HDF5: files or
-        /// folders of *.hdf5.
+        /// folders of *.hdf5. LeRobot: the dataset folder (meta/, data/).
         #[arg(required = true)]
         paths: Vec<PathBuf>,
     },

@@ -79,6 +79,103 @@ fn lerobot_python() -> Option<String> {
     None
 }
 
+/// Every frame ingested back from the export equals the source frame it names (picture bytes,
+/// state, action), and every source frame of the manifest's episodes runs is there once.
+fn round_trip_equal(root: &Path, back: &Path) {
+    use arrow::array::{Array, AsArray, StructArray};
+    use std::collections::HashMap;
+    type Row = (Vec<u8>, Vec<f32>, Vec<f32>);
+    let rows = |b: &arrow::record_batch::RecordBatch, camera: &str, i: usize| -> Row {
+        let pic = b
+            .column_by_name(camera)
+            .unwrap()
+            .as_any()
+            .downcast_ref::<StructArray>()
+            .unwrap()
+            .column_by_name("bytes")
+            .unwrap()
+            .as_binary::<i32>()
+            .value(i)
+            .to_vec();
+        let v = |name: &str| -> Vec<f32> {
+            b.column_by_name(name)
+                .unwrap()
+                .as_fixed_size_list()
+                .value(i)
+                .as_primitive::<arrow::datatypes::Float32Type>()
+                .values()
+                .to_vec()
+        };
+        (pic, v("state"), v("action"))
+    };
+    let mut source: HashMap<(String, String, String, i64), Row> = HashMap::new();
+    for dataset in ["tgt", "pri"] {
+        let b = read_table(root, "frames", dataset);
+        let (split, ep, step) = (
+            b.column_by_name("split")
+                .unwrap()
+                .as_string::<i32>()
+                .clone(),
+            b.column_by_name("episode_id")
+                .unwrap()
+                .as_string::<i32>()
+                .clone(),
+            b.column_by_name("step")
+                .unwrap()
+                .as_primitive::<arrow::datatypes::UInt32Type>()
+                .clone(),
+        );
+        for i in 0..b.num_rows() {
+            source.insert(
+                (
+                    dataset.to_string(),
+                    split.value(i).to_string(),
+                    ep.value(i).to_string(),
+                    step.value(i) as i64,
+                ),
+                rows(&b, "image", i),
+            );
+        }
+    }
+    let b = read_table(back, "frames", "back");
+    let text = |name: &str| b.column_by_name(name).unwrap().as_string::<i32>().clone();
+    let (d, s, e) = (
+        text("source.dataset"),
+        text("source.split"),
+        text("source.episode_id"),
+    );
+    let step = b
+        .column_by_name("source.step")
+        .unwrap()
+        .as_primitive::<arrow::datatypes::Int64Type>()
+        .clone();
+    let mut seen = std::collections::HashSet::new();
+    for i in 0..b.num_rows() {
+        let key = (
+            d.value(i).to_string(),
+            s.value(i).to_string(),
+            e.value(i).to_string(),
+            step.value(i),
+        );
+        let want = source
+            .get(&key)
+            .unwrap_or_else(|| panic!("row {i}: {key:?} is not a source frame"));
+        assert!(
+            rows(&b, "observation.images.image", i) == *want,
+            "row {i}: {key:?} differs from its source frame"
+        );
+        seen.insert((
+            key,
+            b.column_by_name("retrieval.role")
+                .unwrap()
+                .as_string::<i32>()
+                .value(i)
+                .to_string(),
+        ));
+    }
+    assert_eq!(seen.len(), b.num_rows(), "no frame twice within a role");
+}
+
 fn check(py: &str, export: &Path, root: &Path, load: bool) -> serde_json::Value {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/oracles/lerobot_check.py");
     let mut cmd = Command::new(py);
@@ -233,6 +330,20 @@ fn a_flow_retrieval_exports_as_a_lerobot_dataset_that_lerobot_loads() {
         .filter(|e| e.file_name().to_string_lossy().contains(".partial-"))
         .collect();
     assert!(leftovers.is_empty(), "{leftovers:?}");
+
+    // The round trip: the export ingested as a LeRobot source gives back the source's rows.
+    let back = tmp.path().join("back");
+    run_ok(&[
+        "ingest",
+        "--root",
+        back.to_str().unwrap(),
+        "--dataset",
+        "back",
+        "--format",
+        "lerobot",
+        o,
+    ]);
+    round_trip_equal(&root, &back);
 
     // The layout LeRobot reads, with pyarrow alone; then LeRobot itself where it is installed.
     if let Some(py) = python_with_readers() {

@@ -44,7 +44,8 @@ use super::stats::{NumericStats, PictureStats};
 use super::ExportError;
 use crate::input::{field_inputs, flow_files, frame_files, InputFile};
 use crate::records::manifest::{self, ManifestRow, Role};
-use crate::store::Root;
+use crate::store::parquet::ParquetInput;
+use crate::store::{layout, Root};
 
 /// The format version written into `meta/info.json` (LeRobot's `CODEBASE_VERSION`).
 pub const CODEBASE_VERSION: &str = "v3.0";
@@ -58,7 +59,8 @@ pub const DATA_FILE_MB: u64 = 100;
 pub const VIDEO_FILE_MB: u64 = 200;
 /// Frames per row group of a data file: a few MB of pictures.
 const ROW_GROUP_FRAMES: usize = 1000;
-/// The frames footer's mapping record, whose `control_hz` gives the fps.
+/// The frames footer's mapping record, whose `control_hz` gives the fps where the episodes
+/// table has none.
 const META_MAPPING: &str = "flowret.mapping";
 /// The pandas version named in `tasks.parquet`'s pandas metadata (the layout is pandas 2's).
 const PANDAS_VERSION: &str = "2.2.3";
@@ -887,20 +889,54 @@ fn state_width(root: &Root, files: &[InputFile]) -> Result<usize, ExportError> {
     Ok(width.unwrap_or(0))
 }
 
-/// The frames' control rate (their footers' mapping record), one whole number for all files.
+/// The frames' control rate, one whole number for all files: the episodes table's `control_hz`
+/// of each frames file's unit (every source fills it where the rate is documented), else the
+/// frames footer's mapping record.
 fn control_rate(root: &Root, files: &[InputFile]) -> Result<u32, ExportError> {
     let mut rate: Option<(f64, String)> = None;
     for f in files {
-        let b = f.reader(root)?;
-        let hz = b
-            .schema()
-            .metadata()
-            .get(META_MAPPING)
-            .and_then(|v| serde_json::from_str::<Value>(v).ok())
-            .and_then(|v| v.get("control_hz").and_then(Value::as_f64));
+        let episodes = layout::table_part(layout::EPISODES, &f.dataset, &f.unit);
+        let display = format!("{}/{episodes}", root.display().trim_end_matches('/'));
+        let from_episodes = match ParquetInput::reader(root, &episodes, &display) {
+            Ok(b) => {
+                let mut hz = None;
+                let has = b.schema().field_with_name("control_hz").is_ok();
+                if has {
+                    let i = b.schema().index_of("control_hz").unwrap_or(0);
+                    let mask = parquet::arrow::ProjectionMask::roots(b.parquet_schema(), [i]);
+                    let reader = b
+                        .with_projection(mask)
+                        .build()
+                        .map_err(|e| ExportError::Bad(format!("{display}: {e}")))?;
+                    for batch in reader {
+                        let batch =
+                            batch.map_err(|e| ExportError::Bad(format!("{display}: {e}")))?;
+                        let c = arrow::compute::cast(batch.column(0), &DataType::Float64)
+                            .map_err(|e| ExportError::Bad(format!("{display}: {e}")))?;
+                        let c = c.as_primitive::<arrow::datatypes::Float64Type>();
+                        if let Some(v) = c.iter().flatten().next() {
+                            hz = Some(v);
+                            break;
+                        }
+                    }
+                }
+                hz
+            }
+            Err(_) => None,
+        };
+        let hz = match from_episodes {
+            Some(hz) => Some(hz),
+            None => f
+                .reader(root)?
+                .schema()
+                .metadata()
+                .get(META_MAPPING)
+                .and_then(|v| serde_json::from_str::<Value>(v).ok())
+                .and_then(|v| v.get("control_hz").and_then(Value::as_f64)),
+        };
         let Some(hz) = hz else {
             return Err(ExportError::Bad(format!(
-                "{}: no control rate in the footer's {META_MAPPING}; give --fps",
+                "{}: no control rate (neither its episodes' control_hz nor its footer's {META_MAPPING}); give --fps",
                 f.display
             )));
         };

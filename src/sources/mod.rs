@@ -4,6 +4,7 @@
 pub mod example;
 pub mod hdf5;
 pub mod image;
+pub mod lerobot;
 pub mod mapping;
 pub mod rlds;
 pub mod synth;

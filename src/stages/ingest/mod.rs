@@ -2,6 +2,7 @@
 //! source file (a TFRecord shard).
 
 pub mod hdf5;
+pub mod lerobot;
 
 use std::fs::File;
 use std::path::{Path, PathBuf};
@@ -36,6 +37,8 @@ crate::choice_enum! {
         Libero = "libero",
         /// robomimic HDF5 files (or folders of them).
         Robomimic = "robomimic",
+        /// A LeRobot v3.0 dataset folder (cameras stored as images).
+        Lerobot = "lerobot",
     }
 }
 
@@ -44,6 +47,8 @@ crate::choice_enum! {
 pub enum IngestError {
     #[error(transparent)]
     Dataset(#[from] DatasetError),
+    #[error(transparent)]
+    LeRobot(#[from] crate::sources::lerobot::LeRobotError),
     /// The name, and what is wrong with it ([`layout::name_problem`]).
     #[error("invalid dataset name {name:?}: it {problem}")]
     DatasetName { name: String, problem: String },

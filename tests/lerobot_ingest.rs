@@ -1,0 +1,182 @@
+//! `flowret ingest --format lerobot` on a LeRobot v3.0 dataset written by lerobot itself
+//! (`data/fixtures/lerobot/images/`, made by `scripts/make_lerobot_fixture.py`): every frame
+//! read back exactly (pixels, state, action, task text, episode boundaries), the other features
+//! kept, and the datasets it cannot read refused with the file and the reason.
+
+mod common;
+
+use std::path::Path;
+
+use arrow::array::{Array, AsArray, StructArray};
+use arrow::datatypes::{Float32Type, UInt32Type};
+use common::*;
+use sha2::Digest;
+
+fn ingest(root: &Path, dataset: &str, dir: &Path) -> std::process::Output {
+    run(&[
+        "ingest",
+        "--root",
+        root.to_str().unwrap(),
+        "--dataset",
+        dataset,
+        "--format",
+        "lerobot",
+        "--json",
+        dir.to_str().unwrap(),
+    ])
+}
+
+#[test]
+fn a_dataset_lerobot_wrote_ingests_exactly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("root");
+    let fixture = data_fixture("lerobot/images");
+    let golden: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(data_fixture("lerobot/images.golden.json")).unwrap())
+            .unwrap();
+    let out = ingest(&root, "lr", &fixture);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let expected = golden["frames"].as_array().unwrap();
+    assert_eq!(report["rows_written"], expected.len(), "{report}");
+
+    let frames = read_table(&root, "frames", "lr");
+    assert_eq!(frames.num_rows(), expected.len());
+    let col = |name: &str| {
+        frames
+            .column_by_name(name)
+            .unwrap_or_else(|| panic!("no column {name}"))
+            .clone()
+    };
+    let (episode, step, language) = (col("episode_id"), col("step"), col("language"));
+    let (episode, step, language) = (
+        episode.as_string::<i32>(),
+        step.as_primitive::<UInt32Type>(),
+        language.as_string::<i32>(),
+    );
+    let vector = |name: &str, row: usize| -> Vec<f64> {
+        let c = col(name);
+        let l = c.as_fixed_size_list();
+        l.value(row)
+            .as_primitive::<Float32Type>()
+            .values()
+            .iter()
+            .map(|v| *v as f64)
+            .collect()
+    };
+    let camera = col("observation.images.front");
+    let camera = camera.as_any().downcast_ref::<StructArray>().unwrap();
+    let bytes = camera.column_by_name("bytes").unwrap().as_binary::<i32>();
+    let formats = camera.column_by_name("format").unwrap().as_string::<i32>();
+    for (row, g) in expected.iter().enumerate() {
+        let e = g["episode_index"].as_u64().unwrap();
+        assert_eq!(episode.value(row), format!("episode_{e:06}"), "row {row}");
+        assert_eq!(step.value(row) as u64, g["frame_index"].as_u64().unwrap());
+        assert_eq!(language.value(row), g["task"].as_str().unwrap());
+        let f64s = |v: &serde_json::Value| -> Vec<f64> {
+            v.as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_f64().unwrap())
+                .collect()
+        };
+        assert_eq!(vector("state", row), f64s(&g["state"]), "row {row}");
+        assert_eq!(vector("action", row), f64s(&g["action"]), "row {row}");
+        assert_eq!(formats.value(row), "png");
+        let pixels = image::load_from_memory(bytes.value(row)).unwrap().to_rgb8();
+        assert_eq!(
+            (pixels.height(), pixels.width()),
+            (24, 32),
+            "the writer's 24x32 picture"
+        );
+        assert_eq!(
+            hex::encode(sha2::Sha256::digest(pixels.as_raw())),
+            g["pixels_sha256"].as_str().unwrap(),
+            "row {row}: the pixels lerobot was given"
+        );
+    }
+    // The other features stay under their own names; next.reward is the reward.
+    assert!(frames.column_by_name("observation.effort").is_some());
+    assert!(frames.column_by_name("timestamp").is_some());
+    let reward = col("reward");
+    let reward = reward.as_primitive::<Float32Type>();
+    assert_eq!(reward.value(6), 1.0, "the last frame of the first episode");
+    assert_eq!(reward.value(5), 0.0);
+
+    let csv = sql_csv(
+        &root,
+        "SELECT episode_id, num_steps, language, control_hz FROM episodes ORDER BY episode_id",
+    );
+    assert_eq!(
+        csv,
+        "episode_id,num_steps,language,control_hz\n\
+         episode_000000,7,pick up the red block,15.0\n\
+         episode_000001,5,open the drawer,15.0\n\
+         episode_000002,9,pick up the red block,15.0\n"
+    );
+    let is_last = sql_csv(
+        &root,
+        "SELECT count(*) AS n FROM frames WHERE is_last AND step + 1 = episode_len",
+    );
+    assert_eq!(is_last, "n\n3\n");
+
+    // Resumable like every ingest: the second run has nothing to do.
+    let again: serde_json::Value =
+        serde_json::from_slice(&ingest(&root, "lr", &fixture).stdout).unwrap();
+    assert_eq!(again["units_run"], 0, "{again}");
+}
+
+/// A copy of the fixture with `info.json` edited by `edit`.
+fn edited(work: &Path, edit: impl Fn(&mut serde_json::Value)) -> std::path::PathBuf {
+    let dir = work.join("edited");
+    let fixture = data_fixture("lerobot/images");
+    for rel in [
+        "meta/tasks.parquet",
+        "meta/stats.json",
+        "meta/episodes/chunk-000/file-000.parquet",
+        "data/chunk-000/file-000.parquet",
+    ] {
+        let to = dir.join(rel);
+        std::fs::create_dir_all(to.parent().unwrap()).unwrap();
+        std::fs::copy(fixture.join(rel), &to).unwrap();
+    }
+    let mut info: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(fixture.join("meta/info.json")).unwrap()).unwrap();
+    edit(&mut info);
+    std::fs::write(dir.join("meta/info.json"), info.to_string()).unwrap();
+    dir
+}
+
+#[test]
+fn video_cameras_and_older_layouts_are_refused_naming_the_file_and_why() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("root");
+    let video = edited(tmp.path(), |i| {
+        i["features"]["observation.images.front"]["dtype"] = "video".into();
+        i["features"]["observation.images.front"]["info"] =
+            serde_json::json!({"video.codec": "av1"});
+    });
+    let out = ingest(&root, "v", &video);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("meta/info.json")
+            && err.contains("observation.images.front")
+            && err.contains("av1"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&video).unwrap();
+    let old = edited(tmp.path(), |i| i["codebase_version"] = "v2.1".into());
+    let out = ingest(&root, "v", &old);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("meta/info.json") && err.contains("v2.1"),
+        "{err}"
+    );
+    assert!(!root.join("frames").exists(), "nothing written");
+}
