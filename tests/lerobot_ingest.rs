@@ -180,3 +180,44 @@ fn video_cameras_and_older_layouts_are_refused_naming_the_file_and_why() {
     );
     assert!(!root.join("frames").exists(), "nothing written");
 }
+
+#[test]
+fn damaged_files_fail_naming_the_file_and_keep_nothing_half_written() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("root");
+    // A data file cut short: its unit fails naming the file; no frames file is committed.
+    let cut = edited(tmp.path(), |_| {});
+    let data = cut.join("data/chunk-000/file-000.parquet");
+    let bytes = std::fs::read(&data).unwrap();
+    std::fs::write(&data, &bytes[..bytes.len() / 2]).unwrap();
+    let out = ingest(&root, "cut", &cut);
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let errors =
+        std::fs::read_to_string(root.join("_jobs/ingest/errors.jsonl")).unwrap_or_default();
+    assert!(
+        text.contains("\"units_failed\": 1") || !out.status.success(),
+        "{text}"
+    );
+    assert!(errors.contains("file-000.parquet"), "{errors}");
+    assert!(
+        parquet_files(&root.join("frames/dataset=cut")).is_empty(),
+        "no frames file for the failed unit"
+    );
+    std::fs::remove_dir_all(&cut).unwrap();
+    // Unreadable metadata: the job does not start, and the message names the file.
+    for (rel, what) in [
+        ("meta/tasks.parquet", "tasks.parquet"),
+        ("meta/info.json", "info.json"),
+    ] {
+        let dir = edited(tmp.path(), |_| {});
+        std::fs::write(dir.join(rel), b"not what it should be").unwrap();
+        let out = ingest(&root, "meta", &dir);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains(what), "{rel}: {err}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
