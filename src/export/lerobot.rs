@@ -675,13 +675,7 @@ fn read_file(
     let mut row = 0usize;
     for b in f.read(root, None, &columns)? {
         let b = b?;
-        let split = b.column(0).as_string::<i32>();
-        let episode = b.column(1).as_string::<i32>();
-        let step = b
-            .column(2)
-            .as_any()
-            .downcast_ref::<UInt32Array>()
-            .ok_or_else(|| bad("column \"step\" is not u32".into()))?;
+        let (split, episode, step) = frame_keys(&b).map_err(&bad)?;
         let language = arrow::compute::cast(b.column(3), &DataType::Utf8)
             .map_err(|e| bad(format!("language: {e}")))?;
         let language = language.as_string::<i32>();
@@ -766,6 +760,21 @@ fn read_file(
     Ok(order)
 }
 
+/// The frame key columns a read put first: `split`, `episode_id` (text) and `step` (u32).
+fn frame_keys(b: &RecordBatch) -> Result<(&StringArray, &StringArray, &UInt32Array), String> {
+    let text = |i: usize, name: &str| {
+        b.column(i)
+            .as_string_opt::<i32>()
+            .ok_or_else(|| format!("column {name:?} is {}, not text", b.column(i).data_type()))
+    };
+    let step = b
+        .column(2)
+        .as_any()
+        .downcast_ref::<UInt32Array>()
+        .ok_or_else(|| format!("column \"step\" is {}, not u32", b.column(2).data_type()))?;
+    Ok((text(0, "split")?, text(1, "episode_id")?, step))
+}
+
 /// A vector column's values, row-major, checked to be `n` f32 a row.
 fn vector_column(b: &RecordBatch, name: &str, n: usize) -> Result<Vec<f32>, String> {
     let c = b
@@ -817,13 +826,7 @@ fn read_flows(
     let mut out = HashMap::new();
     for b in f.read(root, None, &["split", "episode_id", "step", "flow"])? {
         let b = b?;
-        let split = b.column(0).as_string::<i32>();
-        let episode = b.column(1).as_string::<i32>();
-        let step = b
-            .column(2)
-            .as_any()
-            .downcast_ref::<UInt32Array>()
-            .ok_or_else(|| bad("column \"step\" is not u32".into()))?;
+        let (split, episode, step) = frame_keys(&b).map_err(&bad)?;
         let keep: Vec<bool> = (0..b.num_rows())
             .map(|i| {
                 spans
@@ -837,15 +840,7 @@ fn read_flows(
         let kept = arrow::compute::filter_record_batch(&b, &keep.into())
             .map_err(|e| bad(e.to_string()))?;
         let pooled = field_inputs(&kept, &f.display, f.height, f.width, pool)?;
-        let (split, episode) = (
-            kept.column(0).as_string::<i32>(),
-            kept.column(1).as_string::<i32>(),
-        );
-        let steps = kept
-            .column(2)
-            .as_any()
-            .downcast_ref::<UInt32Array>()
-            .ok_or_else(|| bad("column \"step\" is not u32".into()))?;
+        let (split, episode, steps) = frame_keys(&kept).map_err(&bad)?;
         for i in 0..kept.num_rows() {
             out.insert(
                 (
