@@ -360,7 +360,7 @@ fn a_flow_retrieval_exports_as_a_lerobot_dataset_that_lerobot_loads() {
             assert_eq!(l["action_chunk_shape"], serde_json::json!([2, 7]));
             assert_eq!(
                 l["mismatched"],
-                serde_json::json!({"pixels": 0, "action": 0, "state": 0})
+                serde_json::json!({"pixels": 0, "action": 0, "state": 0, "flow": 0})
             );
         }
         None => eprintln!(

@@ -119,6 +119,30 @@ def frames_index(root):
     return out
 
 
+def flows_index(root):
+    """(dataset, split, episode_id, step) -> the stored flow field as (H, W, 2) float32."""
+    import numpy as np
+    out = {}
+    for f in glob.glob(os.path.join(root, "flows/dataset=*/*.parquet")):
+        dataset = os.path.basename(os.path.dirname(f)).split("=", 1)[1]
+        t = pq.read_table(f, columns=["split", "episode_id", "step", "height", "width", "flow"])
+        d = t.select(["split", "episode_id", "step", "height", "width"]).to_pydict()
+        flow = t.column("flow").combine_chunks()
+        values = flow.values.to_numpy(zero_copy_only=False).astype(np.float32)
+        n = len(flow.values) // max(t.num_rows, 1)
+        for i in range(t.num_rows):
+            field = values[i * n:(i + 1) * n].reshape(d["height"][i], d["width"][i], 2)
+            out[(dataset, d["split"][i], d["episode_id"][i], d["step"][i])] = field
+    return out
+
+
+def pooled(field, side):
+    """Block means of an (H, W, 2) field down to (side, side, 2)."""
+    h, w, _ = field.shape
+    p = h // side
+    return field.reshape(side, p, w // p, p, 2).mean(axis=(1, 3), dtype="float64").astype("float32")
+
+
 def load(export, root):
     import numpy as np
     from PIL import Image
@@ -128,6 +152,9 @@ def load(export, root):
     source = frames_index(root)
     camera = [k for k, v in ds.meta.features.items() if v["dtype"] == "image"][0]
     mismatched = {"pixels": 0, "action": 0, "state": 0}
+    flows = flows_index(root) if "observation.flow" in ds.meta.features else None
+    if flows is not None:
+        mismatched["flow"] = 0
     for i in range(len(ds)):
         item = ds[i]
         key = (item["source.dataset"], item["source.split"], item["source.episode_id"], int(item["source.step"]))
@@ -140,6 +167,10 @@ def load(export, root):
         mismatched["action"] += int(not np.array_equal(np.asarray(action, np.float32), item["action"].numpy()))
         if "observation.state" in item:
             mismatched["state"] += int(not np.array_equal(np.asarray(state, np.float32), item["observation.state"].numpy()))
+        if flows is not None:
+            got_flow = item["observation.flow"].numpy()
+            want_flow = pooled(flows[key], got_flow.shape[0])
+            mismatched["flow"] += int(not np.allclose(want_flow, got_flow, rtol=0, atol=1e-5))
         ep = ds.meta.episodes[int(item["episode_index"])]
         if int(item["frame_index"]) != int(item["index"]) - ep["dataset_from_index"]:
             fail(f"frame {i}: frame_index {int(item['frame_index'])} against its episode's start")
