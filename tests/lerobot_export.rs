@@ -11,22 +11,6 @@ use std::process::Command;
 
 use common::*;
 
-/// A motion VAE small enough to train in a second.
-const TINY_VAE: &[&str] = &[
-    "--steps",
-    "6",
-    "--batch",
-    "4",
-    "--channels",
-    "4,8",
-    "--latent",
-    "4",
-    "--pool",
-    "2",
-    "--val-fraction",
-    "0.5",
-];
-
 /// Peg world (2 target, 2 useful, 2 adversarial demos at 64x64), ingested, with 32x32 flows at
 /// k = 2, a tiny VAE's embeddings and a FlowRetrieval manifest (delta 0.3)
 /// named `fr`.
@@ -52,7 +36,7 @@ fn flow_root(work: &Path) -> PathBuf {
     ingest_json(&root, "pri", &[], &[&src.join("peg_world_prior/1.0.0")]);
     let r = root.to_str().unwrap();
     run_ok(&["flow", "--root", r, "--size", "32", "--k", "2"]);
-    run_ok(&[&["train-vae", "--root", r][..], TINY_VAE].concat());
+    run_ok(&[&["train-vae", "--root", r, "--steps", "6"][..], TINY_VAE].concat());
     run_ok(&["embed", "--root", r]);
     run_ok(&[
         "retrieve", "--root", r, "--target", "tgt", "--prior", "pri", "--method", "flow",
@@ -324,6 +308,19 @@ fn a_flow_retrieval_exports_as_a_lerobot_dataset_that_lerobot_loads() {
     let err = String::from_utf8_lossy(&bad_side.stderr);
     assert!(err.contains("do not pool evenly"), "{err}");
     assert!(!missing.exists());
+    // A killed export's hidden folder (its process gone) is removed by the next export.
+    let dead = tmp.path().join(".missing.partial-4000000000");
+    std::fs::create_dir_all(dead.join("data")).unwrap();
+    let _ = run(&[
+        "export",
+        "--root",
+        r,
+        "--run",
+        "nope",
+        "--out",
+        missing.to_str().unwrap(),
+    ]);
+    assert!(!dead.exists(), "a dead export's partial folder is removed");
     let leftovers: Vec<_> = std::fs::read_dir(tmp.path())
         .unwrap()
         .filter_map(|e| e.ok())

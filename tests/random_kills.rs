@@ -10,24 +10,6 @@ use std::time::{Duration, Instant};
 
 use common::*;
 
-/// A motion VAE small enough to train in a second, checkpointed every 2 of its 8 steps.
-const TINY_VAE: &[&str] = &[
-    "--steps",
-    "8",
-    "--batch",
-    "4",
-    "--channels",
-    "4,8",
-    "--latent",
-    "4",
-    "--pool",
-    "2",
-    "--checkpoint-every",
-    "2",
-    "--val-fraction",
-    "0.5",
-];
-
 /// The stages in order, as a user runs them.
 const STAGES: [&str; 7] = [
     "ingest-target",
@@ -60,7 +42,19 @@ fn stage_args(root: &Path, src: &Path, stage: &str) -> Vec<String> {
         "ingest-target" => return ingest("tgt", "peg_world_target/1.0.0"),
         "ingest-prior" => return ingest("pri", "peg_world_prior/1.0.0"),
         "flow" => vec!["flow", "--root", r, "--size", "32", "--k", "2"],
-        "train-vae" => [&["train-vae", "--root", r][..], TINY_VAE].concat(),
+        "train-vae" => [
+            &[
+                "train-vae",
+                "--root",
+                r,
+                "--steps",
+                "8",
+                "--checkpoint-every",
+                "2",
+            ][..],
+            TINY_VAE,
+        ]
+        .concat(),
         "embed" => vec!["embed", "--root", r],
         "retrieve" => vec![
             "retrieve", "--root", r, "--target", "tgt", "--prior", "pri", "--delta", "0.4",

@@ -487,9 +487,10 @@ pub fn export(root: &Root, opts: &LeRobotOptions) -> Result<LeRobotReport, Expor
                 opts.out.display()
             ))
         })?;
-    let partial = opts
-        .out
-        .with_file_name(format!(".{name}.partial-{}", std::process::id()));
+    remove_dead_partials(&opts.out, &name);
+    let partial =
+        opts.out
+            .with_file_name(format!("{}{}", partial_prefix(&name), std::process::id()));
     if partial.exists() {
         std::fs::remove_dir_all(&partial).map_err(|e| io_error(&partial, e))?;
     }
@@ -505,6 +506,38 @@ pub fn export(root: &Root, opts: &LeRobotOptions) -> Result<LeRobotReport, Expor
             // Best effort: the error that stopped the export is the one to report.
             let _ = std::fs::remove_dir_all(&partial);
             Err(e)
+        }
+    }
+}
+
+/// The hidden sibling an export of `name` is written into, less the writer's process id.
+fn partial_prefix(name: &str) -> String {
+    format!(".{name}.partial-")
+}
+
+/// Removes partial exports of `out` left by processes of this host that no longer run (a
+/// killed export's folder), as the root removes a killed worker's staged files; best effort.
+fn remove_dead_partials(out: &Path, name: &str) {
+    let Some(parent) = out.parent().map(|p| {
+        if p.as_os_str().is_empty() {
+            Path::new(".")
+        } else {
+            p
+        }
+    }) else {
+        return;
+    };
+    let prefix = partial_prefix(name);
+    for e in std::fs::read_dir(parent).into_iter().flatten().flatten() {
+        let file_name = e.file_name().to_string_lossy().to_string();
+        let Some(pid) = file_name
+            .strip_prefix(&prefix)
+            .and_then(|p| p.parse::<u32>().ok())
+        else {
+            continue;
+        };
+        if !Path::new(&format!("/proc/{pid}")).exists() {
+            let _ = std::fs::remove_dir_all(e.path());
         }
     }
 }
