@@ -197,6 +197,26 @@ pub fn frame_files(
     })
 }
 
+/// Width of the frames files' `state` vector: 0 when the files have none, or not all of them one
+/// of one width (a policy's state input and an export's state feature need one width).
+pub fn state_width(root: &Root, files: &[InputFile]) -> Result<usize, VaeDataError> {
+    let mut width = None;
+    for f in files {
+        let b = f.reader(root)?;
+        let w = match b.schema().field_with_name("state").map(|x| x.data_type()) {
+            Ok(DataType::FixedSizeList(item, n)) if item.data_type() == &DataType::Float32 => {
+                *n as usize
+            }
+            _ => 0,
+        };
+        match width {
+            Some(x) if x != w => return Ok(0),
+            _ => width = Some(w),
+        }
+    }
+    Ok(width.unwrap_or(0))
+}
+
 /// The `camera` pictures and `action` vectors of a frames batch as image-action inputs: per
 /// pixel of the `side x side` RGB picture (bilinear resize, values in `[0, 1]`), the three
 /// colours then the `action_dim` action values. Pictures decode in parallel.

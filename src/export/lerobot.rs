@@ -42,7 +42,7 @@ use serde_json::{json, Value};
 
 use super::stats::{NumericStats, PictureStats};
 use super::ExportError;
-use crate::input::{field_inputs, flow_files, frame_files, InputFile};
+use crate::input::{field_inputs, flow_files, frame_files, state_width, InputFile};
 use crate::records::manifest::{self, ManifestRow, Role};
 use crate::store::parquet::ParquetInput;
 use crate::store::{layout, Root};
@@ -896,25 +896,6 @@ fn read_flows(
         }
     }
     Ok(out)
-}
-
-/// Width of the frames' `state` vector (0 when not every file has one of one width).
-fn state_width(root: &Root, files: &[InputFile]) -> Result<usize, ExportError> {
-    let mut width = None;
-    for f in files {
-        let b = f.reader(root)?;
-        let w = match b.schema().field_with_name("state").map(|x| x.data_type()) {
-            Ok(DataType::FixedSizeList(item, n)) if item.data_type() == &DataType::Float32 => {
-                *n as usize
-            }
-            _ => 0,
-        };
-        match width {
-            Some(x) if x != w => return Ok(0),
-            _ => width = Some(w),
-        }
-    }
-    Ok(width.unwrap_or(0))
 }
 
 /// The frames' control rate, one whole number for all files: the episodes table's `control_hz`

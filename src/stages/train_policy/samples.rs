@@ -25,7 +25,8 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use crate::input::{
-    decode_picture, field_inputs, flow_files, frame_files, string_column, InputFile, VaeDataError,
+    decode_picture, field_inputs, flow_files, frame_files, state_width, string_column, InputFile,
+    VaeDataError,
 };
 use crate::job::{
     InputFingerprint, JobError, OutputFile, Stage, UnitContext, UnitFailure, UnitOutcome, UnitSpec,
@@ -648,29 +649,6 @@ fn picture_size(root: &Root, f: &InputFile) -> Result<(String, usize, usize), Po
         "{}: the first {:?} picture has no stored size",
         f.display, f.camera
     )))
-}
-
-/// Width of the frames' `state` vector (0 when the files have none, or not all of them do).
-fn state_width(root: &Root, files: &[InputFile]) -> Result<usize, PolicyDataError> {
-    let mut width = None;
-    for f in files {
-        let b = f.reader(root)?;
-        let w = match b
-            .schema()
-            .field_with_name("state")
-            .map(|x| x.data_type().clone())
-        {
-            Ok(DataType::FixedSizeList(item, n)) if item.data_type() == &DataType::Float32 => {
-                n as usize
-            }
-            _ => 0,
-        };
-        match width {
-            Some(x) if x != w => return Ok(0),
-            _ => width = Some(w),
-        }
-    }
-    Ok(width.unwrap_or(0))
 }
 
 #[derive(Default)]
