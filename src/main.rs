@@ -647,6 +647,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 eprintln!("warning: listed in dataset_info.json but not present: {m}");
             }
             emit(&report, json)?;
+            units_failed(&report.run)?;
         }
         Command::Flow {
             root,
@@ -681,6 +682,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             };
             let run = app::flow(&args)?;
             emit(&run, json)?;
+            units_failed(&run)?;
         }
         Command::TrainVae {
             root,
@@ -704,6 +706,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let json = job.json;
             let run = app::policy_samples(&root, &options.into(), &job.settings())?;
             emit(&run, json)?;
+            units_failed(&run)?;
         }
         Command::TrainPolicy {
             root,
@@ -743,6 +746,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let json = job.json;
             let run = app::embed(&root, model.as_deref(), input, &dataset, &job.settings())?;
             emit(&run, json)?;
+            units_failed(&run)?;
         }
         Command::Retrieve {
             root,
@@ -757,6 +761,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let json = job.json;
             let report = app::retrieve(&root, &options.into(), &job.settings())?;
             emit(&report, json)?;
+            units_failed(&report.run)?;
         }
         Command::Export { root, flags, json } => {
             let report = match flags.format {
@@ -1103,6 +1108,25 @@ fn error_line(e: &anyhow::Error) -> String {
         }
     }
     line
+}
+
+/// A stage run whose units failed is the command's failure, after its summary is printed: a
+/// script or a scheduler's `afterok` must not take a stage with missing outputs for a finished
+/// one. (Bad records quarantined under `--on-error skip` are not failed units.)
+fn units_failed(run: &flowret::job::RunSummary) -> anyhow::Result<()> {
+    if run.units_failed == 0 {
+        return Ok(());
+    }
+    anyhow::bail!(
+        "{}: {} of {} units failed and committed nothing (the first: {}); all their errors are in \
+         _jobs/{}/errors.jsonl (`flowret sql \"SELECT * FROM job_errors\"`); run the same command \
+         again to retry them",
+        run.stage,
+        run.units_failed,
+        run.units_owned,
+        run.first_failure.as_deref().unwrap_or("not recorded"),
+        run.stage
+    )
 }
 
 fn main() -> ExitCode {

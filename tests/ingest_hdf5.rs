@@ -31,7 +31,16 @@ fn ingest(
     ];
     args.extend_from_slice(extra);
     args.push(path.to_str().unwrap());
-    serde_json::from_slice(&run_ok(&args).stdout).unwrap()
+    let out = run(&args);
+    let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    // A run with failed units prints its summary and then fails.
+    assert_eq!(
+        out.status.success(),
+        summary["units_failed"] == 0,
+        "{summary} {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    summary
 }
 
 /// The column's values for `rows` as little-endian bytes of its own element type.

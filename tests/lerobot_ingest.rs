@@ -199,7 +199,7 @@ fn damaged_files_fail_naming_the_file_and_keep_nothing_half_written() {
     let errors =
         std::fs::read_to_string(root.join("_jobs/ingest/errors.jsonl")).unwrap_or_default();
     assert!(
-        text.contains("\"units_failed\": 1") || !out.status.success(),
+        text.contains("\"units_failed\": 1") && !out.status.success(),
         "{text}"
     );
     assert!(errors.contains("file-000.parquet"), "{errors}");

@@ -136,6 +136,10 @@ pub struct RunSummary {
     pub quarantined: usize,
     /// Units run now, by id.
     pub ran: Vec<String>,
+    /// The first failed unit's error, when a unit failed (all of them are in the ledger and in
+    /// `_jobs/<stage>/errors.jsonl`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub first_failure: Option<String>,
     pub seconds: f64,
 }
 
@@ -384,6 +388,7 @@ pub fn run(root: &Root, stage: &dyn Stage, opts: &RunOptions) -> Result<RunSumma
         rows_written: 0,
         quarantined: 0,
         ran: vec![],
+        first_failure: None,
         seconds: 0.0,
     };
     let mut first_failure = None;
@@ -404,6 +409,7 @@ pub fn run(root: &Root, stage: &dyn Stage, opts: &RunOptions) -> Result<RunSumma
             Err(UnitFailure::Aborted) => {}
         }
     }
+    summary.first_failure = first_failure.clone();
     summary.seconds = started.elapsed().as_secs_f64();
     marker.finished = Some(summary.clone());
     write_marker(root, &marker_rel, &marker)?;
