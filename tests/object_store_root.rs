@@ -12,6 +12,7 @@ use std::net::{TcpListener, TcpStream};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+use common::faults::{plan_for, units_failed, MAX_RUNS, PLANS};
 use common::*;
 
 struct Server(Child);
@@ -185,6 +186,23 @@ fn objects(
         .collect()
 }
 
+/// Held by a test while it points this process's `AWS_*` variables at its own server, so two
+/// tests' roots never read each other's.
+static ENV_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// Points this process's `AWS_*` variables (what `Root::open` reads) at the server on `port`.
+fn point_env_at(port: u16) {
+    for (k, v) in [
+        ("AWS_ENDPOINT", format!("http://127.0.0.1:{port}")),
+        ("AWS_ALLOW_HTTP", "true".into()),
+        ("AWS_ACCESS_KEY_ID", ACCESS_KEY_ID.into()),
+        ("AWS_SECRET_ACCESS_KEY", SECRET_ACCESS_KEY.into()),
+        ("AWS_REGION", "us-east-1".into()),
+    ] {
+        std::env::set_var(k, v);
+    }
+}
+
 /// Shards of the prior dataset `ds`: every sharded stage has one unit per shard (and one for
 /// the one-shard target `tgt`).
 const SHARDS: usize = 8;
@@ -206,6 +224,17 @@ const TINY_VAE: &[&str] = &[
     "2",
     "--val-fraction",
     "0.5",
+];
+
+/// The steps of the pipeline, in order.
+const PIPELINE: [&str; 7] = [
+    "ingest-target",
+    "ingest",
+    "flow",
+    "train-vae",
+    "embed",
+    "retrieve",
+    "policy-samples",
 ];
 
 /// The arguments of one step of the pipeline, the same for every worker and root.
@@ -418,79 +447,11 @@ fn objects_without_id(
         .collect()
 }
 
-#[test]
-fn four_workers_a_kill_and_a_twin_on_one_s3_root_equal_one_local_worker() {
-    let Some(exe) = moto() else { return };
-    let (_server, port) = start_moto(&exe);
-    let tmp = tempfile::tempdir().unwrap();
-    let data = tmp.path().join("data");
-    synth_rlds(&data, SHARDS, 4, 40, 5);
-    // One damaged record (a flipped byte in the first record's data, so its CRC fails) in
-    // shard 3: its worker quarantines it and keeps the rest.
-    let damaged = std::fs::read_dir(&data)
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .find(|p| {
-            p.to_string_lossy()
-                .ends_with(&format!("-00003-of-{SHARDS:05}"))
-        })
-        .unwrap();
-    let mut bytes = std::fs::read(&damaged).unwrap();
-    bytes[12 + 100] ^= 0x40;
-    std::fs::write(&damaged, &bytes).unwrap();
-    let tgt = tmp.path().join("tgt");
-    synth_rlds(&tgt, 1, 2, 40, 9);
-    let (data, tgt) = (
-        data.to_str().unwrap().to_string(),
-        tgt.to_str().unwrap().to_string(),
-    );
-    const PIPELINE: [&str; 7] = [
-        "ingest-target",
-        "ingest",
-        "flow",
-        "train-vae",
-        "embed",
-        "retrieve",
-        "policy-samples",
-    ];
-
-    // The reference: one worker on a local root.
-    let local = tmp.path().join("local");
-    let l = local.to_str().unwrap().to_string();
-    for step in PIPELINE {
-        let args = stage_args(&l, &data, &tgt, step);
-        run_ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
-    }
-
-    // The test process reads the bucket with the same credentials the workers get.
-    for (k, v) in [
-        ("AWS_ENDPOINT", format!("http://127.0.0.1:{port}")),
-        ("AWS_ALLOW_HTTP", "true".into()),
-        ("AWS_ACCESS_KEY_ID", ACCESS_KEY_ID.into()),
-        ("AWS_SECRET_ACCESS_KEY", SECRET_ACCESS_KEY.into()),
-        ("AWS_REGION", "us-east-1".into()),
-    ] {
-        std::env::set_var(k, v);
-    }
-    let root = "s3://flowret-ci/workers/root";
+/// The tables, models, manifest and policy samples of the bucket root `root` equal those of
+/// the local root `l`, file for file, byte for byte.
+fn assert_tables_equal(port: u16, l: &str, root: &str) {
     let bucket = flowret::store::Root::open(root).unwrap();
-    for step in PIPELINE {
-        let args = stage_args(root, &data, &tgt, step);
-        match step {
-            // The sharded stages: four workers, a kill and a twin.
-            "ingest" | "flow" | "embed" | "policy-samples" => {
-                four_workers_kill_and_twin(port, &bucket, step, &args)
-            }
-            // One process each (a Kubernetes Job, not an Indexed Job).
-            _ => {
-                let a: Vec<&str> = args.iter().map(String::as_str).collect();
-                ok(flowret_s3(port, &a));
-            }
-        }
-    }
-
-    // The tables equal the one local worker's, file for file, byte for byte.
-    let local_root = flowret::store::Root::open(&l).unwrap();
+    let local_root = flowret::store::Root::open(l).unwrap();
     // (`models` holds the same weights under the same model id; its info names the training
     // inputs' versions, which differ between the two stores, so only the weights compare.)
     for table in ["frames", "episodes", "flows", "models", "embeddings"] {
@@ -528,6 +489,65 @@ fn four_workers_a_kill_and_a_twin_on_one_s3_root_equal_one_local_worker() {
             "policy_samples: {k} differs from the local worker's"
         );
     }
+}
+
+#[test]
+fn four_workers_a_kill_and_a_twin_on_one_s3_root_equal_one_local_worker() {
+    let Some(exe) = moto() else { return };
+    let (_server, port) = start_moto(&exe);
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    synth_rlds(&data, SHARDS, 4, 40, 5);
+    // One damaged record (a flipped byte in the first record's data, so its CRC fails) in
+    // shard 3: its worker quarantines it and keeps the rest.
+    let damaged = std::fs::read_dir(&data)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| {
+            p.to_string_lossy()
+                .ends_with(&format!("-00003-of-{SHARDS:05}"))
+        })
+        .unwrap();
+    let mut bytes = std::fs::read(&damaged).unwrap();
+    bytes[12 + 100] ^= 0x40;
+    std::fs::write(&damaged, &bytes).unwrap();
+    let tgt = tmp.path().join("tgt");
+    synth_rlds(&tgt, 1, 2, 40, 9);
+    let (data, tgt) = (
+        data.to_str().unwrap().to_string(),
+        tgt.to_str().unwrap().to_string(),
+    );
+
+    // The reference: one worker on a local root.
+    let local = tmp.path().join("local");
+    let l = local.to_str().unwrap().to_string();
+    for step in PIPELINE {
+        let args = stage_args(&l, &data, &tgt, step);
+        run_ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    }
+
+    // The test process reads the bucket with the same credentials the workers get.
+    let _env = ENV_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    point_env_at(port);
+    let root = "s3://flowret-ci/workers/root";
+    let bucket = flowret::store::Root::open(root).unwrap();
+    for step in PIPELINE {
+        let args = stage_args(root, &data, &tgt, step);
+        match step {
+            // The sharded stages: four workers, a kill and a twin.
+            "ingest" | "flow" | "embed" | "policy-samples" => {
+                four_workers_kill_and_twin(port, &bucket, step, &args)
+            }
+            // One process each (a Kubernetes Job, not an Indexed Job).
+            _ => {
+                let a: Vec<&str> = args.iter().map(String::as_str).collect();
+                ok(flowret_s3(port, &a));
+            }
+        }
+    }
+
+    // The tables equal the one local worker's, file for file, byte for byte.
+    assert_tables_equal(port, &l, root);
     // The quarantined record is in the error log whichever worker found it, once.
     let errors = bucket.read("_jobs/ingest/errors.jsonl").unwrap().unwrap();
     assert_eq!(
@@ -730,4 +750,115 @@ fn s3_root_ingests_queries_and_resumes() {
             assert!(!leaks(bytes, secret), "{secret} written to {key}");
         }
     }
+}
+
+#[test]
+fn every_stage_on_an_s3_root_over_a_failing_store_ends_equal_to_a_clean_local_run() {
+    let Some(exe) = moto() else { return };
+    let (_server, port) = start_moto(&exe);
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    synth_rlds(&data, 4, 3, 30, 21);
+    let tgt = tmp.path().join("tgt");
+    synth_rlds(&tgt, 1, 2, 30, 22);
+    let (data, tgt) = (data.to_str().unwrap(), tgt.to_str().unwrap());
+    let local = tmp.path().join("local");
+    let l = local.to_str().unwrap();
+    for step in PIPELINE {
+        let args = stage_args(l, data, tgt, step);
+        run_ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    }
+
+    let _env = ENV_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    point_env_at(port);
+    let log = tmp.path().join("faults.log");
+    let mut lines = Vec::new();
+    for (p, faults) in PLANS.iter().enumerate() {
+        let root = &format!("s3://flowret-ci/faults/plan-{p}");
+        let bucket = flowret::store::Root::open(root).unwrap();
+        for (s, step) in PIPELINE.iter().enumerate() {
+            let _ = std::fs::remove_file(&log);
+            let args = stage_args(root, data, tgt, step);
+            let a: Vec<&str> = args.iter().map(String::as_str).collect();
+            let (mut runs, mut finished) = (0, false);
+            for attempt in 0..MAX_RUNS {
+                let plan = plan_for(
+                    faults,
+                    (p as u64) << 32 | (s as u64) << 16 | attempt,
+                    attempt,
+                );
+                let plan = format!("{plan},log={}", log.display());
+                let mut cmd = flowret();
+                let out = s3_env(&mut cmd, port)
+                    .env(flowret::store::faults::FAULTS_ENV, &plan)
+                    .args(&a)
+                    .output()
+                    .unwrap();
+                runs += 1;
+                let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+                let what = format!("{faults}: {step}, run {attempt}");
+                assert!(!stderr.contains("panicked"), "{what}: {stderr}");
+                assert!(
+                    !leaks(&out.stderr, SECRET_ACCESS_KEY),
+                    "{what}: the secret printed"
+                );
+                // Every ledger record names outputs that are in the bucket with its sizes.
+                let sizes: std::collections::HashMap<String, u64> = bucket
+                    .list("")
+                    .unwrap()
+                    .into_iter()
+                    .map(|o| (o.rel, o.size))
+                    .collect();
+                for rec in sizes.keys().filter(|k| {
+                    k.starts_with("_jobs/") && k.ends_with(".json") && !k[6..].contains("/_")
+                }) {
+                    let v: serde_json::Value =
+                        serde_json::from_slice(&bucket.read(rec).unwrap().unwrap()).unwrap();
+                    for o in v["outputs"].as_array().into_iter().flatten() {
+                        let path = o["path"].as_str().unwrap();
+                        assert_eq!(
+                            sizes.get(path).copied(),
+                            o["bytes"].as_u64(),
+                            "{what}: {rec} names {path}"
+                        );
+                    }
+                }
+                let failed = serde_json::from_slice::<serde_json::Value>(&out.stdout)
+                    .map(|v| units_failed(&v))
+                    .unwrap_or(0);
+                if out.status.success() && failed == 0 {
+                    finished = true;
+                    break;
+                }
+                let errors = bucket
+                    .read(&format!(
+                        "_jobs/{}/errors.jsonl",
+                        step.trim_end_matches("-target")
+                    ))
+                    .ok()
+                    .flatten()
+                    .map(|b| String::from_utf8_lossy(&b).to_string())
+                    .unwrap_or_default();
+                assert!(
+                    format!("{stderr}{errors}").contains("injected fault: "),
+                    "{what}: stopped without naming the failed request: {stderr}{errors}"
+                );
+            }
+            assert!(finished, "{faults}: {step}: {MAX_RUNS} runs all stopped");
+            let injected = std::fs::read_to_string(&log).unwrap_or_default();
+            let count = |kind: &str| injected.lines().filter(|l| l.starts_with(kind)).count();
+            lines.push(format!(
+                "{faults}: {step}: {runs} runs; injected into {} gets, {} puts, {} lists, {} parts",
+                count("get "),
+                count("put "),
+                count("list "),
+                count("part ")
+            ));
+        }
+        assert_tables_equal(port, l, root);
+    }
+    eprintln!(
+        "faults over an s3:// root, every stage equal to the clean local run at the end:\n{}",
+        lines.join("\n")
+    );
 }

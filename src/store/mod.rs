@@ -8,9 +8,11 @@
 //! instant a process is killed at.
 
 pub mod chunk_pool;
+pub mod faults;
 pub mod fixed_list;
 pub mod layout;
 pub mod parquet;
+pub mod retry;
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -20,8 +22,10 @@ use bytes::Bytes;
 use futures::{StreamExt, TryStreamExt};
 use object_store::local::LocalFileSystem;
 use object_store::path::Path as ObjectPath;
-use object_store::{ObjectStore, ObjectStoreExt, PutPayload, WriteMultipart};
+use object_store::{ObjectStore, ObjectStoreExt, PutPayload};
 use url::Url;
+
+use retry::{is_transient, retrying};
 
 /// Errors of the dataset root. Each names the path it concerns.
 #[derive(Debug, thiserror::Error)]
@@ -43,6 +47,8 @@ pub enum StoreError {
     /// ([`layout::name_problem`]); this is the root's own guard.
     #[error("{root}: {rel:?} is not a path inside the root")]
     Escape { root: String, rel: String },
+    #[error(transparent)]
+    Faults(#[from] faults::FaultPlanError),
 }
 
 /// The shared runtime that drives object-store I/O for the synchronous stages. Stages call
@@ -73,7 +79,11 @@ pub struct ObjectInfo {
 pub struct Root {
     display: String,
     url: Url,
+    /// The store itself (behind the fault injector when one is asked for): the root's own
+    /// requests, each retried where it may be.
     store: Arc<dyn ObjectStore>,
+    /// `store` behind a [`retry::RetryingStore`]: what other readers get.
+    retrying_store: Arc<dyn ObjectStore>,
     prefix: ObjectPath,
     local: Option<PathBuf>,
     /// fsync local files before making them visible (see [`Root::with_fsync`]).
@@ -145,10 +155,12 @@ impl Root {
                 .map_err(|_| root_err("cannot form a file:// URL".into()))?;
             let prefix =
                 ObjectPath::from_filesystem_path(&abs).map_err(|e| root_err(e.to_string()))?;
+            let store = with_faults(Arc::new(LocalFileSystem::new()))?;
             return Ok(Root {
                 display: abs.display().to_string(),
                 url,
-                store: Arc::new(LocalFileSystem::new()),
+                retrying_store: Arc::new(retry::RetryingStore::new(Arc::clone(&store))),
+                store,
                 prefix,
                 local: Some(abs),
                 fsync: false,
@@ -183,9 +195,11 @@ impl Root {
         let prefix = ObjectPath::from(url.path().trim_matches('/'));
         let mut base = url.clone();
         base.set_path(&format!("/{}/", prefix.as_ref()).replace("//", "/"));
+        let store = with_faults(store)?;
         Ok(Root {
             display: url.to_string(),
             url: base,
+            retrying_store: Arc::new(retry::RetryingStore::new(Arc::clone(&store))),
             store,
             prefix,
             local: None,
@@ -213,9 +227,10 @@ impl Root {
         &self.url
     }
 
-    /// The object store behind the root.
+    /// The object store behind the root, retrying what a second try cannot harm (see
+    /// [`retry::RetryingStore`]): the store DataFusion and the vector table read through.
     pub fn object_store(&self) -> Arc<dyn ObjectStore> {
-        Arc::clone(&self.store)
+        Arc::clone(&self.retrying_store)
     }
 
     /// The local folder, when the root is local.
@@ -269,13 +284,19 @@ impl Root {
         runtime().block_on(self.get_opt(rel))
     }
 
-    /// One whole-object GET: `None` for a missing object.
+    /// One whole-object GET, body included, retried as [`retrying`] says: `None` for a missing
+    /// object.
     async fn get_opt(&self, rel: &str) -> Result<Option<Bytes>, StoreError> {
-        match self.store.get(&self.path(rel)?).await {
-            Ok(r) => r.bytes().await.map(Some).map_err(self.obj_err(rel)),
-            Err(object_store::Error::NotFound { .. }) => Ok(None),
-            Err(e) => Err(self.obj_err(rel)(e)),
-        }
+        let path = self.path(rel)?;
+        let got = retrying(|| async {
+            match self.store.get(&path).await {
+                Ok(r) => r.bytes().await.map(Some),
+                Err(object_store::Error::NotFound { .. }) => Ok(None),
+                Err(e) => Err(e),
+            }
+        })
+        .await;
+        got.map_err(self.obj_err(rel))
     }
 
     /// Reads many whole objects, [`READ_MANY_CONCURRENCY`] requests in flight at a time
@@ -292,9 +313,12 @@ impl Root {
         })
     }
 
-    /// Writes a small object atomically (a single put).
+    /// Writes a small object atomically (a single put). A local root writes a staged file and
+    /// renames it into place, as object_store's own local put does, but under flowret's staged
+    /// name: a process killed between the two leaves a file that [`Root::remove_dead_staging`]
+    /// knows, where object_store's `NAME#N` temporary would stay beside the record for good.
     pub fn write(&self, rel: &str, data: Bytes) -> Result<(), StoreError> {
-        if self.local.is_some() && self.fsync {
+        if self.local.is_some() {
             let staged = self.stage(rel)?;
             std::fs::write(staged.path(), &data).map_err(|source| StoreError::Io {
                 path: staged.path().display().to_string(),
@@ -303,8 +327,9 @@ impl Root {
             return staged.commit();
         }
         let path = self.path(rel)?;
+        let payload = PutPayload::from(data);
         runtime()
-            .block_on(self.store.put(&path, PutPayload::from(data)))
+            .block_on(retrying(|| self.store.put(&path, payload.clone())))
             .map_err(self.obj_err(rel))?;
         Ok(())
     }
@@ -340,13 +365,28 @@ impl Root {
             mode: object_store::PutMode::Create,
             ..Default::default()
         };
-        let put = runtime().block_on(self.store.put_opts(
-            &path,
-            PutPayload::from(data.clone()),
-            opts,
-        ));
+        let payload = PutPayload::from(data.clone());
+        let failed_before = std::cell::Cell::new(false);
+        let put = runtime().block_on(retrying(|| {
+            let put = self.store.put_opts(&path, payload.clone(), opts.clone());
+            let failed_before = &failed_before;
+            async move {
+                let r = put.await;
+                if r.as_ref().is_err_and(is_transient) {
+                    failed_before.set(true);
+                }
+                r
+            }
+        }));
         match put {
             Ok(_) => Ok(true),
+            // An attempt that failed may still have landed (the store wrote it, the answer was
+            // lost): the object then holds exactly these bytes, and this call created it.
+            Err(object_store::Error::AlreadyExists { .. })
+                if failed_before.get() && self.read(rel)?.as_ref() == Some(&data) =>
+            {
+                Ok(true)
+            }
             Err(object_store::Error::AlreadyExists { .. }) => Ok(false),
             Err(object_store::Error::NotImplemented { .. }) => {
                 if self.read(rel)?.is_some() {
@@ -362,7 +402,7 @@ impl Root {
     /// Deletes an object; a missing object is not an error.
     pub fn delete(&self, rel: &str) -> Result<(), StoreError> {
         let path = self.path(rel)?;
-        match runtime().block_on(self.store.delete(&path)) {
+        match runtime().block_on(retrying(|| self.store.delete(&path))) {
             Ok(()) | Err(object_store::Error::NotFound { .. }) => Ok(()),
             Err(e) => Err(self.obj_err(rel)(e)),
         }
@@ -378,7 +418,7 @@ impl Root {
             }
         }
         let mut out: Vec<ObjectInfo> = runtime()
-            .block_on(
+            .block_on(retrying(|| {
                 self.store
                     .list(Some(&path))
                     .map_ok(|m| ObjectInfo {
@@ -389,8 +429,8 @@ impl Root {
                             .clone()
                             .unwrap_or_else(|| m.last_modified.to_rfc3339()),
                     })
-                    .try_collect(),
-            )
+                    .try_collect()
+            }))
             .map_err(self.obj_err(rel))?;
         out.sort_by(|a, b| a.rel.cmp(&b.rel));
         Ok(out)
@@ -469,6 +509,14 @@ pub fn local_files(dir: &Path) -> Vec<PathBuf> {
     out
 }
 
+/// `store` behind the [`faults::FaultyStore`] that [`faults::FAULTS_ENV`] asks for, if any.
+fn with_faults(store: Arc<dyn ObjectStore>) -> Result<Arc<dyn ObjectStore>, StoreError> {
+    Ok(match faults::FaultPlan::from_env()? {
+        Some(plan) => Arc::new(faults::FaultyStore::new(store, plan)),
+        None => store,
+    })
+}
+
 /// Object reads [`Root::read_many`] keeps in flight: a ledger of 10^4 records is read in
 /// about 10^4 / 32 round trips instead of 10^4 (object stores serve far more parallel GETs;
 /// 32 stays well under S3's per-prefix request rate and a client's connection pool).
@@ -476,6 +524,61 @@ pub const READ_MANY_CONCURRENCY: usize = 32;
 
 /// Size of each part when uploading a staged file to an object store.
 const UPLOAD_PART_BYTES: usize = 16 << 20;
+
+/// Parts of one upload in flight at a time: several requests overlap while the memory an
+/// upload holds stays at this many parts (64 MiB), whatever the file's size.
+const UPLOAD_PARTS_IN_FLIGHT: usize = 4;
+
+/// Uploads the local file `temp` to `path` as one multipart upload, which becomes visible only
+/// when it completes. An upload that fails part-way is aborted, so the store keeps none of its
+/// parts.
+async fn upload_file(
+    store: &dyn ObjectStore,
+    path: &ObjectPath,
+    temp: &Path,
+) -> object_store::Result<()> {
+    let mut upload = store.put_multipart(path).await?;
+    let sent = async {
+        let local = |source: std::io::Error| object_store::Error::Generic {
+            store: "local staged file",
+            source: Box::new(source),
+        };
+        let mut file = std::fs::File::open(temp).map_err(local)?;
+        let mut in_flight = futures::stream::FuturesUnordered::new();
+        loop {
+            let part = read_part(&mut file, UPLOAD_PART_BYTES).map_err(local)?;
+            if part.is_empty() {
+                break;
+            }
+            in_flight.push(upload.put_part(PutPayload::from(part)));
+            while in_flight.len() >= UPLOAD_PARTS_IN_FLIGHT {
+                in_flight.next().await.transpose()?;
+            }
+        }
+        while let Some(done) = in_flight.next().await {
+            done?;
+        }
+        Ok(())
+    }
+    .await;
+    let done = match sent {
+        Ok(()) => upload.complete().await.map(drop),
+        Err(e) => Err(e),
+    };
+    if done.is_err() {
+        // Best effort: the error that stopped the upload is the one worth reporting.
+        let _ = upload.abort().await;
+    }
+    done
+}
+
+/// Up to `size` bytes from `file`, fewer only at its end (every part but the last has one
+/// size, as some stores require).
+fn read_part(file: &mut std::fs::File, size: usize) -> std::io::Result<Vec<u8>> {
+    let mut part = Vec::with_capacity(size);
+    std::io::Read::read_to_end(&mut std::io::Read::take(&mut *file, size as u64), &mut part)?;
+    Ok(part)
+}
 
 /// Maps an I/O error to a [`StoreError`] naming `path`.
 fn io_error_at(path: &Path) -> impl Fn(std::io::Error) -> StoreError {
@@ -530,33 +633,9 @@ impl StagedFile {
             }
             None => {
                 let path = self.root.path(&self.rel)?;
-                let store = self.root.object_store();
-                let temp = self.temp.clone();
+                let store = Arc::clone(&self.root.store);
                 runtime()
-                    .block_on(async move {
-                        let upload = store.put_multipart(&path).await?;
-                        let mut w = WriteMultipart::new_with_chunk_size(upload, UPLOAD_PART_BYTES);
-                        let mut f = std::fs::File::open(&temp).map_err(|e| {
-                            object_store::Error::Generic {
-                                store: "local",
-                                source: Box::new(e),
-                            }
-                        })?;
-                        let mut buf = vec![0u8; UPLOAD_PART_BYTES];
-                        loop {
-                            let n = std::io::Read::read(&mut f, &mut buf).map_err(|e| {
-                                object_store::Error::Generic {
-                                    store: "local",
-                                    source: Box::new(e),
-                                }
-                            })?;
-                            if n == 0 {
-                                break;
-                            }
-                            w.write(&buf[..n]);
-                        }
-                        w.finish().await.map(|_| ())
-                    })
+                    .block_on(retrying(|| upload_file(store.as_ref(), &path, &self.temp)))
                     .map_err(self.root.obj_err(&self.rel))?;
                 let _ = std::fs::remove_file(&self.temp);
             }

@@ -1,6 +1,9 @@
 //! Helpers shared by the integration tests: the real binary, fixture paths, Parquet readers.
 #![allow(dead_code)]
 
+pub mod faults;
+pub mod pipeline;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
