@@ -391,7 +391,6 @@ pub fn run(root: &Root, stage: &dyn Stage, opts: &RunOptions) -> Result<RunSumma
         first_failure: None,
         seconds: 0.0,
     };
-    let mut first_failure = None;
     for (id, r) in &results {
         match r {
             Ok(o) => {
@@ -404,16 +403,15 @@ pub fn run(root: &Root, stage: &dyn Stage, opts: &RunOptions) -> Result<RunSumma
                 summary.units_run += 1;
                 summary.units_failed += 1;
                 summary.ran.push(id.clone());
-                first_failure.get_or_insert_with(|| m.clone());
+                summary.first_failure.get_or_insert_with(|| m.clone());
             }
             Err(UnitFailure::Aborted) => {}
         }
     }
-    summary.first_failure = first_failure.clone();
     summary.seconds = started.elapsed().as_secs_f64();
     marker.finished = Some(summary.clone());
     write_marker(root, &marker_rel, &marker)?;
-    if let (OnError::Fail, Some(message)) = (opts.on_error, first_failure) {
+    if let (OnError::Fail, Some(message)) = (opts.on_error, summary.first_failure.clone()) {
         return Err(JobError::UnitFailed {
             stage: name,
             message,

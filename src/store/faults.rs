@@ -226,6 +226,15 @@ struct Dice {
 }
 
 impl Dice {
+    /// Dice for `plan`, no request seen yet.
+    fn new(plan: FaultPlan) -> Self {
+        Dice {
+            plan,
+            calls: Mutex::new(HashMap::new()),
+            seen: Default::default(),
+        }
+    }
+
     /// Draws the fate of the next `op` on `key`, and which request of its kind it is.
     fn roll(&self, op: Op, key: &str) -> (Fault, u64) {
         let call = {
@@ -317,11 +326,7 @@ impl FaultyStore {
     pub fn new(inner: Arc<dyn ObjectStore>, plan: FaultPlan) -> Self {
         FaultyStore {
             inner,
-            dice: Arc::new(Dice {
-                plan,
-                calls: Mutex::new(HashMap::new()),
-                seen: Default::default(),
-            }),
+            dice: Arc::new(Dice::new(plan)),
         }
     }
 }
@@ -513,18 +518,19 @@ impl MultipartUpload for FaultyUpload {
         let path = self.path.clone();
         match fault {
             Fault::None => self.inner.put_part(data),
-            Fault::Fail => Box::pin(futures::future::ready(Err(injected(
-                Op::Part,
-                &path,
-                call,
-                "refused",
-            )))),
-            Fault::Cut => Box::pin(futures::future::ready(Err(injected(
-                Op::Part,
-                &path,
-                call,
-                "cut off part-way",
-            )))),
+            Fault::Fail | Fault::Cut => {
+                let how = if fault == Fault::Fail {
+                    "refused"
+                } else {
+                    "cut off part-way"
+                };
+                Box::pin(futures::future::ready(Err(injected(
+                    Op::Part,
+                    &path,
+                    call,
+                    how,
+                ))))
+            }
             Fault::Delay => {
                 let part = self.inner.put_part(data);
                 let delay = self.dice.plan.delay;
@@ -590,11 +596,7 @@ mod tests {
     #[test]
     fn the_same_seed_faults_the_same_requests_and_shares_hold() {
         let draw = |seed: u64| -> Vec<Fault> {
-            let dice = Dice {
-                plan: plan(&format!("seed={seed},fail=0.1,cut=0.1")),
-                calls: Mutex::new(HashMap::new()),
-                seen: Default::default(),
-            };
+            let dice = Dice::new(plan(&format!("seed={seed},fail=0.1,cut=0.1")));
             (0..2000)
                 .map(|i| dice.roll(Op::Get, &format!("p/{}", i % 50)).0)
                 .collect()
@@ -610,11 +612,7 @@ mod tests {
 
     #[test]
     fn a_store_that_goes_down_refuses_everything_after() {
-        let dice = Dice {
-            plan: plan("down_after=3,ops=get"),
-            calls: Mutex::new(HashMap::new()),
-            seen: Default::default(),
-        };
+        let dice = Dice::new(plan("down_after=3,ops=get"));
         let fates: Vec<Fault> = (0..6)
             .map(|i| dice.roll(Op::Get, &i.to_string()).0)
             .collect();

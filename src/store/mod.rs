@@ -633,9 +633,10 @@ impl StagedFile {
             }
             None => {
                 let path = self.root.path(&self.rel)?;
-                let store = Arc::clone(&self.root.store);
                 runtime()
-                    .block_on(retrying(|| upload_file(store.as_ref(), &path, &self.temp)))
+                    .block_on(retrying(|| {
+                        upload_file(self.root.store.as_ref(), &path, &self.temp)
+                    }))
                     .map_err(self.root.obj_err(&self.rel))?;
                 let _ = std::fs::remove_file(&self.temp);
             }

@@ -53,10 +53,11 @@ where
 
 /// An [`ObjectStore`] that retries, as [`retrying`] does, the requests a second try cannot
 /// harm: GETs (a range read whole inside the retry; a whole object up to the response's
-/// headers, a body broken off afterwards reaching the caller, who can ask again), HEADs, listings, copies, deletes and
-/// PUTs that overwrite. A conditional PUT is passed on once: a try whose answer was lost may
-/// have landed, and only the caller knows what it meant to create. Multipart uploads pass
-/// through; their caller retries the whole upload.
+/// headers, a body broken off afterwards reaching the caller, who can ask again), HEADs,
+/// listings, copies and PUTs that overwrite. A conditional PUT is passed on once: a try whose
+/// answer was lost may have landed, and only the caller knows what it meant to create.
+/// Multipart uploads and deletes pass through; their callers ([`crate::store::Root`]) retry
+/// the whole upload, and each delete.
 #[derive(Debug)]
 pub struct RetryingStore {
     inner: Arc<dyn ObjectStore>,
