@@ -1,6 +1,7 @@
 //! Every stage SIGKILLed at seeded random instants (not only at checkpoints) and resumed ends in
 //! tables, models and manifests byte-identical to an uninterrupted run: each kill starts from the
 //! root as it was before the stage, so every kill lands inside the stage's work.
+//! A killed run's temporary files are gone once the resumed run has finished.
 //! `FLOWRET_KILLS=N` sets the kills per stage (3 by default; `FLOWRET_KILLS=20` is the long form).
 
 mod common;
@@ -40,8 +41,13 @@ fn every_stage_killed_at_random_instants_resumes_to_the_uninterrupted_output() {
             reference.trial_before(s, &trial);
             let args = stage_args(&trial, &src, stage);
             let at = flowret::model::rng::uniform(KILL_SEED, s as u64, k) * reference.seconds[s];
+            // The stage's temporary directory, its own: a killed run's scratch left there must be
+            // gone once the resumed run has finished.
+            let temp = tmp.path().join("temp");
+            std::fs::create_dir_all(&temp).unwrap();
             let mut child = flowret()
                 .args(&args)
+                .env("TMPDIR", &temp)
                 .stdout(std::process::Stdio::null())
                 .stderr(std::process::Stdio::null())
                 .spawn()
@@ -52,7 +58,21 @@ fn every_stage_killed_at_random_instants_resumes_to_the_uninterrupted_output() {
                 hits += 1;
             }
             child.wait().unwrap();
-            run_ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+            let resumed = flowret().args(&args).env("TMPDIR", &temp).output().unwrap();
+            assert!(
+                resumed.status.success(),
+                "{stage}, resume after kill {k}: {}",
+                String::from_utf8_lossy(&resumed.stderr)
+            );
+            let left: Vec<_> = std::fs::read_dir(&temp)
+                .unwrap()
+                .filter_map(|e| e.ok()?.file_name().into_string().ok())
+                .filter(|n| n.starts_with("flowret-"))
+                .collect();
+            assert!(
+                left.is_empty(),
+                "{stage}, kill {k}: left in TMPDIR: {left:?}"
+            );
             assert_same_outputs(
                 &trial,
                 &reference.after(s),

@@ -569,15 +569,12 @@ impl RetrieveStage {
             .map_err(|e| e.to_string())?;
         crate::retrieval::udf::register_with_pool(ctx, Some(Arc::new(pool)));
         // Dropped (and the folder removed) when the query returns, whatever its outcome.
-        let scratch = tempfile::Builder::new()
-            .prefix("flowret-retrieve-")
-            .tempdir()
-            .map_err(|e| {
-                format!(
-                    "a scratch folder under {}: {e}",
-                    std::env::temp_dir().display()
-                )
-            })?;
+        let scratch = crate::store::temp::temp_folder("retrieve").map_err(|e| {
+            format!(
+                "a scratch folder under {}: {e}",
+                std::env::temp_dir().display()
+            )
+        })?;
         let scratch_store = object_store::local::LocalFileSystem::new_with_prefix(scratch.path())
             .map_err(|e| format!("{}: {e}", scratch.path().display()))?;
         let scratch_url = url::Url::parse(SCRATCH_URL).map_err(|e| e.to_string())?;

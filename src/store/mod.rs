@@ -13,6 +13,7 @@ pub mod fixed_list;
 pub mod layout;
 pub mod parquet;
 pub mod retry;
+pub mod temp;
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -459,7 +460,7 @@ impl Root {
                     layout::STAGING_INFIX
                 ))
             }
-            None => std::env::temp_dir().join(format!("flowret-stage-{pid}-{n}")),
+            None => temp::temp_file_path("stage", n),
         };
         Ok(StagedFile {
             root: self.clone(),
