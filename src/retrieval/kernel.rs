@@ -673,6 +673,19 @@ dispatch!(knn_chunk, knn_chunk_with,
 // After `dispatch!`, which it uses.
 pub mod density;
 
+/// Under Miri (an interpreter, thousands of times slower than the compiled tests), test cases
+/// of more than this many multiply-adds (rows x targets x dimensions) are left out: each took
+/// minutes there, while the smaller cases reach the same code (full and partial tiles, the
+/// remainder rows).
+#[cfg(test)]
+pub(crate) const MIRI_MAX_CASE_WORK: usize = 20_000;
+
+/// Whether a test case of `work` multiply-adds is left out under Miri.
+#[cfg(test)]
+pub(crate) fn too_slow_for_miri(work: usize) -> bool {
+    cfg!(miri) && work > MIRI_MAX_CASE_WORK
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -706,7 +719,12 @@ mod tests {
             (300, 70, 17),
             (1000, 100, 64),
             (129, 33, 128),
+            // A full tile of 32 targets and a partial one, small enough for Miri.
+            (13, 33, 3),
         ] {
+            if too_slow_for_miri(n * m * d) {
+                continue;
+            }
             let prior = random(n, d, 1);
             let targets = random(m, d, 2);
             let want = brute_nearest(&prior, &targets, d);
@@ -750,6 +768,9 @@ mod tests {
     }
 
     #[test]
+    // Several chunks of 2,048 rows per thread: millions of multiply-adds, hours under Miri; the
+    // cases above run the same code on one chunk.
+    #[cfg_attr(miri, ignore = "too slow under Miri")]
     fn ties_break_to_the_lower_index_whatever_the_thread_count() {
         let d = 8;
         let mut targets = random(64, d, 4);
@@ -783,7 +804,11 @@ mod tests {
             (5000, 40, 16, 10),
             (300, 33, 64, 300),
             (7, 2, 5, 20),
+            (13, 33, 3, 5),
         ] {
+            if too_slow_for_miri(n * m * d) {
+                continue;
+            }
             let prior = random(n, d, 6);
             let targets = random(m, d, 7);
             for isa in Isa::available() {

@@ -248,6 +248,9 @@ mod tests {
     }
 
     #[test]
+    // Miri perturbs the results of `f32::exp` and other library float functions on purpose
+    // (their precision is unspecified), so the library cannot be the reference there.
+    #[cfg_attr(miri, ignore = "Miri adds error to the library's exp")]
     fn exp_matches_the_library_to_float_rounding() {
         // Down to the clamp at -87.
         for i in 0..=17_400 {
@@ -271,6 +274,9 @@ mod tests {
             (2100, 100, 32, 0.5),
             (50, 33, 8, 0.05),
         ] {
+            if crate::retrieval::kernel::too_slow_for_miri(n * m * d) {
+                continue;
+            }
             let prior = random(n, d, 11);
             let set_rows = random(m, d, 12);
             for isa in Isa::available() {
@@ -311,6 +317,9 @@ mod tests {
     }
 
     #[test]
+    // Several chunks of 2,048 rows per thread: millions of multiply-adds, hours under Miri; the
+    // cases above run the same code on one chunk.
+    #[cfg_attr(miri, ignore = "too slow under Miri")]
     fn sums_do_not_depend_on_the_thread_count() {
         let d = 24;
         let prior = random(7000, d, 14);
