@@ -33,6 +33,10 @@ fn every_stage_killed_at_random_instants_resumes_to_the_uninterrupted_output() {
     // uninterrupted time, then resumed to the end; the root must then equal the uninterrupted
     // one after that stage.
     let per_stage = kills_per_stage();
+    // The runs' temporary directory, apart from the machine's: a killed run's scratch left there
+    // must be gone once the resumed run has finished.
+    let temp = tmp.path().join("temp");
+    std::fs::create_dir_all(&temp).unwrap();
     let mut landed = Vec::new();
     for (s, stage) in STAGES.iter().enumerate() {
         let mut hits = 0;
@@ -41,10 +45,6 @@ fn every_stage_killed_at_random_instants_resumes_to_the_uninterrupted_output() {
             reference.trial_before(s, &trial);
             let args = stage_args(&trial, &src, stage);
             let at = flowret::model::rng::uniform(KILL_SEED, s as u64, k) * reference.seconds[s];
-            // The stage's temporary directory, its own: a killed run's scratch left there must be
-            // gone once the resumed run has finished.
-            let temp = tmp.path().join("temp");
-            std::fs::create_dir_all(&temp).unwrap();
             let mut child = flowret()
                 .args(&args)
                 .env("TMPDIR", &temp)

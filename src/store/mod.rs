@@ -482,8 +482,7 @@ impl Root {
                 continue;
             };
             if let Some(pid) = layout::staging_pid(name) {
-                if !Path::new(&format!("/proc/{pid}")).exists() && std::fs::remove_file(&p).is_ok()
-                {
+                if !temp::process_running(pid) && std::fs::remove_file(&p).is_ok() {
                     removed += 1;
                 }
             }

@@ -4,10 +4,10 @@
 //! staged for an object-store upload. Without that, every preempted worker of a large job
 //! would leave its scratch behind for good.
 //!
-//! A process is taken for dead when `/proc/<pid>` does not exist: the check covers processes
-//! of this host's process namespace, which is what shares a node's temporary directory (a
-//! Slurm node, a pod's own `/tmp`). A leftover whose pid a live process has since taken stays
-//! until that process ends.
+//! A process is taken for dead when `/proc/<pid>` does not exist or shows a zombie
+//! ([`process_running`]): the check covers processes of this host's process namespace, which is
+//! what shares a node's temporary directory (a Slurm node, a pod's own `/tmp`). A leftover whose
+//! pid a live process has since taken stays until that process ends.
 
 use std::path::{Path, PathBuf};
 use std::sync::Once;
@@ -38,9 +38,10 @@ pub fn temp_pid(name: &str) -> Option<u32> {
     pid.parse().ok()
 }
 
-/// Whether `pid` is a running process. A zombie (killed, not yet reaped: in a container whose
-/// first process does not reap orphans that can last) counts as dead, as it runs nothing.
-fn alive(pid: u32) -> bool {
+/// Whether `pid` is a running process of this host (this process always is). A zombie (killed,
+/// not yet reaped: in a container whose first process does not reap orphans that can last)
+/// counts as dead, as it runs nothing. Also the check of [`super::Root::remove_dead_staging`].
+pub fn process_running(pid: u32) -> bool {
     if pid == std::process::id() {
         return true;
     }
@@ -67,7 +68,7 @@ pub fn remove_dead_in(dir: &Path) -> usize {
         let Some(pid) = name.to_str().and_then(temp_pid) else {
             continue;
         };
-        if alive(pid) {
+        if process_running(pid) {
             continue;
         }
         let path = e.path();
@@ -137,16 +138,16 @@ mod tests {
             .arg("30")
             .spawn()
             .unwrap();
-        assert!(alive(running.id()));
+        assert!(process_running(running.id()));
         running.kill().unwrap();
         // Killed and not yet waited for: a zombie until `wait` reaps it.
         let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
-        while alive(running.id()) && std::time::Instant::now() < deadline {
+        while process_running(running.id()) && std::time::Instant::now() < deadline {
             std::thread::sleep(std::time::Duration::from_millis(10));
         }
-        assert!(!alive(running.id()));
+        assert!(!process_running(running.id()));
         running.wait().unwrap();
-        assert!(!alive(running.id()));
+        assert!(!process_running(running.id()));
     }
 
     #[test]
