@@ -23,8 +23,7 @@ WITH
 n_target AS (SELECT count(*) AS n FROM target_frames),
 -- The manifest's rows before the numbering: the target frames and the kept prior frames. The
 -- keys stay dictionary-encoded (as `scored` stores them) and the role is one byte, so the
--- sort below holds a few bytes of key per row instead of three strings (measured at 10^6 prior
--- frames, 285,044 kept, `flowret bench pipeline`: see docs/scale.md).
+-- sort below carries a few bytes of each row's key strings instead of the strings.
 candidates AS (
   SELECT CAST(0 AS TINYINT) AS role_order,
          arrow_cast(dataset, 'Dictionary(Int32, Utf8)') AS dataset,
@@ -38,16 +37,39 @@ candidates AS (
          CAST(distance AS REAL), CAST(target AS INT UNSIGNED), CAST(weight AS DOUBLE)
   FROM cut_frames
 ),
+-- Each episode's first frame's place among all frames in key order (dataset, split,
+-- episode_id); with a frame's step, the frame's own place, the ordinal of the key below. One
+-- row per episode, where `frames` has one per frame.
+episode_starts AS (
+  SELECT dataset, split, episode_id, num_steps,
+         CAST(sum(num_steps) OVER (ORDER BY dataset, split, episode_id
+                                   ROWS BETWEEN UNBOUNDED PRECEDING AND CURRENT ROW) AS BIGINT)
+           - CAST(num_steps AS BIGINT) AS first_frame
+  FROM episodes
+),
+-- Join to the ingested episodes: the episode length (for padding action chunks), proof the
+-- frame exists (its step lies inside an ingested episode), and the frame's ordinal. An outer
+-- join, so a frame no episode holds keeps its row with no length (and no key: it is numbered
+-- last), and flowret refuses the manifest naming it rather than dropping the frame unseen.
+placed AS (
+  SELECT c.*, s.num_steps AS episode_len,
+         manifest_order_key(c.role_order, c.distance, s.first_frame + CAST(c.step AS BIGINT))
+           AS order_key
+  FROM episode_starts s
+  RIGHT JOIN candidates c
+    ON s.dataset = c.dataset AND s.split = c.split AND s.episode_id = c.episode_id
+   AND c.step < s.num_steps
+),
 -- One numbering in manifest order: the targets first in key order (their distance is NULL),
 -- then the prior frames by distance, ties broken by the frame key, so the cut is deterministic.
--- A single window whose order the joins below keep, so the final ORDER BY costs nothing: no
--- second sort of the manifest's rows. (Numbers are cast to BIGINT where they meet signed ones:
--- row_number() is unsigned, and arithmetic mixing the two runs in DECIMAL.)
+-- `manifest_order_key` packs that order (role, distance, the frame's ordinal) into one integer:
+-- the sort compares 8 bytes a row instead of the key strings. A single window whose order the
+-- joins below keep, so the final ORDER BY costs nothing: no second sort of the manifest's rows.
+-- (Numbers are cast to BIGINT where they meet signed ones: row_number() is unsigned, and
+-- arithmetic mixing the two runs in DECIMAL.)
 numbered AS (
-  SELECT *,
-         CAST(row_number() OVER (ORDER BY role_order, distance, dataset, split, episode_id, step)
-              AS BIGINT) AS position
-  FROM candidates
+  SELECT *, CAST(row_number() OVER (ORDER BY order_key) AS BIGINT) AS position
+  FROM placed
 ),
 -- A retrieved frame's rank is its position after the targets; ties beyond the cut go.
 kept_rows AS (
@@ -66,23 +88,22 @@ matched AS (
   SELECT k.*, t.episode_id AS target_episode_id, t.step AS target_step
   FROM target_keys t
   RIGHT JOIN kept_rows k ON CAST(k.target AS BIGINT) = t.target_index
+),
+-- The one `reported` row once per role, so every row finds it by a key the join hashes: a
+-- join on no key does not keep the rows' order, and this one builds from the two rows while the
+-- ranked rows stream past.
+reported_by_role AS (
+  SELECT r.*, v.role_order AS reported_role
+  FROM reported r
+  CROSS JOIN (VALUES (CAST(0 AS TINYINT)), (CAST(1 AS TINYINT))) v(role_order)
 )
--- Join back to the ingested episodes: the episode length (for padding action chunks) and
--- proof the frame exists (its step lies inside an ingested episode). `episodes` has one row per
--- episode where `frames` has one per frame: the same answer from a hundredth of the keys. An
--- outer join, so a frame no episode holds keeps its row with no length, and flowret refuses
--- the manifest naming it rather than dropping the frame unseen. The one `reported` row rides on
--- the episodes, the side the join builds from, so the ranked rows still stream past.
 SELECT {{run}} AS run, {{method}} AS method,
        CASE WHEN x.role_order = 0 THEN 'target' ELSE 'retrieved' END AS role,
        x.dataset, x.split, x.episode_id, x.step,
-       x.step + x.k_effective AS window_end, e.num_steps AS episode_len, x.distance,
+       x.step + x.k_effective AS window_end, x.episode_len, x.distance,
        CASE WHEN x.role_order = 1 THEN x.position - (SELECT n FROM n_target) END AS rank,
        x.target_episode_id, x.target_step, x.weight,
-       r.*  -- `reported`: N and the cut, for the summary (not manifest columns)
-FROM reported r
-CROSS JOIN episodes e
-RIGHT JOIN matched x
-  ON e.dataset = x.dataset AND e.split = x.split AND e.episode_id = x.episode_id
- AND x.step < e.num_steps
+       r.* EXCLUDE (reported_role)  -- `reported`: N and the cut, for the summary (not manifest columns)
+FROM reported_by_role r
+RIGHT JOIN matched x ON r.reported_role = x.role_order
 ORDER BY x.position;

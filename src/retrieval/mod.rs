@@ -3,13 +3,15 @@
 //! `knn` table function; the density-ratio cut's `log_kernel_density`, `scott_bandwidth` and
 //! `uniform_hash` ([`density_udf`]); sub-trajectory matching by subsequence DTW ([`dtw`]) and
 //! its `best_dtw_window` ([`dtw_udf`]); the vector-set arguments they share ([`sets`]); the
-//! `kth_smallest` aggregate that finds the top-delta threshold ([`order_stat`]), and the plan
-//! rule that keeps target sets from being displayed item by item ([`terse`]).
+//! `kth_smallest` aggregate that finds the top-delta threshold ([`order_stat`]), the
+//! manifest's one-integer ranking key `manifest_order_key` ([`order_key`]), and the plan rule
+//! that keeps target sets from being displayed item by item ([`terse`]).
 
 pub mod density_udf;
 pub mod dtw;
 pub mod dtw_udf;
 pub mod kernel;
+pub mod order_key;
 pub mod order_stat;
 pub mod sets;
 pub mod terse;

@@ -24,6 +24,8 @@
 //!   ([`super::order_stat`]), registered here with the rest.
 //! - `log_kernel_density`, `scott_bandwidth` and `uniform_hash`: the density-ratio cut's
 //!   functions ([`super::density_udf`]), registered here too.
+//! - `manifest_order_key(role_order, distance, frame_ordinal)`: the manifest's ranking order as
+//!   one integer ([`super::order_key`]).
 //!
 //! Vectors are `FixedSizeList<Float32, D>` read in place, or any list of floats (copied).
 //! NULL vectors and mismatched dimensions are errors naming the function and row.
@@ -76,6 +78,7 @@ pub fn register_with_pool(ctx: &SessionContext, pool: Option<Arc<rayon::ThreadPo
     }
     super::density_udf::register(ctx, pool.clone());
     super::dtw_udf::register(ctx, pool.clone());
+    super::order_key::register(ctx);
     ctx.register_udtf("knn", Arc::new(KnnFunction { pool }));
     ctx.register_udaf(datafusion::logical_expr::AggregateUDF::new_from_impl(
         super::order_stat::KthSmallest::default(),

@@ -33,6 +33,7 @@ use crate::schema::{self, SchemaError};
 use crate::store::{layout, Root, StoreError};
 
 pub mod compose;
+pub mod spill_budget;
 mod vector_table;
 
 /// Footers read at once when building table schemas.

@@ -55,6 +55,16 @@ const _: () =
 /// keeps a much larger sort on DataFusion's own path.
 pub const SORT_IN_PLACE_BYTES: usize = 256 << 20;
 
+/// Bytes each of the retrieval's spillable operators (a sort's partition) holds before it
+/// writes a sorted run to the scratch folder, to merge the runs at the end: the ranking sort
+/// of the manifest's rows then holds at most this much of them per partition, whatever N.
+/// Smaller budgets spill more and held no less resident memory on `flowret bench pipeline`'s
+/// root at 10^6 prior frames (8 and 16 MiB measured against this). Operators that cannot
+/// spill (the hash tables of one row per episode) are not limited.
+pub const SPILL_BUDGET_BYTES: usize = 32 << 20;
+/// The scratch folder's subfolder DataFusion spills into.
+const SPILL_FOLDER: &str = "spill";
+
 /// The object store URL of a run's scratch folder: a local temporary directory, made for each
 /// run and removed after it, where the SQL puts tables too large to hold in memory (the
 /// built-in files write their one table of a row per prior frame there).
@@ -579,6 +589,13 @@ impl RetrieveStage {
             .map_err(|e| format!("{}: {e}", scratch.path().display()))?;
         let scratch_url = url::Url::parse(SCRATCH_URL).map_err(|e| e.to_string())?;
         ctx.register_object_store(&scratch_url, Arc::new(scratch_store));
+        // Sorts beyond the budget spill their sorted runs into the scratch folder.
+        let ctx = &crate::sql::spill_budget::with_spill_budget(
+            ctx,
+            scratch.path().join(SPILL_FOLDER),
+            SPILL_BUDGET_BYTES,
+        )
+        .map_err(|e| e.to_string())?;
         for setting in [
             format!("datafusion.execution.target_partitions = {threads}"),
             format!("datafusion.execution.batch_size = {RETRIEVE_BATCH_ROWS}"),
@@ -916,6 +933,8 @@ impl Stage for RetrieveStage {
 
     fn run_unit(&self, _unit: &UnitSpec, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
         let t = Instant::now();
+        // The query's batches are built and dropped on different threads.
+        crate::store::resident::return_large_frees();
         let (session, _warnings) = sql::open_session(&self.root).map_err(|e| e.to_string())?;
         let rel = manifest_path(&self.run);
         let schema = manifest_schema();

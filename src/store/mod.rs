@@ -12,6 +12,7 @@ pub mod faults;
 pub mod fixed_list;
 pub mod layout;
 pub mod parquet;
+pub mod resident;
 pub mod retry;
 pub mod temp;
 
