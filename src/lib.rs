@@ -23,6 +23,8 @@
 //! - [`choice`]: closed sets of named values (a flag's or a pipeline file's choices).
 //! - [`chart`]: PNG charts and panel grids (a leaf: stages and the report draw with it).
 //! - [`report`]: the HTML retrieval report.
+//! - [`fuzz`]: every parser of outside bytes as one function of arbitrary bytes, the targets
+//!   of `fuzz/` and of the corpus test.
 //! - [`app`]: one function per CLI command, called by `main`.
 
 pub mod app;
@@ -31,6 +33,7 @@ pub mod chart;
 pub mod choice;
 pub mod export;
 pub mod flow;
+pub mod fuzz;
 pub mod input;
 pub mod job;
 pub mod model;

@@ -134,6 +134,19 @@ impl Hdf5Source {
             path: path.to_path_buf(),
             source,
         })?;
+        Self::from_file(file, path)
+    }
+
+    /// As [`Hdf5Source::open`], from the file's bytes in memory (`path` names it in errors).
+    pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Self, FileError> {
+        let file = Hdf5File::from_bytes(bytes).map_err(|source| FileError::Open {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::from_file(file, path)
+    }
+
+    fn from_file(file: Hdf5File, path: &Path) -> Result<Self, FileError> {
         let data = file.group("data").map_err(|_| FileError::NoDataGroup {
             path: path.to_path_buf(),
         })?;

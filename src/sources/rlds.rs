@@ -103,8 +103,21 @@ impl RldsDataset {
             path: features_path.clone(),
             source,
         })?;
-        let spec = FeaturesSpec::from_json(&text, &features_path)?;
-        let features_sha256 = hex::encode(Sha256::digest(&text));
+        Self::from_metadata(dir, info, &text, mapping)
+    }
+
+    /// As [`RldsDataset::open`], from the parsed `dataset_info.json` and the text of
+    /// `features.json` of the folder `dir` (which errors name).
+    pub fn from_metadata(
+        dir: &Path,
+        info: DatasetInfo,
+        features_text: &[u8],
+        mapping: Option<&str>,
+    ) -> Result<Self, DatasetError> {
+        let text = features_text;
+        let features_path = dir.join("features.json");
+        let spec = FeaturesSpec::from_json(text, &features_path)?;
+        let features_sha256 = hex::encode(Sha256::digest(text));
         let name = mapping.unwrap_or_else(|| Mapping::detect(&info.name));
         let mapping = Mapping::build(name, &spec).map_err(|source| DatasetError::Mapping {
             dir: dir.to_path_buf(),

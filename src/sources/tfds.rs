@@ -387,6 +387,12 @@ fn json_u64(v: &Value) -> Option<u64> {
     }
 }
 
+/// The most shards a split may list by count alone (`numShards`, no `shardLengths`): the
+/// count sizes a list before any shard is seen, so an absurd one must not become an
+/// allocation. TFDS aims at shards of about 1 GiB at most; a million of them is a petabyte
+/// split, where DROID 1.0.1 has 2,048.
+pub const MAX_SHARDS_PER_SPLIT: u64 = 1_000_000;
+
 impl DatasetInfo {
     /// Reads `dataset_info.json`, refusing containers other than TFRecord.
     pub fn from_file(path: &Path) -> Result<Self, MetadataError> {
@@ -394,7 +400,13 @@ impl DatasetInfo {
             path: path.to_path_buf(),
             source,
         })?;
-        let root: Value = serde_json::from_slice(&text).map_err(|source| MetadataError::Json {
+        Self::from_json(&text, path)
+    }
+
+    /// Parses the text of `dataset_info.json` (`path` names it in errors), refusing containers
+    /// other than TFRecord.
+    pub fn from_json(text: &[u8], path: &Path) -> Result<Self, MetadataError> {
+        let root: Value = serde_json::from_slice(text).map_err(|source| MetadataError::Json {
             path: path.to_path_buf(),
             source,
         })?;
@@ -442,6 +454,11 @@ impl DatasetInfo {
             if shard_lengths.is_empty() {
                 // Older TFDS releases recorded only a shard count.
                 if let Some(n) = s.get("numShards").and_then(json_u64) {
+                    if n > MAX_SHARDS_PER_SPLIT {
+                        return Err(invalid(&format!(
+                            "split {split}: numShards {n} is more than {MAX_SHARDS_PER_SPLIT}"
+                        )));
+                    }
                     shard_lengths = vec![u64::MAX; n as usize];
                 }
             }
@@ -532,6 +549,27 @@ mod tests {
                 .unwrap()
                 .entries_per_item(),
             Some(1)
+        );
+    }
+
+    #[test]
+    fn a_shard_count_no_split_could_hold_is_refused_before_any_allocation() {
+        let info = |n: u64| {
+            format!(r#"{{"name": "x", "splits": [{{"name": "train", "numShards": "{n}"}}]}}"#)
+        };
+        let path = Path::new("/d/dataset_info.json");
+        let ok = DatasetInfo::from_json(info(MAX_SHARDS_PER_SPLIT).as_bytes(), path).unwrap();
+        assert_eq!(
+            ok.splits[0].shard_lengths.len() as u64,
+            MAX_SHARDS_PER_SPLIT
+        );
+        let err = DatasetInfo::from_json(info(1 << 50).as_bytes(), path).unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            format!(
+                "/d/dataset_info.json: split train: numShards {} is more than {MAX_SHARDS_PER_SPLIT}",
+                1u64 << 50
+            )
         );
     }
 

@@ -749,6 +749,17 @@ impl Scan {
             return Ok(None);
         }
         let (start, len) = chunk.byte_range();
+        // The footer's claim, checked before a buffer is sized by it.
+        if start.checked_add(len).is_none_or(|end| end > file.size) {
+            return Err(failed(
+                file,
+                format!(
+                    "row group {rg}, column {:?}: its chunk (bytes {start}..+{len}) ends past the file's {} bytes",
+                    field.name(),
+                    file.size
+                ),
+            ));
+        }
         let bytes = match &file.local {
             Some(path) => {
                 let (pool, path) = (Arc::clone(&self.pool), path.clone());

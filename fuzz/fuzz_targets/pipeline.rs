@@ -1,0 +1,3 @@
+#![no_main]
+//! `flowret::fuzz::pipeline` under libFuzzer.
+libfuzzer_sys::fuzz_target!(|data: &[u8]| flowret::fuzz::pipeline(data));
