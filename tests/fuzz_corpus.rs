@@ -42,30 +42,9 @@ fn sql_seeds() -> Vec<Vec<u8>> {
     .collect()
 }
 
-/// Every regular file under `dir`, sorted (none when it does not exist).
-fn files_under(dir: &Path) -> Vec<PathBuf> {
-    let mut out = Vec::new();
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        let Ok(rd) = std::fs::read_dir(&d) else {
-            continue;
-        };
-        for e in rd.flatten() {
-            let p = e.path();
-            if p.is_dir() {
-                stack.push(p);
-            } else {
-                out.push(p);
-            }
-        }
-    }
-    out.sort();
-    out
-}
-
 /// The TFRecord shards of a TFDS version folder.
 fn shards_in(dir: &Path) -> Vec<PathBuf> {
-    files_under(dir)
+    flowret::store::local_files(dir)
         .into_iter()
         .filter(|p| p.to_string_lossy().contains(".tfrecord"))
         .collect()
@@ -130,7 +109,7 @@ fn seeds(work: &Path) -> BTreeMap<&'static str, Vec<(String, Vec<u8>)>> {
     }
 
     // HDF5 files h5py wrote: LIBERO and robomimic layouts, and the broken ones.
-    for f in files_under(&data_fixture("hdf5")) {
+    for f in flowret::store::local_files(&data_fixture("hdf5")) {
         if f.extension().is_some_and(|x| x == "hdf5") {
             let name = f.file_name().unwrap().to_string_lossy().to_string();
             add("hdf5", name, std::fs::read(&f).unwrap());
@@ -164,7 +143,7 @@ fn seeds(work: &Path) -> BTreeMap<&'static str, Vec<(String, Vec<u8>)>> {
     }
 
     // The shipped pipeline files.
-    for f in files_under(&Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines")) {
+    for f in flowret::store::local_files(&Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines")) {
         if f.extension().is_some_and(|x| x == "toml") {
             let name = f.file_name().unwrap().to_string_lossy().to_string();
             add("pipeline", name, std::fs::read(&f).unwrap());
@@ -198,7 +177,7 @@ fn every_target_runs_its_seeds_saved_corpus_and_regressions() {
         }
         let mut saved = 0;
         for sub in ["corpus", "regressions"] {
-            for f in files_under(&fuzz_dir.join(sub).join(target.name)) {
+            for f in flowret::store::local_files(&fuzz_dir.join(sub).join(target.name)) {
                 let bytes = std::fs::read(&f).unwrap();
                 eprintln!("{}: {}", target.name, f.display());
                 (target.run)(&bytes);
