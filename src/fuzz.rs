@@ -154,7 +154,7 @@ pub fn hdf5(data: &[u8]) {
 /// ([`crate::store::fixed_list`]), each chunk's range checked against the file first as the
 /// vector scan checks it.
 pub fn parquet_vectors(data: &[u8]) {
-    use arrow::datatypes::DataType;
+    use crate::store::fixed_list;
     let bytes = Bytes::copy_from_slice(data);
     let Ok(footer) = parquet::file::metadata::ParquetMetaDataReader::new().parse_and_finish(&bytes)
     else {
@@ -168,37 +168,27 @@ pub fn parquet_vectors(data: &[u8]) {
     };
     let descr = file.schema_descr();
     for (fi, field) in schema.fields().iter().enumerate() {
-        let DataType::FixedSizeList(item, width) = field.data_type() else {
-            continue;
-        };
-        if item.data_type() != &DataType::Float32 || *width <= 0 {
-            continue;
-        }
-        let leaves: Vec<usize> = (0..descr.num_columns())
-            .filter(|&l| descr.get_column_root_idx(l) == fi)
-            .collect();
-        let [leaf] = leaves[..] else {
+        let Some((leaf, width)) = fixed_list::vector_leaf(field, descr, fi) else {
             continue;
         };
         let column = descr.column(leaf);
         for rg in footer.row_groups() {
             let chunk = rg.column(leaf);
-            if !crate::store::fixed_list::may_decode(&column, chunk) {
+            if !fixed_list::may_decode(&column, chunk) {
                 continue;
             }
-            let (start, len) = chunk.byte_range();
-            let Some(end) = start.checked_add(len).filter(|&e| e <= bytes.len() as u64) else {
+            let Some(range) = fixed_list::chunk_range(chunk, bytes.len() as u64) else {
                 continue;
             };
             let Ok(rows) = usize::try_from(rg.num_rows()) else {
                 continue;
             };
-            let _ = crate::store::fixed_list::decode(
+            let _ = fixed_list::decode(
                 &column,
                 chunk,
-                bytes.slice(start as usize..end as usize),
+                bytes.slice(range.start as usize..range.end as usize),
                 rows,
-                *width as usize,
+                width,
                 None,
             );
         }

@@ -114,10 +114,9 @@ impl RldsDataset {
         features_text: &[u8],
         mapping: Option<&str>,
     ) -> Result<Self, DatasetError> {
-        let text = features_text;
         let features_path = dir.join("features.json");
-        let spec = FeaturesSpec::from_json(text, &features_path)?;
-        let features_sha256 = hex::encode(Sha256::digest(text));
+        let spec = FeaturesSpec::from_json(features_text, &features_path)?;
+        let features_sha256 = hex::encode(Sha256::digest(features_text));
         let name = mapping.unwrap_or_else(|| Mapping::detect(&info.name));
         let mapping = Mapping::build(name, &spec).map_err(|source| DatasetError::Mapping {
             dir: dir.to_path_buf(),

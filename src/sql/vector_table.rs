@@ -729,17 +729,8 @@ impl Scan {
         fi: usize,
     ) -> DfResult<Option<ArrayRef>> {
         let field = file.schema.field(fi);
-        let DataType::FixedSizeList(item, width) = field.data_type() else {
-            return Ok(None);
-        };
-        if item.data_type() != &DataType::Float32 || *width <= 0 {
-            return Ok(None);
-        }
         let descr = footer.file_metadata().schema_descr();
-        let leaves: Vec<usize> = (0..descr.num_columns())
-            .filter(|&l| descr.get_column_root_idx(l) == fi)
-            .collect();
-        let [leaf] = leaves[..] else {
+        let Some((leaf, width)) = fixed_list::vector_leaf(field, descr, fi) else {
             return Ok(None);
         };
         let meta = footer.row_group(rg);
@@ -748,9 +739,9 @@ impl Scan {
         if !fixed_list::may_decode(&column, chunk) {
             return Ok(None);
         }
-        let (start, len) = chunk.byte_range();
         // The footer's claim, checked before a buffer is sized by it.
-        if start.checked_add(len).is_none_or(|end| end > file.size) {
+        let Some(range) = fixed_list::chunk_range(chunk, file.size) else {
+            let (start, len) = chunk.byte_range();
             return Err(failed(
                 file,
                 format!(
@@ -759,7 +750,8 @@ impl Scan {
                     file.size
                 ),
             ));
-        }
+        };
+        let (start, len) = (range.start, range.end - range.start);
         let bytes = match &file.local {
             Some(path) => {
                 let (pool, path) = (Arc::clone(&self.pool), path.clone());
@@ -776,26 +768,23 @@ impl Scan {
                 .map_err(|e| failed(file, e))?,
         };
         let rows = meta.num_rows() as usize;
-        let Some(values) = fixed_list::decode(
-            &column,
-            chunk,
-            bytes,
-            rows,
-            *width as usize,
-            Some(&self.pool),
-        )
-        .map_err(|e| {
-            failed(
-                file,
-                format!("column {:?}, row group {rg}: {e}", field.name()),
-            )
-        })?
+        let Some(values) = fixed_list::decode(&column, chunk, bytes, rows, width, Some(&self.pool))
+            .map_err(|e| {
+                failed(
+                    file,
+                    format!("column {:?}, row group {rg}: {e}", field.name()),
+                )
+            })?
         else {
+            return Ok(None);
+        };
+        // The list type the leaf was found in (its item field's name and nullability kept).
+        let DataType::FixedSizeList(item, list_width) = field.data_type() else {
             return Ok(None);
         };
         let array = FixedSizeListArray::try_new(
             item.clone(),
-            *width,
+            *list_width,
             Arc::new(Float32Array::new(values, None)),
             None,
         )?;

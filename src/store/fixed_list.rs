@@ -20,6 +20,7 @@
 use std::sync::Arc;
 
 use arrow::buffer::{Buffer, ScalarBuffer};
+use arrow::datatypes::{DataType, Field};
 use bytes::Bytes;
 use parquet::basic::{Encoding, Type as PhysicalType};
 use parquet::column::page::{Page, PageReader};
@@ -27,7 +28,7 @@ use parquet::errors::ParquetError;
 use parquet::file::metadata::ColumnChunkMetaData;
 use parquet::file::reader::{ChunkReader, Length};
 use parquet::file::serialized_reader::SerializedPageReader;
-use parquet::schema::types::ColumnDescriptor;
+use parquet::schema::types::{ColumnDescriptor, SchemaDescriptor};
 
 use super::chunk_pool::ChunkPool;
 
@@ -97,6 +98,36 @@ impl ChunkReader for FetchedRanges {
     fn get_bytes(&self, start: u64, length: usize) -> parquet::errors::Result<Bytes> {
         self.slice(start, length)
     }
+}
+
+/// The one Parquet leaf of column `field` (the `index`-th of the file's Arrow schema, whose
+/// Parquet schema is `descr`) and its width, when the column is a `FixedSizeList<Float32, W>`
+/// with `W > 0`: the shape this module decodes. `None` for any other column.
+pub fn vector_leaf(
+    field: &Field,
+    descr: &SchemaDescriptor,
+    index: usize,
+) -> Option<(usize, usize)> {
+    let DataType::FixedSizeList(item, width) = field.data_type() else {
+        return None;
+    };
+    let width = usize::try_from(*width).ok().filter(|&w| w > 0)?;
+    if item.data_type() != &DataType::Float32 {
+        return None;
+    }
+    let mut leaves = (0..descr.num_columns()).filter(|&l| descr.get_column_root_idx(l) == index);
+    match (leaves.next(), leaves.next()) {
+        (Some(leaf), None) => Some((leaf, width)),
+        _ => None,
+    }
+}
+
+/// The byte range of a column chunk when it ends within a file of `file_len` bytes; `None`
+/// when the footer claims more. Checked before any buffer is sized by the footer's claim.
+pub fn chunk_range(meta: &ColumnChunkMetaData, file_len: u64) -> Option<std::ops::Range<u64>> {
+    let (start, len) = meta.byte_range();
+    let end = start.checked_add(len).filter(|&end| end <= file_len)?;
+    Some(start..end)
 }
 
 /// Whether a column chunk can take the fast path at all, from its metadata alone: f32 leaves
@@ -585,6 +616,35 @@ mod tests {
             all.extend_from_slice(&v);
         }
         Some((all, in_place))
+    }
+
+    #[test]
+    fn a_vector_column_s_leaf_is_found_and_its_chunk_checked_against_the_file() {
+        let (file, _) = write(10, 3, false, None, WriterProperties::default());
+        let meta = ParquetRecordBatchReaderBuilder::try_new(file.clone())
+            .unwrap()
+            .metadata()
+            .clone();
+        let descr = meta.file_metadata().schema_descr();
+        // As the vector scan reads it: with the Arrow schema the writer embedded.
+        let kv = meta.file_metadata().key_value_metadata();
+        let schema = parquet::arrow::parquet_to_arrow_schema(descr, kv).unwrap();
+        assert_eq!(vector_leaf(schema.field(0), descr, 0), Some((0, 3)));
+        let ints = Field::new("n", DataType::Int64, false);
+        assert_eq!(vector_leaf(&ints, descr, 0), None);
+        let f64s = Field::new(
+            "z",
+            DataType::FixedSizeList(Arc::new(Field::new_list_field(DataType::Float64, false)), 3),
+            false,
+        );
+        assert_eq!(vector_leaf(&f64s, descr, 0), None);
+        let chunk = meta.row_group(0).column(0);
+        let (start, len) = chunk.byte_range();
+        assert_eq!(
+            chunk_range(chunk, file.len() as u64),
+            Some(start..start + len)
+        );
+        assert_eq!(chunk_range(chunk, start + len - 1), None);
     }
 
     /// arrow-rs's own reading of the column, flattened.
