@@ -29,12 +29,26 @@ pub const JOBS: &str = "_jobs";
 pub const STAGING_PREFIX: &str = ".";
 /// Separates a staged file's final name from the writing process id.
 pub const STAGING_INFIX: &str = ".staging-";
+/// Separates a staged file's process id and counter from the writing host's name.
+pub const STAGING_HOST_SEPARATOR: char = '@';
 
-/// The writing process id of a staged file's name, `None` for other files.
-pub fn staging_pid(file_name: &str) -> Option<u32> {
+/// The name of a file staged for `final_name` by process `pid` of host `host`, the `n`-th this
+/// process staged: `.<final_name>.staging-<pid>-<n>@<host>`.
+pub fn staging_name(final_name: &str, pid: u32, n: u64, host: &str) -> String {
+    format!("{STAGING_PREFIX}{final_name}{STAGING_INFIX}{pid}-{n}{STAGING_HOST_SEPARATOR}{host}")
+}
+
+/// Who wrote a staged file, from its name: the process id and, when the name has one, the
+/// host (names written without a host are read as this host's). `None` for other files.
+pub fn staging_owner(file_name: &str) -> Option<(u32, Option<&str>)> {
     let rest = file_name.strip_prefix(STAGING_PREFIX)?;
     let (_, tail) = rest.rsplit_once(STAGING_INFIX)?;
-    tail.split('-').next()?.parse().ok()
+    let (process, host) = match tail.split_once(STAGING_HOST_SEPARATOR) {
+        Some((process, host)) => (process, Some(host)),
+        None => (tail, None),
+    };
+    let pid = process.split('-').next()?.parse().ok()?;
+    Some((pid, host))
 }
 
 /// True for the files of a table folder: Parquet, neither staged (`.`) nor private (`_`) —
@@ -135,8 +149,16 @@ mod tests {
 
     #[test]
     fn staging_names_round_trip() {
-        assert_eq!(staging_pid(".part-a.parquet.staging-4242-7"), Some(4242));
-        assert_eq!(staging_pid("part-a.parquet"), None);
+        let name = staging_name("part-a.parquet", 4242, 7, "node-3.cluster");
+        assert_eq!(name, ".part-a.parquet.staging-4242-7@node-3.cluster");
+        assert_eq!(staging_owner(&name), Some((4242, Some("node-3.cluster"))));
+        // A name staged without a host is this host's.
+        assert_eq!(
+            staging_owner(".part-a.parquet.staging-4242-7"),
+            Some((4242, None))
+        );
+        assert_eq!(staging_owner("part-a.parquet"), None);
+        assert_eq!(staging_owner(".part-a.parquet.staging-x-7@h"), None);
         assert!(valid_dataset_name("bridge_dataset-1.0"));
         assert!(
             !valid_dataset_name("a/b") && !valid_dataset_name("_x") && !valid_dataset_name("a=b")

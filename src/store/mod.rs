@@ -455,11 +455,7 @@ impl Root {
                     .file_name()
                     .and_then(|s| s.to_str())
                     .unwrap_or("out");
-                dir.join(format!(
-                    "{}{name}{}{pid}-{n}",
-                    layout::STAGING_PREFIX,
-                    layout::STAGING_INFIX
-                ))
+                dir.join(layout::staging_name(name, pid, n, temp::host_name()))
             }
             None => temp::temp_file_path("stage", n),
         };
@@ -472,7 +468,9 @@ impl Root {
     }
 
     /// Removes staged files left in `rel` by processes of this host that no longer run (a
-    /// killed worker's leftovers). Files of running processes are left alone.
+    /// killed worker's leftovers). Files of running processes are left alone, and so are
+    /// those of other hosts (workers sharing a root on a network file system), whose
+    /// processes this host cannot see.
     pub fn remove_dead_staging(&self, rel: &str) -> Result<usize, StoreError> {
         let Some(local) = &self.local else {
             return Ok(0);
@@ -482,8 +480,9 @@ impl Root {
             let Some(name) = p.file_name().and_then(|s| s.to_str()) else {
                 continue;
             };
-            if let Some(pid) = layout::staging_pid(name) {
-                if !temp::process_running(pid) && std::fs::remove_file(&p).is_ok() {
+            if let Some((pid, host)) = layout::staging_owner(name) {
+                let here = host.is_none_or(|h| h == temp::host_name());
+                if here && !temp::process_running(pid) && std::fs::remove_file(&p).is_ok() {
                     removed += 1;
                 }
             }
@@ -658,6 +657,29 @@ impl Drop for StagedFile {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn only_this_host_s_dead_staged_files_are_removed() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = Root::open(dir.path().to_str().unwrap()).unwrap();
+        let folder = dir.path().join("t");
+        std::fs::create_dir_all(&folder).unwrap();
+        // No process runs with the largest pid Linux can give (2^22).
+        let dead = 4_194_304;
+        let here = temp::host_name();
+        let names = [
+            layout::staging_name("a.parquet", dead, 0, here),
+            layout::staging_name("b.parquet", dead, 1, "another-host"),
+            layout::staging_name("c.parquet", std::process::id(), 2, here),
+            format!(".d.parquet{}{dead}-3", layout::STAGING_INFIX),
+        ];
+        for n in &names {
+            std::fs::write(folder.join(n), b"x").unwrap();
+        }
+        assert_eq!(root.remove_dead_staging("t").unwrap(), 2);
+        let left: Vec<bool> = names.iter().map(|n| folder.join(n).exists()).collect();
+        assert_eq!(left, [false, true, true, false]);
+    }
 
     #[test]
     fn paths_that_leave_the_root_are_refused_before_any_io() {

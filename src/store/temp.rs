@@ -56,6 +56,34 @@ pub fn process_running(pid: u32) -> bool {
     !matches!(state, Some('Z' | 'X'))
 }
 
+/// Longest host name kept (Linux's `HOST_NAME_MAX`).
+const MAX_HOST_NAME: usize = 64;
+
+/// This host's name (the kernel's, `/proc/sys/kernel/hostname`, beside the `/proc` the
+/// liveness check reads), restricted to the characters a file name may hold anywhere
+/// (`[A-Za-z0-9._-]`, others read as `_`): what tells a staged file this host wrote from one
+/// another host wrote in a folder both see. `localhost` when it cannot be read.
+pub fn host_name() -> &'static str {
+    static NAME: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    NAME.get_or_init(|| {
+        let raw = std::fs::read_to_string("/proc/sys/kernel/hostname").unwrap_or_default();
+        let name: String = raw
+            .trim()
+            .chars()
+            .take(MAX_HOST_NAME)
+            .map(|c| match c {
+                'A'..='Z' | 'a'..='z' | '0'..='9' | '.' | '-' | '_' => c,
+                _ => '_',
+            })
+            .collect();
+        if name.is_empty() {
+            "localhost".to_string()
+        } else {
+            name
+        }
+    })
+}
+
 /// Removes the entries of `dir` named by [`temp_prefix`] whose process no longer runs; returns
 /// how many it removed. Entries it cannot remove are left (another user's, say).
 pub fn remove_dead_in(dir: &Path) -> usize {
@@ -111,6 +139,15 @@ pub fn temp_folder(kind: &str) -> std::io::Result<tempfile::TempDir> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_host_name_is_one_a_file_name_can_hold() {
+        let host = host_name();
+        assert!(!host.is_empty() && host.len() <= MAX_HOST_NAME);
+        assert!(host
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '-' | '_')));
+    }
 
     #[test]
     fn names_carry_their_pid_and_other_names_none() {
