@@ -58,15 +58,23 @@ pub enum UnitFailure {
     /// Another unit failed under `--on-error fail`; this one stopped without committing.
     #[error("aborted")]
     Aborted,
-    /// The unit failed; nothing of it was committed.
+    /// The unit failed with this error (the stage's own, with its context: file, record,
+    /// offset); nothing of it was committed. The ledger and the summary keep its message.
     #[error("{0}")]
-    Failed(String),
+    Failed(Box<dyn std::error::Error + Send + Sync>),
+}
+
+impl UnitFailure {
+    /// The unit failed with `error` (a typed error, or a message).
+    pub fn failed(error: impl Into<Box<dyn std::error::Error + Send + Sync>>) -> Self {
+        UnitFailure::Failed(error.into())
+    }
 }
 
 /// A unit's error message: the unit failed (lets units use `?` on `String` errors).
 impl From<String> for UnitFailure {
     fn from(message: String) -> Self {
-        UnitFailure::Failed(message)
+        UnitFailure::failed(message)
     }
 }
 
@@ -89,16 +97,34 @@ impl UnitContext<'_> {
     }
 }
 
+/// One unit of a stage's job: what the ledger knows of it, and what the stage runs it on.
+#[derive(Debug, Clone)]
+pub struct Unit<W> {
+    /// Its id, inputs and configuration, as the ledger records them.
+    pub spec: UnitSpec,
+    /// What the stage runs the unit on (a shard, a file, borrowed from the stage; `()` for a
+    /// stage of one unit).
+    pub work: W,
+}
+
 /// A stage: lists its units and runs one.
 pub trait Stage: Sync {
+    /// What a unit runs on, borrowed from the stage.
+    type Work<'a>: Sync
+    where
+        Self: 'a;
     /// Stage name, the ledger folder (`ingest`, `flow`, ...).
     fn name(&self) -> &str;
     /// Scope of this run's plan (e.g. the dataset), so plans of different scopes coexist.
     fn scope(&self) -> String;
     /// Every unit of the job, sorted by id.
-    fn units(&self) -> Result<Vec<UnitSpec>, JobError>;
-    /// Runs one unit: commits its outputs, then returns what it wrote.
-    fn run_unit(&self, unit: &UnitSpec, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure>;
+    fn units(&self) -> Result<Vec<Unit<Self::Work<'_>>>, JobError>;
+    /// Runs one unit on its work: commits its outputs, then returns what it wrote.
+    fn run_unit(
+        &self,
+        work: &Self::Work<'_>,
+        ctx: &UnitContext,
+    ) -> Result<UnitOutcome, UnitFailure>;
 }
 
 /// How to run a job.
@@ -196,7 +222,7 @@ impl LedgerRecord {
             Err(UnitFailure::Failed(msg)) => (
                 UnitStatus::Failed,
                 UnitOutcome::default(),
-                Some(msg.clone()),
+                Some(msg.to_string()),
             ),
             Err(UnitFailure::Aborted) => return None,
         };
@@ -253,7 +279,7 @@ fn write_marker(root: &Root, rel: &str, marker: &WorkerMarker) -> Result<(), Sto
 }
 
 /// Runs `stage` to completion for this worker's shard.
-pub fn run(root: &Root, stage: &dyn Stage, opts: &RunOptions) -> Result<RunSummary, JobError> {
+pub fn run<S: Stage>(root: &Root, stage: &S, opts: &RunOptions) -> Result<RunSummary, JobError> {
     let started = Instant::now();
     let name = stage.name().to_string();
     let units = stage.units()?;
@@ -261,7 +287,7 @@ pub fn run(root: &Root, stage: &dyn Stage, opts: &RunOptions) -> Result<RunSumma
     let plan = ledger::Plan {
         stage: name.clone(),
         scope: stage.scope(),
-        units: units.iter().map(|u| u.id.clone()).collect(),
+        units: units.iter().map(|u| u.spec.id.clone()).collect(),
     };
     root.write(
         &layout::ledger_plan(&name, &plan.scope),
@@ -275,16 +301,16 @@ pub fn run(root: &Root, stage: &dyn Stage, opts: &RunOptions) -> Result<RunSumma
     let present = output_sizes(root, &existing)?;
     let by_unit: HashMap<&str, &LedgerRecord> =
         existing.iter().map(|r| (r.unit.as_str(), r)).collect();
-    let owned: Vec<&UnitSpec> = units
+    let owned: Vec<&Unit<S::Work<'_>>> = units
         .iter()
         .enumerate()
         .filter(|(i, _)| opts.shard.owns(*i))
         .map(|(_, u)| u)
         .collect();
-    let pending: Vec<&UnitSpec> = owned
+    let pending: Vec<&Unit<S::Work<'_>>> = owned
         .iter()
         .copied()
-        .filter(|u| !is_done(by_unit.get(u.id.as_str()).copied(), u, &present))
+        .filter(|u| !is_done(by_unit.get(u.spec.id.as_str()).copied(), &u.spec, &present))
         .collect();
 
     let marker_rel = layout::ledger_worker(&name, &plan.scope, opts.shard.index, opts.shard.count);
@@ -324,10 +350,10 @@ pub fn run(root: &Root, stage: &dyn Stage, opts: &RunOptions) -> Result<RunSumma
             // Another worker on the same shard (a restarted pod beside its predecessor) may
             // have finished the unit since this run read the ledger: one small read per unit
             // saves redoing it.
-            if let Ok(Some(rec)) = ledger::read_record(root, &name, &unit.id) {
-                let planned = by_unit.get(unit.id.as_str());
+            if let Ok(Some(rec)) = ledger::read_record(root, &name, &unit.spec.id) {
+                let planned = by_unit.get(unit.spec.id.as_str());
                 let newer = planned.is_none_or(|p| p.finished_unix_ms != rec.finished_unix_ms);
-                if newer && rec.is_done_for(unit) {
+                if newer && rec.is_done_for(&unit.spec) {
                     done_elsewhere.fetch_add(1, Ordering::Relaxed);
                     bar.unit_done();
                     return;
@@ -338,13 +364,13 @@ pub fn run(root: &Root, stage: &dyn Stage, opts: &RunOptions) -> Result<RunSumma
                 abort: &abort,
                 progress: &bar,
             };
-            let outcome = stage.run_unit(unit, &ctx);
+            let outcome = stage.run_unit(&unit.work, &ctx);
             if let Err(UnitFailure::Failed(_)) = &outcome {
                 if opts.on_error == OnError::Fail {
                     abort.store(true, Ordering::Relaxed);
                 }
             }
-            let record = LedgerRecord::for_outcome(&name, unit, &outcome);
+            let record = LedgerRecord::for_outcome(&name, &unit.spec, &outcome);
             if let Some(rec) = record {
                 match ledger::commit_record(root, &rec) {
                     Ok(ledger::Committed::KeptOther) => {
@@ -358,7 +384,7 @@ pub fn run(root: &Root, stage: &dyn Stage, opts: &RunOptions) -> Result<RunSumma
             results
                 .lock()
                 .expect("no poisoned lock")
-                .push((unit.id.clone(), outcome));
+                .push((unit.spec.id.clone(), outcome));
         });
     });
     bar.finish();
@@ -403,7 +429,7 @@ pub fn run(root: &Root, stage: &dyn Stage, opts: &RunOptions) -> Result<RunSumma
                 summary.units_run += 1;
                 summary.units_failed += 1;
                 summary.ran.push(id.clone());
-                summary.first_failure.get_or_insert_with(|| m.clone());
+                summary.first_failure.get_or_insert_with(|| m.to_string());
             }
             Err(UnitFailure::Aborted) => {}
         }

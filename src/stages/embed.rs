@@ -13,7 +13,8 @@ use sha2::{Digest, Sha256};
 
 use crate::input::{flow_files, frame_files, InputFile, InputSource, VaeDataError};
 use crate::job::{
-    InputFingerprint, JobError, OutputFile, Stage, UnitContext, UnitFailure, UnitOutcome, UnitSpec,
+    InputFingerprint, JobError, OutputFile, Stage, Unit, UnitContext, UnitFailure, UnitOutcome,
+    UnitSpec,
 };
 use crate::model::store::{self as models, ModelStoreError};
 use crate::model::vae::{InputKind, Vae, VaeInput};
@@ -123,7 +124,7 @@ impl EmbedStage {
     fn embed_file(&self, f: &InputFile, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
         let cfg = &self.vae.config;
         if cfg.input.is_flow() && (f.height, f.width) != (cfg.flow_height, cfg.flow_width) {
-            return Err(UnitFailure::Failed(format!(
+            return Err(UnitFailure::failed(format!(
                 "{}: flows are {}x{}, model {} reads {}x{} fields",
                 f.display, f.width, f.height, self.model_id, cfg.flow_width, cfg.flow_height
             )));
@@ -131,7 +132,7 @@ impl EmbedStage {
         let out_schema = self.schema();
         let rel = layout::embedding_part(&self.model_id, &f.dataset, &f.unit);
         let mut writer =
-            TableWriter::create(&self.root, &rel, &out_schema).map_err(|e| e.to_string())?;
+            TableWriter::create(&self.root, &rel, &out_schema).map_err(UnitFailure::failed)?;
         let source = InputSource::of(cfg);
         // Columns copied from the input: all of them for flows; frames have no flow, so a
         // frames row's camera is the one the model read there and its flow columns are NULL.
@@ -150,24 +151,26 @@ impl EmbedStage {
             arrow::datatypes::DataType::Float32,
             true,
         ));
-        let mut reader = f.read(&self.root, None, &read).map_err(|e| e.to_string())?;
+        let mut reader = f
+            .read(&self.root, None, &read)
+            .map_err(UnitFailure::failed)?;
         // Batches of the reader are READ_BATCH_ROWS long; encode them as they come.
         for batch in &mut reader {
             if ctx.aborted() {
                 return Err(UnitFailure::Aborted);
             }
-            let batch = batch.map_err(|e| e.to_string())?;
+            let batch = batch.map_err(UnitFailure::failed)?;
             let n = batch.num_rows();
             for start in (0..n).step_by(EMBED_BATCH) {
                 let part = batch.slice(start, EMBED_BATCH.min(n - start));
                 let m = part.num_rows();
-                let x = source.inputs(&part, f).map_err(|e| e.to_string())?;
-                let xt = cfg.input_tensor(x).map_err(|e| e.to_string())?;
-                let (mu, _) = self.vae.encode(&xt).map_err(|e| e.to_string())?;
+                let x = source.inputs(&part, f).map_err(UnitFailure::failed)?;
+                let xt = cfg.input_tensor(x).map_err(UnitFailure::failed)?;
+                let (mu, _) = self.vae.encode(&xt).map_err(UnitFailure::failed)?;
                 let z: Vec<f32> = mu
                     .flatten_all()
                     .and_then(|t| t.to_vec1::<f32>())
-                    .map_err(|e| e.to_string())?;
+                    .map_err(UnitFailure::failed)?;
                 let z = FixedSizeListArray::try_new(
                     item.clone(),
                     d as i32,
@@ -193,12 +196,12 @@ impl EmbedStage {
                 cols.push(Arc::new(z));
                 let out = RecordBatch::try_new(out_schema.clone(), cols)
                     .map_err(|e| format!("{}: {e}", f.display))?;
-                writer.write_row_group(&out).map_err(|e| e.to_string())?;
+                writer.write_row_group(&out).map_err(UnitFailure::failed)?;
                 ctx.add_rows(m as u64);
             }
         }
         let path = writer.rel().to_string();
-        let (rows, bytes) = writer.commit().map_err(|e| e.to_string())?;
+        let (rows, bytes) = writer.commit().map_err(UnitFailure::failed)?;
         Ok(UnitOutcome {
             outputs: vec![OutputFile { path, rows, bytes }],
             rows,
@@ -208,6 +211,8 @@ impl EmbedStage {
 }
 
 impl Stage for EmbedStage {
+    type Work<'a> = &'a InputFile;
+
     fn name(&self) -> &str {
         STAGE
     }
@@ -218,40 +223,36 @@ impl Stage for EmbedStage {
         format!("{}/{}", self.model_id, d.join(","))
     }
 
-    fn units(&self) -> Result<Vec<UnitSpec>, JobError> {
+    fn units(&self) -> Result<Vec<Unit<&InputFile>>, JobError> {
         let config_hash = hex::encode(Sha256::digest(
             format!("{EMBED_OUTPUT_VERSION}\u{1f}{}", self.model_id).as_bytes(),
         ));
         Ok(self
             .files
             .iter()
-            .map(|f| UnitSpec {
-                id: self.unit_id(f),
-                inputs: vec![
-                    InputFingerprint {
-                        path: f.info.rel.clone(),
-                        size: f.info.size,
-                        version: f.info.version.clone(),
-                    },
-                    InputFingerprint {
-                        path: self.weights.rel.clone(),
-                        size: self.weights.size,
-                        version: self.weights.version.clone(),
-                    },
-                ],
-                config_hash: config_hash.clone(),
+            .map(|f| Unit {
+                work: f,
+                spec: UnitSpec {
+                    id: self.unit_id(f),
+                    inputs: vec![
+                        InputFingerprint {
+                            path: f.info.rel.clone(),
+                            size: f.info.size,
+                            version: f.info.version.clone(),
+                        },
+                        InputFingerprint {
+                            path: self.weights.rel.clone(),
+                            size: self.weights.size,
+                            version: self.weights.version.clone(),
+                        },
+                    ],
+                    config_hash: config_hash.clone(),
+                },
             })
             .collect())
     }
 
-    fn run_unit(&self, unit: &UnitSpec, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
-        let f = self
-            .files
-            .iter()
-            .find(|f| self.unit_id(f) == unit.id)
-            .ok_or_else(|| {
-                UnitFailure::Failed(format!("internal: unit {} not in plan", unit.id))
-            })?;
+    fn run_unit(&self, f: &&InputFile, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
         self.embed_file(f, ctx)
     }
 }

@@ -23,8 +23,8 @@ use sha2::{Digest, Sha256};
 use crate::flow::pool::pool_fields;
 use crate::flow::{FlowEstimator, FlowField, Gray};
 use crate::job::{
-    InputFingerprint, JobError, OnError, OutputFile, Quarantined, Stage, UnitContext, UnitFailure,
-    UnitOutcome, UnitSpec,
+    InputFingerprint, JobError, OnError, OutputFile, Quarantined, Stage, Unit, UnitContext,
+    UnitFailure, UnitOutcome, UnitSpec,
 };
 use crate::schema;
 use crate::store::parquet::{
@@ -114,7 +114,8 @@ pub fn default_store_pool(size: (u32, u32)) -> u32 {
         .unwrap_or(1)
 }
 
-struct FramesPart {
+/// One frames file of a dataset: a unit of the flow stage.
+pub struct FramesPart {
     dataset: String,
     /// The frames unit: the file name between `part-` and `.parquet`.
     unit: String,
@@ -244,7 +245,7 @@ impl<E: FlowEstimator> FlowStage<E> {
     }
 
     fn run_part(&self, p: &FramesPart, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
-        let fail = UnitFailure::Failed;
+        let fail = |e: String| UnitFailure::failed(e);
         let display = self.display(p);
         let builder = self.open_frames(p, &display).map_err(fail)?;
         let arrow_schema = builder.schema().clone();
@@ -630,6 +631,11 @@ impl RowsBuilder {
 }
 
 impl<E: FlowEstimator> Stage for FlowStage<E> {
+    type Work<'a>
+        = &'a FramesPart
+    where
+        E: 'a;
+
     fn name(&self) -> &str {
         STAGE
     }
@@ -640,31 +646,27 @@ impl<E: FlowEstimator> Stage for FlowStage<E> {
         d.join(",")
     }
 
-    fn units(&self) -> Result<Vec<UnitSpec>, JobError> {
+    fn units(&self) -> Result<Vec<Unit<&FramesPart>>, JobError> {
         let config_hash = hex::encode(Sha256::digest(self.config().to_string().as_bytes()));
         Ok(self
             .parts
             .iter()
-            .map(|p| UnitSpec {
-                id: Self::unit_id(p),
-                inputs: vec![InputFingerprint {
-                    path: p.info.rel.clone(),
-                    size: p.info.size,
-                    version: p.info.version.clone(),
-                }],
-                config_hash: config_hash.clone(),
+            .map(|p| Unit {
+                work: p,
+                spec: UnitSpec {
+                    id: Self::unit_id(p),
+                    inputs: vec![InputFingerprint {
+                        path: p.info.rel.clone(),
+                        size: p.info.size,
+                        version: p.info.version.clone(),
+                    }],
+                    config_hash: config_hash.clone(),
+                },
             })
             .collect())
     }
 
-    fn run_unit(&self, unit: &UnitSpec, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
-        let p = self
-            .parts
-            .iter()
-            .find(|p| Self::unit_id(p) == unit.id)
-            .ok_or_else(|| {
-                UnitFailure::Failed(format!("internal: unit {} not in plan", unit.id))
-            })?;
+    fn run_unit(&self, p: &&FramesPart, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
         self.run_part(p, ctx)
     }
 }

@@ -24,7 +24,8 @@ pub use crate::records::retrieval::{
 };
 
 use crate::job::{
-    InputFingerprint, JobError, OutputFile, Stage, UnitContext, UnitFailure, UnitOutcome, UnitSpec,
+    InputFingerprint, JobError, OutputFile, Stage, Unit as JobUnit, UnitContext, UnitFailure,
+    UnitOutcome, UnitSpec,
 };
 use crate::model::store as models;
 use crate::schema;
@@ -912,6 +913,8 @@ pub fn manifest_schema() -> SchemaRef {
 }
 
 impl Stage for RetrieveStage {
+    type Work<'a> = ();
+
     fn name(&self) -> &str {
         STAGE
     }
@@ -920,22 +923,23 @@ impl Stage for RetrieveStage {
         self.run.clone()
     }
 
-    fn units(&self) -> Result<Vec<UnitSpec>, JobError> {
+    fn units(&self) -> Result<Vec<JobUnit<()>>, JobError> {
         let config_hash = hex::encode(Sha256::digest(
             format!("{RETRIEVE_OUTPUT_VERSION}\u{1f}{}", self.sql).as_bytes(),
         ));
-        Ok(vec![UnitSpec {
+        let spec = UnitSpec {
             id: self.run.clone(),
             inputs: self.inputs.clone(),
             config_hash,
-        }])
+        };
+        Ok(vec![JobUnit { spec, work: () }])
     }
 
-    fn run_unit(&self, _unit: &UnitSpec, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
+    fn run_unit(&self, _work: &(), ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
         let t = Instant::now();
         // The query's batches are built and dropped on different threads.
         crate::store::resident::return_large_frees();
-        let (session, _warnings) = sql::open_session(&self.root).map_err(|e| e.to_string())?;
+        let (session, _warnings) = sql::open_session(&self.root).map_err(UnitFailure::failed)?;
         let rel = manifest_path(&self.run);
         let schema = manifest_schema();
         let props = crate::store::parquet::writer_properties_without_dictionary(
@@ -948,7 +952,7 @@ impl Stage for RetrieveStage {
         // The manifest's row groups are encoded as the query's rows come (its staged file is
         // dropped, and nothing written, if the query or a row fails).
         let mut writer = TableWriter::create_with(&self.root, &rel, &schema, props)
-            .map_err(|e| e.to_string())?;
+            .map_err(UnitFailure::failed)?;
         // The summary's counts are taken as the rows pass: the manifest is not held.
         let mut tally = ManifestTally::default();
         let mut group = writer.row_groups_of(MANIFEST_ROW_GROUP_PIECES);
@@ -972,23 +976,23 @@ impl Stage for RetrieveStage {
             )
             .into());
         }
-        group.finish().map_err(|e| e.to_string())?;
+        group.finish().map_err(UnitFailure::failed)?;
         let query_seconds = t.elapsed().as_secs_f64();
         if ctx.aborted() {
             return Err(UnitFailure::Aborted);
         }
         let t = Instant::now();
-        let (rows, bytes) = writer.commit().map_err(|e| e.to_string())?;
+        let (rows, bytes) = writer.commit().map_err(UnitFailure::failed)?;
         let mut summary = self.summarize(tally, reported);
         summary.query_seconds = query_seconds;
         summary.statement_seconds = statement_seconds;
         summary.write_seconds = t.elapsed().as_secs_f64();
-        let json = serde_json::to_vec_pretty(&summary).map_err(|e| e.to_string())?;
+        let json = serde_json::to_vec_pretty(&summary).map_err(UnitFailure::failed)?;
         let summary_rel = summary_path(&self.run);
         let summary_bytes = json.len() as u64;
         self.root
             .write(&summary_rel, json.into())
-            .map_err(|e| e.to_string())?;
+            .map_err(UnitFailure::failed)?;
         ctx.add_rows(rows);
         Ok(UnitOutcome {
             outputs: vec![

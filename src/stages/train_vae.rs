@@ -21,7 +21,8 @@ use crate::input::{
     flow_files, frame_files, InputFile, InputSource, StreamConfig, TrainData, VaeDataError,
 };
 use crate::job::{
-    InputFingerprint, JobError, OutputFile, Stage, UnitContext, UnitFailure, UnitOutcome, UnitSpec,
+    InputFingerprint, JobError, OutputFile, Stage, Unit, UnitContext, UnitFailure, UnitOutcome,
+    UnitSpec,
 };
 use crate::model::adam::{Adam, AdamConfig};
 use crate::model::store::{self as models, MODELS};
@@ -393,7 +394,7 @@ impl TrainVaeStage {
                 kl: scalar(&parts.kl)?,
             };
             if !row.loss.is_finite() {
-                return Err(UnitFailure::Failed(format!(
+                return Err(UnitFailure::failed(format!(
                     "training diverged at step {step}: loss {} (lower --lr or set --input-scale)",
                     row.loss
                 )));
@@ -733,6 +734,8 @@ fn write_loss_log(
 }
 
 impl Stage for TrainVaeStage {
+    type Work<'a> = ();
+
     fn name(&self) -> &str {
         STAGE
     }
@@ -741,8 +744,8 @@ impl Stage for TrainVaeStage {
         self.run_id.clone()
     }
 
-    fn units(&self) -> Result<Vec<UnitSpec>, JobError> {
-        Ok(vec![UnitSpec {
+    fn units(&self) -> Result<Vec<Unit<()>>, JobError> {
+        let spec = UnitSpec {
             id: self.run_id.clone(),
             inputs: self
                 .files
@@ -754,10 +757,11 @@ impl Stage for TrainVaeStage {
                 })
                 .collect(),
             config_hash: self.run_id.clone(),
-        }])
+        };
+        Ok(vec![Unit { spec, work: () }])
     }
 
-    fn run_unit(&self, _unit: &UnitSpec, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
+    fn run_unit(&self, _work: &(), ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
         self.train(ctx)
     }
 }

@@ -8,7 +8,7 @@ use sha2::{Digest, Sha256};
 
 use super::{commit_tables, fingerprint, IngestError, INGEST_OUTPUT_VERSION, STAGE};
 use crate::job::{
-    JobError, OnError, Quarantined, Stage, UnitContext, UnitFailure, UnitOutcome, UnitSpec,
+    JobError, OnError, Quarantined, Stage, Unit, UnitContext, UnitFailure, UnitOutcome, UnitSpec,
 };
 use crate::sources::hdf5::{self, Hdf5Layout, Hdf5Mapping, Hdf5Source};
 use crate::store::parquet::{TableWriter, ROW_GROUP_TARGET_BYTES};
@@ -98,7 +98,7 @@ impl Hdf5Ingest {
     }
 
     fn ingest_file(&self, path: &Path, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
-        let fail = |e: String| UnitFailure::Failed(e);
+        let fail = |e: String| UnitFailure::failed(e);
         let src = Hdf5Source::open(path).map_err(|e| fail(e.to_string()))?;
         let language = hdf5::language_of(&src, self.mapping.layout);
         let name = file_name(path);
@@ -121,14 +121,12 @@ impl Hdf5Ingest {
             }
             let (f, e): (Vec<RecordBatch>, Vec<RecordBatch>) =
                 std::mem::take(pending).into_iter().unzip();
-            let f = arrow::compute::concat_batches(&f[0].schema(), &f)
-                .map_err(|e| UnitFailure::Failed(e.to_string()))?;
-            let e = arrow::compute::concat_batches(&e[0].schema(), &e)
-                .map_err(|e| UnitFailure::Failed(e.to_string()))?;
-            fw.write_row_group(&f)
-                .map_err(|e| UnitFailure::Failed(e.to_string()))?;
-            ew.write_row_group(&e)
-                .map_err(|e| UnitFailure::Failed(e.to_string()))?;
+            let f =
+                arrow::compute::concat_batches(&f[0].schema(), &f).map_err(UnitFailure::failed)?;
+            let e =
+                arrow::compute::concat_batches(&e[0].schema(), &e).map_err(UnitFailure::failed)?;
+            fw.write_row_group(&f).map_err(UnitFailure::failed)?;
+            ew.write_row_group(&e).map_err(UnitFailure::failed)?;
             Ok(())
         };
         for (index, demo_name) in &src.demos {
@@ -196,6 +194,8 @@ impl Hdf5Ingest {
 }
 
 impl Stage for Hdf5Ingest {
+    type Work<'a> = &'a PathBuf;
+
     fn name(&self) -> &str {
         STAGE
     }
@@ -204,7 +204,7 @@ impl Stage for Hdf5Ingest {
         self.dataset.clone()
     }
 
-    fn units(&self) -> Result<Vec<UnitSpec>, JobError> {
+    fn units(&self) -> Result<Vec<Unit<&PathBuf>>, JobError> {
         let config = serde_json::json!({
             "ingest_output_version": INGEST_OUTPUT_VERSION,
             "schema_version": crate::schema::SCHEMA_VERSION,
@@ -215,24 +215,20 @@ impl Stage for Hdf5Ingest {
         let mut units = Vec::new();
         for f in &self.files {
             let fp = fingerprint(f).map_err(|e| JobError::Plan(e.to_string()))?;
-            units.push(UnitSpec {
-                id: self.unit_id(f),
-                inputs: vec![fp],
-                config_hash: config_hash.clone(),
+            units.push(Unit {
+                work: f,
+                spec: UnitSpec {
+                    id: self.unit_id(f),
+                    inputs: vec![fp],
+                    config_hash: config_hash.clone(),
+                },
             });
         }
-        units.sort_by(|a, b| a.id.cmp(&b.id));
+        units.sort_by(|a, b| a.spec.id.cmp(&b.spec.id));
         Ok(units)
     }
 
-    fn run_unit(&self, unit: &UnitSpec, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
-        let f = self
-            .files
-            .iter()
-            .find(|f| self.unit_id(f) == unit.id)
-            .ok_or_else(|| {
-                UnitFailure::Failed(format!("internal: unit {} not in plan", unit.id))
-            })?;
+    fn run_unit(&self, f: &&PathBuf, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
         self.ingest_file(f, ctx)
     }
 }

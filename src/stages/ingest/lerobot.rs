@@ -8,7 +8,7 @@ use arrow::record_batch::RecordBatch;
 use sha2::{Digest, Sha256};
 
 use super::{commit_tables, fingerprint, IngestError, INGEST_OUTPUT_VERSION, STAGE};
-use crate::job::{JobError, Stage, UnitContext, UnitFailure, UnitOutcome, UnitSpec};
+use crate::job::{JobError, Stage, Unit, UnitContext, UnitFailure, UnitOutcome, UnitSpec};
 use crate::sources::lerobot::{LeRobotDataset, MAPPING};
 use crate::store::parquet::{TableWriter, ROW_GROUP_TARGET_BYTES};
 use crate::store::{layout, Root};
@@ -52,7 +52,7 @@ impl LeRobotIngest {
     }
 
     fn ingest_file(&self, rel: &str, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
-        let fail = |e: String| UnitFailure::Failed(e);
+        let fail = |e: String| UnitFailure::failed(e);
         let episodes = self
             .source
             .read_data_file(rel)
@@ -113,12 +113,13 @@ fn write_group(w: &mut TableWriter, pending: &mut Vec<RecordBatch>) -> Result<()
     }
     let batches = std::mem::take(pending);
     let b = arrow::compute::concat_batches(&batches[0].schema(), &batches)
-        .map_err(|e| UnitFailure::Failed(e.to_string()))?;
-    w.write_row_group(&b)
-        .map_err(|e| UnitFailure::Failed(e.to_string()))
+        .map_err(UnitFailure::failed)?;
+    w.write_row_group(&b).map_err(UnitFailure::failed)
 }
 
 impl Stage for LeRobotIngest {
+    type Work<'a> = &'a String;
+
     fn name(&self) -> &str {
         STAGE
     }
@@ -127,7 +128,7 @@ impl Stage for LeRobotIngest {
         self.dataset.clone()
     }
 
-    fn units(&self) -> Result<Vec<UnitSpec>, JobError> {
+    fn units(&self) -> Result<Vec<Unit<&String>>, JobError> {
         let config = serde_json::json!({
             "ingest_output_version": INGEST_OUTPUT_VERSION,
             "schema_version": crate::schema::SCHEMA_VERSION,
@@ -149,25 +150,20 @@ impl Stage for LeRobotIngest {
             let mut inputs = vec![fingerprint(&self.source.dir.join(rel))
                 .map_err(|e| JobError::Plan(e.to_string()))?];
             inputs.extend(meta.iter().cloned());
-            units.push(UnitSpec {
-                id: self.unit_id(rel),
-                inputs,
-                config_hash: config_hash.clone(),
+            units.push(Unit {
+                work: rel,
+                spec: UnitSpec {
+                    id: self.unit_id(rel),
+                    inputs,
+                    config_hash: config_hash.clone(),
+                },
             });
         }
-        units.sort_by(|a, b| a.id.cmp(&b.id));
+        units.sort_by(|a, b| a.spec.id.cmp(&b.spec.id));
         Ok(units)
     }
 
-    fn run_unit(&self, unit: &UnitSpec, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
-        let rel = self
-            .source
-            .data_files
-            .iter()
-            .find(|r| self.unit_id(r) == unit.id)
-            .ok_or_else(|| {
-                UnitFailure::Failed(format!("internal: unit {} not in plan", unit.id))
-            })?;
+    fn run_unit(&self, rel: &&String, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
         self.ingest_file(rel, ctx)
     }
 }

@@ -11,8 +11,8 @@ use serde::Serialize;
 use sha2::{Digest, Sha256};
 
 use crate::job::{
-    InputFingerprint, JobError, OnError, OutputFile, Quarantined, Stage, UnitContext, UnitFailure,
-    UnitOutcome, UnitSpec,
+    InputFingerprint, JobError, OnError, OutputFile, Quarantined, Stage, Unit, UnitContext,
+    UnitFailure, UnitOutcome, UnitSpec,
 };
 use crate::sources::example::decode_example;
 use crate::sources::rlds::{BatchBuilder, DatasetError, EpisodeOrigin, RldsDataset};
@@ -67,7 +67,8 @@ pub enum IngestError {
     },
 }
 
-struct SourceShard {
+/// One TFRecord shard of the source: a unit of the ingest stage.
+pub struct SourceShard {
     source: usize,
     shard: ShardFile,
     path: PathBuf,
@@ -181,7 +182,7 @@ impl RldsIngest {
     fn ingest_shard(&self, s: &SourceShard, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
         let src = &self.sources[s.source];
         let path_s = s.path.display().to_string();
-        let fail = |e: String| UnitFailure::Failed(e);
+        let fail = |e: String| UnitFailure::failed(e);
         let file = File::open(&s.path).map_err(|e| fail(format!("{path_s}: cannot open: {e}")))?;
         let len = file
             .metadata()
@@ -202,7 +203,7 @@ impl RldsIngest {
         let mut quarantined: Vec<Quarantined> = Vec::new();
         let mut quarantine = |q: Quarantined| -> Result<(), UnitFailure> {
             match ctx.on_error {
-                OnError::Fail => Err(UnitFailure::Failed(q.to_string())),
+                OnError::Fail => Err(UnitFailure::failed(q.to_string())),
                 OnError::Skip => {
                     quarantined.push(q);
                     Ok(())
@@ -306,7 +307,7 @@ pub(crate) fn commit_tables(
     let mut outputs = Vec::with_capacity(2);
     for w in [frames, episodes] {
         let path = w.rel().to_string();
-        let (rows, bytes) = w.commit().map_err(|e| UnitFailure::Failed(e.to_string()))?;
+        let (rows, bytes) = w.commit().map_err(UnitFailure::failed)?;
         outputs.push(OutputFile { path, rows, bytes });
     }
     Ok(UnitOutcome {
@@ -317,6 +318,8 @@ pub(crate) fn commit_tables(
 }
 
 impl Stage for RldsIngest {
+    type Work<'a> = &'a SourceShard;
+
     fn name(&self) -> &str {
         STAGE
     }
@@ -325,27 +328,23 @@ impl Stage for RldsIngest {
         self.dataset.clone()
     }
 
-    fn units(&self) -> Result<Vec<UnitSpec>, JobError> {
+    fn units(&self) -> Result<Vec<Unit<&SourceShard>>, JobError> {
         let mut units = Vec::new();
         for s in &self.shards {
             let fp = fingerprint(&s.path).map_err(|e| JobError::Plan(e.to_string()))?;
-            units.push(UnitSpec {
-                id: self.unit_id(&s.shard),
-                inputs: vec![fp],
-                config_hash: self.config_hash(s),
+            units.push(Unit {
+                work: s,
+                spec: UnitSpec {
+                    id: self.unit_id(&s.shard),
+                    inputs: vec![fp],
+                    config_hash: self.config_hash(s),
+                },
             });
         }
         Ok(units)
     }
 
-    fn run_unit(&self, unit: &UnitSpec, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
-        let s = self
-            .shards
-            .iter()
-            .find(|s| self.unit_id(&s.shard) == unit.id)
-            .ok_or_else(|| {
-                UnitFailure::Failed(format!("internal: unit {} not in plan", unit.id))
-            })?;
+    fn run_unit(&self, s: &&SourceShard, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
         self.ingest_shard(s, ctx)
     }
 }

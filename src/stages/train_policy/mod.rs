@@ -30,7 +30,8 @@ pub mod samples;
 
 use crate::input::{InputSource, StreamConfig, TrainData};
 use crate::job::{
-    InputFingerprint, JobError, OutputFile, Stage, UnitContext, UnitFailure, UnitOutcome, UnitSpec,
+    InputFingerprint, JobError, OutputFile, Stage, Unit, UnitContext, UnitFailure, UnitOutcome,
+    UnitSpec,
 };
 use crate::model::adam::{Adam, AdamConfig};
 use crate::model::diffusion::DEFAULT_DIFFUSION_STEPS;
@@ -552,7 +553,7 @@ impl TrainPolicyStage {
     }
 
     fn train(&self, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
-        let err = |e: &dyn std::fmt::Display| UnitFailure::Failed(e.to_string());
+        let err = |e: &dyn std::fmt::Display| UnitFailure::failed(e.to_string());
         let (bt, br) = self.opts.split_batch();
         let mut target = self.stream(&self.target, self.opts.seed, bt)?;
         let mut retrieved = if br > 0 {
@@ -633,7 +634,7 @@ impl TrainPolicyStage {
                 flow: scalar(&parts.flow)?,
             };
             if !row.loss.is_finite() {
-                return Err(UnitFailure::Failed(format!(
+                return Err(UnitFailure::failed(format!(
                     "policy training diverged at step {step}: loss {} (lower --lr)",
                     row.loss
                 )));
@@ -875,6 +876,8 @@ fn write_loss_log(
 }
 
 impl Stage for TrainPolicyStage {
+    type Work<'a> = ();
+
     fn name(&self) -> &str {
         STAGE
     }
@@ -883,8 +886,8 @@ impl Stage for TrainPolicyStage {
         self.run_id.clone()
     }
 
-    fn units(&self) -> Result<Vec<UnitSpec>, JobError> {
-        Ok(vec![UnitSpec {
+    fn units(&self) -> Result<Vec<Unit<()>>, JobError> {
+        let spec = UnitSpec {
             id: self.run_id.clone(),
             inputs: self
                 .target
@@ -897,10 +900,11 @@ impl Stage for TrainPolicyStage {
                 })
                 .collect(),
             config_hash: self.run_id.clone(),
-        }])
+        };
+        Ok(vec![Unit { spec, work: () }])
     }
 
-    fn run_unit(&self, _unit: &UnitSpec, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
+    fn run_unit(&self, _work: &(), ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
         self.train(ctx)
     }
 }

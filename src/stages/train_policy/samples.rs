@@ -29,7 +29,8 @@ use crate::input::{
     VaeDataError,
 };
 use crate::job::{
-    InputFingerprint, JobError, OutputFile, Stage, UnitContext, UnitFailure, UnitOutcome, UnitSpec,
+    InputFingerprint, JobError, OutputFile, Stage, Unit, UnitContext, UnitFailure, UnitOutcome,
+    UnitSpec,
 };
 use crate::model::vae::COLOUR_PLANES;
 use crate::store::parquet::TableWriter;
@@ -745,6 +746,8 @@ fn floats<'a>(
 }
 
 impl Stage for SampleStage {
+    type Work<'a> = &'a InputFile;
+
     fn name(&self) -> &str {
         STAGE
     }
@@ -753,13 +756,13 @@ impl Stage for SampleStage {
         self.id.clone()
     }
 
-    fn units(&self) -> Result<Vec<UnitSpec>, JobError> {
+    fn units(&self) -> Result<Vec<Unit<&InputFile>>, JobError> {
         let fp = |f: &ObjectInfo| InputFingerprint {
             path: f.rel.clone(),
             size: f.size,
             version: f.version.clone(),
         };
-        let mut units: Vec<UnitSpec> = self
+        let mut units: Vec<Unit<&InputFile>> = self
             .frames
             .iter()
             .map(|f| {
@@ -767,26 +770,22 @@ impl Stage for SampleStage {
                 if let Some(fl) = self.flows.get(&(f.dataset.clone(), f.unit.clone())) {
                     inputs.push(fp(&fl.info));
                 }
-                UnitSpec {
-                    id: format!("{}/{}/{}", self.id, f.dataset, f.unit),
-                    inputs,
-                    config_hash: self.id.clone(),
+                Unit {
+                    work: f,
+                    spec: UnitSpec {
+                        id: format!("{}/{}/{}", self.id, f.dataset, f.unit),
+                        inputs,
+                        config_hash: self.id.clone(),
+                    },
                 }
             })
             .collect();
-        units.sort_by(|a, b| a.id.cmp(&b.id));
+        units.sort_by(|a, b| a.spec.id.cmp(&b.spec.id));
         Ok(units)
     }
 
-    fn run_unit(&self, unit: &UnitSpec, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
-        let f = self
-            .frames
-            .iter()
-            .find(|f| unit.id == format!("{}/{}/{}", self.id, f.dataset, f.unit))
-            .ok_or_else(|| UnitFailure::Failed(format!("unknown unit {}", unit.id)))?;
-        let out = self
-            .prepare(f)
-            .map_err(|e| UnitFailure::Failed(e.to_string()))?;
+    fn run_unit(&self, f: &&InputFile, ctx: &UnitContext) -> Result<UnitOutcome, UnitFailure> {
+        let out = self.prepare(f).map_err(UnitFailure::failed)?;
         ctx.add_rows(out.rows);
         Ok(out)
     }
