@@ -59,6 +59,8 @@ pub enum AppError {
     EvalPolicy(#[from] crate::stages::eval_policy::EvalError),
     #[error(transparent)]
     Export(#[from] crate::export::ExportError),
+    #[error(transparent)]
+    Summary(#[from] crate::records::retrieval::SummaryError),
     #[error("{0}")]
     Estimator(String),
     #[error("flow-vis: {0}")]
@@ -464,13 +466,11 @@ pub fn retrieve(
     options: &crate::stages::retrieve::RetrieveOptions,
     job: &JobSettings,
 ) -> Result<RetrieveReport, AppError> {
-    use crate::stages::retrieve::{summary_path, RetrieveStage};
+    use crate::stages::retrieve::RetrieveStage;
     let root = Root::open_existing(root)?.with_fsync(job.fsync);
     let stage = RetrieveStage::new(&root, options)?;
     let run = job::run(&root, &stage, &job.run_options()?)?;
-    let summary = root
-        .read(&summary_path(stage.run_name()))?
-        .and_then(|b| serde_json::from_slice(&b).ok());
+    let summary = crate::records::retrieval::read_summary(&root, stage.run_name())?;
     Ok(RetrieveReport { run, summary })
 }
 

@@ -227,23 +227,61 @@ pub fn summary_path(run: &str) -> String {
     format!("{}/{run}/summary.json", layout::RETRIEVALS)
 }
 
-/// Every run's summary under the root, by run name.
-pub fn summaries(root: &Root) -> Result<Vec<RetrievalSummary>, crate::store::StoreError> {
-    let mut out = Vec::new();
+/// A `summary.json` that could not be read.
+#[derive(Debug, thiserror::Error)]
+pub enum SummaryError {
+    #[error(transparent)]
+    Store(#[from] crate::store::StoreError),
+    /// The file is there but is not a retrieval summary (another tool's, or damaged).
+    #[error("{path}: not a retrieval summary: {source}")]
+    Parse {
+        path: String,
+        source: serde_json::Error,
+    },
+}
+
+/// The summary of run `run`, `None` when the run has none.
+pub fn read_summary(root: &Root, run: &str) -> Result<Option<RetrievalSummary>, SummaryError> {
+    parse_summary(root, &summary_path(run))
+}
+
+fn parse_summary(root: &Root, rel: &str) -> Result<Option<RetrievalSummary>, SummaryError> {
+    let Some(bytes) = root.read(rel)? else {
+        return Ok(None);
+    };
+    serde_json::from_slice(&bytes)
+        .map(Some)
+        .map_err(|source| SummaryError::Parse {
+            path: format!("{}/{rel}", root.display()),
+            source,
+        })
+}
+
+/// Every run's summary under the root.
+#[derive(Debug, Default)]
+pub struct Summaries {
+    /// The summaries that parse, by run name.
+    pub runs: Vec<RetrievalSummary>,
+    /// The `summary.json` files that do not, each with its error naming the file: set apart,
+    /// so that one damaged file neither hides the other runs nor goes unreported.
+    pub unreadable: Vec<SummaryError>,
+}
+
+/// Every run's summary under the root (a failing listing or read is an error; a file that is
+/// not a summary is listed in [`Summaries::unreadable`]).
+pub fn summaries(root: &Root) -> Result<Summaries, crate::store::StoreError> {
+    let mut out = Summaries::default();
     for o in root.list(layout::RETRIEVALS)? {
-        if o.rel.ends_with("/summary.json") {
-            if let Some(bytes) = root.read(&o.rel)? {
-                match serde_json::from_slice::<RetrievalSummary>(&bytes) {
-                    Ok(s) => out.push(s),
-                    Err(e) => eprintln!(
-                        "warning: {}/{}: not a retrieval summary: {e}",
-                        root.display(),
-                        o.rel
-                    ),
-                }
-            }
+        if !o.rel.ends_with("/summary.json") {
+            continue;
+        }
+        match parse_summary(root, &o.rel) {
+            Ok(Some(s)) => out.runs.push(s),
+            Ok(None) => {}
+            Err(SummaryError::Store(e)) => return Err(e),
+            Err(e) => out.unreadable.push(e),
         }
     }
-    out.sort_by(|a, b| a.run.cmp(&b.run));
+    out.runs.sort_by(|a, b| a.run.cmp(&b.run));
     Ok(out)
 }

@@ -16,6 +16,7 @@ use arrow::datatypes::{DataType, Float32Type, UInt32Type};
 use datafusion::prelude::SessionContext;
 
 use crate::chart as plot;
+use crate::records::retrieval::RetrievalSummary;
 use crate::sql;
 use crate::store::{layout, Root};
 
@@ -189,21 +190,33 @@ fn esc(s: &str) -> String {
         .replace('"', "&quot;")
 }
 
-/// The retrieval runs of the root (`retrievals/<run>/summary.json`), sorted by name.
-fn summaries(root: &Root) -> Result<Vec<serde_json::Value>, ReportError> {
-    let mut out = Vec::new();
-    for o in root.list(layout::RETRIEVALS)? {
-        if !o.rel.ends_with("/summary.json") {
-            continue;
-        }
-        if let Some(b) = root.read(&o.rel)? {
-            let v: serde_json::Value = serde_json::from_slice(&b)
-                .map_err(|e| ReportError::Data(format!("{}/{}: {e}", root.display(), o.rel)))?;
-            out.push(v);
-        }
+/// The retrieval runs of the root (`retrievals/<run>/summary.json`), sorted by name; a file
+/// that is not a summary stops the report with its error.
+fn summaries(root: &Root) -> Result<Vec<RetrievalSummary>, ReportError> {
+    let all = crate::records::retrieval::summaries(root)?;
+    if let Some(e) = all.unreadable.into_iter().next() {
+        return Err(ReportError::Data(e.to_string()));
     }
-    out.sort_by(|a, b| a["run"].as_str().cmp(&b["run"].as_str()));
-    Ok(out)
+    Ok(all.runs)
+}
+
+/// A summary field as `summary.json` writes it (strings without their quotes).
+fn field_text(s: &RetrievalSummary, key: &str) -> String {
+    let json = match key {
+        "method" => serde_json::to_string(&s.method),
+        "strategy" => serde_json::to_string(&s.strategy),
+        "target" => serde_json::to_string(&s.target),
+        "delta" => serde_json::to_string(&s.delta),
+        "threshold" => serde_json::to_string(&s.threshold),
+        "min_flow" => serde_json::to_string(&s.min_flow),
+        "n_prior" => serde_json::to_string(&s.n_prior),
+        "n_target" => serde_json::to_string(&s.n_target),
+        "retrieved" => serde_json::to_string(&s.retrieved),
+        "eta" => serde_json::to_string(&s.eta),
+        "model_id" => serde_json::to_string(&s.model_id),
+        _ => Ok("null".to_string()),
+    };
+    json.unwrap_or_default().trim_matches('"').to_string()
 }
 
 /// The trained policies (`policies/<name>/policy.json`) with their last peg-world evaluation.
@@ -276,24 +289,18 @@ fn numbers(
 /// `reports/<name>/index.html` (`name`: the run, or `all`) and returns the page's path.
 pub fn write_report(root: &Root, runs: &[String]) -> Result<String, ReportError> {
     let all = summaries(root)?;
-    let chosen: Vec<&serde_json::Value> = if runs.is_empty() {
+    let chosen: Vec<&RetrievalSummary> = if runs.is_empty() {
         all.iter().collect()
     } else {
         let mut v = Vec::new();
         for r in runs {
-            v.push(
-                all.iter()
-                    .find(|s| s["run"].as_str() == Some(r))
-                    .ok_or_else(|| {
-                        ReportError::Data(format!(
-                            "{}: no retrieval run {r:?} (runs: {:?})",
-                            root.display(),
-                            all.iter()
-                                .filter_map(|s| s["run"].as_str())
-                                .collect::<Vec<_>>()
-                        ))
-                    })?,
-            );
+            v.push(all.iter().find(|s| &s.run == r).ok_or_else(|| {
+                ReportError::Data(format!(
+                    "{}: no retrieval run {r:?} (runs: {:?})",
+                    root.display(),
+                    all.iter().map(|s| s.run.as_str()).collect::<Vec<_>>()
+                ))
+            })?);
         }
         v
     };
@@ -337,7 +344,7 @@ pub fn write_report(root: &Root, runs: &[String]) -> Result<String, ReportError>
         html.push_str("</table>\n");
     }
     for s in chosen {
-        let run = s["run"].as_str().unwrap_or_default().to_string();
+        let run = s.run.clone();
         let rl = sql::literal(&run);
         html.push_str(&format!("<h2>Run <code>{}</code></h2>\n<p>", esc(&run)));
         for k in [
@@ -353,10 +360,7 @@ pub fn write_report(root: &Root, runs: &[String]) -> Result<String, ReportError>
             "eta",
             "model_id",
         ] {
-            html.push_str(&format!(
-                "{k}: <b>{}</b> &nbsp; ",
-                esc(s[k].to_string().trim_matches('"'))
-            ));
+            html.push_str(&format!("{k}: <b>{}</b> &nbsp; ", esc(&field_text(s, k))));
         }
         html.push_str("</p>\n");
         let fig = |f: &str| format!("{dir}/{run}-{f}.png");
@@ -366,7 +370,7 @@ pub fn write_report(root: &Root, runs: &[String]) -> Result<String, ReportError>
             "SELECT target_episode_id, target_step, count(*) AS n FROM manifest WHERE run = {rl} AND role = 'retrieved' \
              AND target_episode_id IS NOT NULL GROUP BY 1, 2 ORDER BY n DESC, 1, 2 LIMIT {QUALITATIVE_TARGETS}")))?;
         let (t_eps, t_steps) = (strings(&targets, 0)?, numbers(&targets, 1)?);
-        let target_ds = s["target"].as_str().unwrap_or_default();
+        let target_ds = s.target.as_str();
         let mut rows = Vec::new();
         let mut captions = Vec::new();
         let mut size = None;
@@ -472,7 +476,11 @@ pub fn write_report(root: &Root, runs: &[String]) -> Result<String, ReportError>
             "SELECT m.distance, {label_col} FROM manifest m JOIN frames f ON f.dataset = m.dataset AND f.split = m.split \
              AND f.episode_id = m.episode_id AND f.step = m.step WHERE m.run = {rl} AND m.role = 'retrieved'")))?;
         let (d, roles) = (numbers(&dist, 0)?, strings(&dist, 1)?);
-        let eta = s["eta"].as_f64().unwrap_or(f64::NAN);
+        // The threshold as the decimal summary.json holds, read as f64 (not the f32 widened).
+        let eta = s
+            .eta
+            .and_then(|e| e.to_string().parse::<f64>().ok())
+            .unwrap_or(f64::NAN);
         let hi = d
             .iter()
             .copied()
@@ -526,7 +534,7 @@ pub fn write_report(root: &Root, runs: &[String]) -> Result<String, ReportError>
 
         // (4) Loss curves and policies.
         html.push_str("<h3>Training</h3>\n");
-        if let Some(model) = s["model_id"].as_str() {
+        if let Some(model) = s.model_id.as_deref() {
             if let Some(png) =
                 root.read(&format!("{}/{model}/loss.png", crate::model::store::MODELS))?
             {

@@ -468,18 +468,22 @@ fn ledger_tables(root: &Root) -> Result<LedgerTables, SqlError> {
         ],
     )
     .map_err(|e| SqlError::DataFusion(e.into()))?;
-    let retrievals = retrieval_summaries(root)?;
+    let (retrievals, warnings) = retrieval_summaries(root)?;
     Ok(LedgerTables {
         jobs,
         errors,
         retrievals,
+        warnings,
     })
 }
 
-/// One row per retrieval run, from its `summary.json`.
-fn retrieval_summaries(root: &Root) -> Result<RecordBatch, SqlError> {
+/// One row per retrieval run, from its `summary.json`; a file that is not a summary is left out
+/// with a warning naming it.
+fn retrieval_summaries(root: &Root) -> Result<(RecordBatch, Vec<String>), SqlError> {
     use crate::records::retrieval::summaries;
-    let runs = summaries(root)?;
+    let all = summaries(root)?;
+    let warnings = all.unreadable.iter().map(|e| e.to_string()).collect();
+    let runs = all.runs;
     let s = |f: &dyn Fn(&crate::records::retrieval::RetrievalSummary) -> String| -> ArrayRef {
         Arc::new(StringArray::from(runs.iter().map(f).collect::<Vec<_>>()))
     };
@@ -502,7 +506,7 @@ fn retrieval_summaries(root: &Root) -> Result<RecordBatch, SqlError> {
         Field::new("query_seconds", DataType::Float64, false),
         Field::new("sql", DataType::Utf8, false),
     ]));
-    RecordBatch::try_new(
+    let batch = RecordBatch::try_new(
         schema,
         vec![
             s(&|r| r.run.clone()),
@@ -552,7 +556,8 @@ fn retrieval_summaries(root: &Root) -> Result<RecordBatch, SqlError> {
             s(&|r| r.sql.clone()),
         ],
     )
-    .map_err(|e| SqlError::DataFusion(e.into()))
+    .map_err(|e| SqlError::DataFusion(e.into()))?;
+    Ok((batch, warnings))
 }
 
 /// The tables read before a session is built (the ledger's and the retrieval summaries), see
@@ -561,6 +566,8 @@ struct LedgerTables {
     jobs: RecordBatch,
     errors: RecordBatch,
     retrievals: RecordBatch,
+    /// What was left out of them, and why.
+    warnings: Vec<String>,
 }
 
 /// A DataFusion session over the root with every table registered (`ledger` from
@@ -646,7 +653,9 @@ async fn session(
         jobs,
         errors,
         retrievals,
+        warnings: left_out,
     } = ledger;
+    warnings.extend(left_out);
     ctx.register_table(
         "retrievals",
         Arc::new(MemTable::try_new(
