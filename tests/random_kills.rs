@@ -6,12 +6,10 @@
 
 mod common;
 
-use std::time::Duration;
-
 use common::pipeline::{
-    assert_same_outputs, demo_source, outputs, stage_args, ReferenceRun, STAGES,
+    demo_source, outputs, resume_to_identical, run_killed_at, stage_args, Killed, ReferenceRun,
+    STAGES,
 };
-use common::*;
 
 fn kills_per_stage() -> u64 {
     std::env::var("FLOWRET_KILLS")
@@ -45,35 +43,12 @@ fn every_stage_killed_at_random_instants_resumes_to_the_uninterrupted_output() {
             reference.trial_before(s, &trial);
             let args = stage_args(&trial, &src, stage);
             let at = flowret::model::rng::uniform(KILL_SEED, s as u64, k) * reference.seconds[s];
-            let mut child = flowret()
-                .args(&args)
-                .env("TMPDIR", &temp)
-                .stdout(std::process::Stdio::null())
-                .stderr(std::process::Stdio::null())
-                .spawn()
-                .unwrap();
-            std::thread::sleep(Duration::from_secs_f64(at));
-            if child.try_wait().unwrap().is_none() {
-                child.kill().unwrap(); // SIGKILL
+            if let Killed::Landed = run_killed_at(&args, &temp, at) {
                 hits += 1;
             }
-            child.wait().unwrap();
-            let resumed = flowret().args(&args).env("TMPDIR", &temp).output().unwrap();
-            assert!(
-                resumed.status.success(),
-                "{stage}, resume after kill {k}: {}",
-                String::from_utf8_lossy(&resumed.stderr)
-            );
-            let left: Vec<_> = std::fs::read_dir(&temp)
-                .unwrap()
-                .filter_map(|e| e.ok()?.file_name().into_string().ok())
-                .filter(|n| n.starts_with("flowret-"))
-                .collect();
-            assert!(
-                left.is_empty(),
-                "{stage}, kill {k}: left in TMPDIR: {left:?}"
-            );
-            assert_same_outputs(
+            resume_to_identical(
+                &args,
+                &temp,
                 &trial,
                 &reference.after(s),
                 &format!("{stage}, kill {k} at {at:.3}s"),

@@ -11,9 +11,13 @@ use arrow::array::{Array, ArrayRef, AsArray, RecordBatch};
 use arrow::datatypes::DataType;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 
-/// The `flowret` binary built for these tests.
+/// The `flowret` binary built for these tests, or the one `FLOWRET_TEST_BIN` names (a copy, so
+/// that a long run is not disturbed by a rebuild of the target folder).
 pub fn flowret() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_flowret"))
+    match std::env::var_os("FLOWRET_TEST_BIN") {
+        Some(bin) => Command::new(bin),
+        None => Command::new(env!("CARGO_BIN_EXE_flowret")),
+    }
 }
 
 /// Runs flowret with `args`, returning its output.

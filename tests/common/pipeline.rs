@@ -19,21 +19,7 @@ pub const STAGES: [&str; 7] = [
 
 pub fn stage_args(root: &Path, src: &Path, stage: &str) -> Vec<String> {
     let r = root.to_str().unwrap();
-    let ingest = |name: &str, dir: &str| -> Vec<String> {
-        [
-            "ingest",
-            "--root",
-            r,
-            "--dataset",
-            name,
-            "--format",
-            "rlds",
-            src.join(dir).to_str().unwrap(),
-        ]
-        .iter()
-        .map(|s| s.to_string())
-        .collect()
-    };
+    let ingest = |name: &str, dir: &str| ingest_args(root, name, &src.join(dir));
     let v: Vec<&str> = match stage {
         "ingest-target" => return ingest("tgt", "peg_world_target/1.0.0"),
         "ingest-prior" => return ingest("pri", "peg_world_prior/1.0.0"),
@@ -70,6 +56,23 @@ pub fn stage_args(root: &Path, src: &Path, stage: &str) -> Vec<String> {
         other => panic!("unknown stage {other}"),
     };
     v.iter().map(|s| s.to_string()).collect()
+}
+
+/// `flowret ingest` of the RLDS dataset folder `dir` into `root` as dataset `name`.
+pub fn ingest_args(root: &Path, name: &str, dir: &Path) -> Vec<String> {
+    let (r, d) = (root.to_str().unwrap(), dir.to_str().unwrap());
+    [
+        "ingest",
+        "--root",
+        r,
+        "--dataset",
+        name,
+        "--format",
+        "rlds",
+        d,
+    ]
+    .map(String::from)
+    .to_vec()
 }
 
 /// Relative path -> bytes of every table file and model file under the root (not the ledger,
@@ -168,17 +171,25 @@ pub struct ReferenceRun {
 }
 
 impl ReferenceRun {
+    /// The small pipeline of [`STAGES`] over the demo source `src`.
     pub fn new(dir: &Path, src: &Path) -> Self {
+        Self::of(dir, STAGES.len(), |root, s| {
+            stage_args(root, src, STAGES[s])
+        })
+    }
+
+    /// `stages` stages whose arguments on a root are `args(root, s)`, run in order.
+    pub fn of(dir: &Path, stages: usize, args: impl Fn(&Path, usize) -> Vec<String>) -> Self {
         let reference = dir.join("reference");
         let mut seconds = Vec::new();
         let mut before = Vec::new();
-        for (s, stage) in STAGES.iter().enumerate() {
+        for s in 0..stages {
             let snapshot = dir.join(format!("before-{s}"));
             if reference.exists() {
                 copy_root(&reference, &snapshot);
             }
             before.push(snapshot);
-            let args = stage_args(&reference, src, stage);
+            let args = args(&reference, s);
             let t = std::time::Instant::now();
             run_ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
             seconds.push(t.elapsed().as_secs_f64());
@@ -192,7 +203,7 @@ impl ReferenceRun {
 
     /// The root as it was after stage `s`.
     pub fn after(&self, s: usize) -> PathBuf {
-        if s + 1 < STAGES.len() {
+        if s + 1 < self.before.len() {
             self.before[s + 1].clone()
         } else {
             self.reference.clone()
@@ -224,4 +235,55 @@ pub fn assert_same_outputs(trial: &Path, want: &Path, what: &str) {
     for ((name, a), (_, b)) in want.iter().zip(&got) {
         assert!(a == b, "{what}: {name} differs");
     }
+}
+
+/// How a run killed at an instant ended.
+pub enum Killed {
+    /// It was still running and was SIGKILLed.
+    Landed,
+    /// It had finished before the instant, with this status.
+    Finished(std::process::ExitStatus),
+}
+
+/// Runs flowret with `args` (`TMPDIR=temp`) and SIGKILLs it `at` seconds after its start,
+/// unless it has finished by then.
+pub fn run_killed_at(args: &[String], temp: &Path, at: f64) -> Killed {
+    let mut child = super::flowret()
+        .args(args)
+        .env("TMPDIR", temp)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_secs_f64(at));
+    if child.try_wait().unwrap().is_none() {
+        child.kill().unwrap(); // SIGKILL
+        child.wait().unwrap();
+        Killed::Landed
+    } else {
+        Killed::Finished(child.wait().unwrap())
+    }
+}
+
+/// Resumes a killed stage (`args` run to the end, `TMPDIR=temp`), then asserts that nothing a
+/// killed run left is in `temp` and that `trial` holds the outputs of `want`; `what` names the
+/// trial in a failure.
+pub fn resume_to_identical(args: &[String], temp: &Path, trial: &Path, want: &Path, what: &str) {
+    let resumed = super::flowret()
+        .args(args)
+        .env("TMPDIR", temp)
+        .output()
+        .unwrap();
+    assert!(
+        resumed.status.success(),
+        "{what}, resume: {}",
+        String::from_utf8_lossy(&resumed.stderr)
+    );
+    let left: Vec<_> = std::fs::read_dir(temp)
+        .unwrap()
+        .filter_map(|e| e.ok()?.file_name().into_string().ok())
+        .filter(|n| n.starts_with("flowret-"))
+        .collect();
+    assert!(left.is_empty(), "{what}: left in TMPDIR: {left:?}");
+    assert_same_outputs(trial, want, what);
 }
