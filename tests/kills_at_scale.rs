@@ -4,12 +4,13 @@
 //! uninterrupted run.
 //!
 //! A stage's kills form chains: a chain starts from the root as it was before the stage, and
-//! each run of it is killed at a random instant within the first [`KILL_WINDOW_SHARE`] of the
-//! stage's uninterrupted time, the next run resuming what the killed one left, until a run
-//! finishes or the stage's kills are spent; the chain's root is then compared with the
-//! uninterrupted one. Kills land on a root that already holds the units earlier killed runs
-//! finished, at every point of the stage's work, while the whole stage costs a few times its
-//! uninterrupted time rather than one stage run per kill.
+//! each run of it is killed at a random instant within [`KILL_WINDOW_WAVES`] times the time a
+//! wave of units takes (the stage's uninterrupted time over its units per core), the next run
+//! resuming what the killed one left, until a run finishes or the stage's kills are spent; the
+//! chain's root is then compared with the uninterrupted one. About half the runs of a chain
+//! finish a wave before their kill, so the kills land all through the stage's work, on roots
+//! that already hold the units earlier killed runs finished, while a stage costs about twice
+//! its uninterrupted time rather than one stage run per kill.
 //!
 //! `FLOWRET_KILLS=N` sets the kills per stage (3 by default). The long form, 20 kills per data
 //! stage at 10^5 frames: `FLOWRET_KILLS=20 FLOWRET_KILLS_FRAMES=100000 cargo test --test
@@ -35,19 +36,23 @@ const KILLED: [&str; 6] = [
     "policy-samples",
 ];
 
-/// Prior frames per TFRecord shard, as in `flowret bench pipeline`: one ingest and one flow
-/// unit each.
-const FRAMES_PER_SHARD: u64 = 12_500;
+/// Prior frames per TFRecord shard: one ingest, flow, embed and sample unit each. Small units
+/// (Bridge-V2's 1,024 shards hold ~2,200 frames each) let a chain of kills move through the
+/// stage in short steps: 32 units at 10^5 frames.
+const FRAMES_PER_SHARD: u64 = 3_125;
 /// Fewest prior shards, so that even the short form's stages have units to resume between.
 const MIN_SHARDS: u64 = 4;
 /// Mean frames of a peg-world prior episode (as `flowret bench pipeline` measured it).
 const FRAMES_PER_EPISODE: f64 = 34.3;
 /// Target demos (the paper's ~10).
 const TARGET_DEMOS: u64 = 10;
-/// Share of a stage's uninterrupted time within which each run of a chain is killed. At 10^5
-/// frames a flow or embed unit (one shard) is an eighth of its stage: about half of a chain's
-/// runs finish a unit before their kill, so a chain moves through the whole stage.
-const KILL_WINDOW_SHARE: f64 = 0.25;
+/// Each run of a chain is killed within this many times a wave of units' time: half the runs
+/// finish a wave before their kill, so a chain moves through the stage.
+const KILL_WINDOW_WAVES: f64 = 2.0;
+/// Runs a stage may take per kill asked for. A stage of one unit lands about half its kills (a
+/// run that finishes before its instant ends the chain): with 8 runs a kill, 3 kills land in
+/// 24 runs but with a chance of 2 in 10^5.
+const MAX_RUNS_PER_KILL: u64 = 8;
 /// Steps of the (not killed) VAE training: the embeddings need a model, not a good one.
 const VAE_STEPS: &str = "30";
 /// Seed of the kill instants.
@@ -60,7 +65,28 @@ fn env_u64(name: &str, default: u64) -> u64 {
         .unwrap_or(default)
 }
 
+/// `units_total` of a stage's `--json` output, wherever the object holds it.
+fn units_total(stdout: &str) -> Option<u64> {
+    fn find(v: &serde_json::Value) -> Option<u64> {
+        match v {
+            serde_json::Value::Object(m) => m
+                .get("units_total")
+                .and_then(|u| u.as_u64())
+                .or_else(|| m.values().find_map(find)),
+            _ => None,
+        }
+    }
+    find(&serde_json::from_str(stdout.trim()).ok()?)
+}
+
+/// A stage's command with `--json`, so its output names its units.
 fn stage_args(root: &Path, src: &Path, stage: &str) -> Vec<String> {
+    let mut v = command(root, src, stage);
+    v.push("--json".to_string());
+    v
+}
+
+fn command(root: &Path, src: &Path, stage: &str) -> Vec<String> {
     let r = root.to_str().unwrap();
     let v: Vec<String> = match stage {
         "ingest-target" | "ingest-prior" => {
@@ -126,6 +152,7 @@ fn data_stages_killed_in_chains_resume_to_the_uninterrupted_output() {
     let reference = ReferenceRun::of(tmp.path(), STAGES.len(), |root, s| {
         stage_args(root, &src, STAGES[s])
     });
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get() as u64);
     let temp = tmp.path().join("temp");
     std::fs::create_dir_all(&temp).unwrap();
     let trial = tmp.path().join("trial");
@@ -135,14 +162,19 @@ fn data_stages_killed_in_chains_resume_to_the_uninterrupted_output() {
             continue;
         }
         let args = stage_args(&trial, &src, stage);
-        let window = reference.seconds[s] * KILL_WINDOW_SHARE;
+        let units = units_total(&reference.stdout[s])
+            .unwrap_or_else(|| panic!("{stage}: no units_total in {:?}", reference.stdout[s]));
+        let waves = units.div_ceil(cores).max(1);
+        let window = KILL_WINDOW_WAVES * reference.seconds[s] / waves as f64;
         let (mut landed, mut runs, mut chains) = (0u64, 0u64, 0u64);
-        // Every run of a chain either lands its kill or finishes the stage, and each chain
-        // begins with a run, so at most `per_stage` chains make up the stage's kills.
-        while landed < per_stage && chains < per_stage {
+        let max_runs = MAX_RUNS_PER_KILL * per_stage;
+        while landed < per_stage && runs < max_runs {
             chains += 1;
             reference.trial_before(s, &trial);
             loop {
+                if runs == max_runs {
+                    break;
+                }
                 let at = flowret::model::rng::uniform(KILL_SEED, s as u64, runs) * window;
                 runs += 1;
                 match run_killed_at(&args, &temp, at) {
@@ -169,9 +201,10 @@ fn data_stages_killed_in_chains_resume_to_the_uninterrupted_output() {
                 &format!("{stage}, chain {chains} ({landed} kills so far)"),
             );
         }
+        assert_eq!(landed, per_stage, "{stage}: kills landed in {runs} runs");
         report.push(format!(
-            "{stage}: {landed}/{per_stage} kills landed in {runs} runs, {chains} chains, \
-             uninterrupted {:.1} s",
+            "{stage}: {landed}/{per_stage} kills landed in {runs} runs, {chains} chains; \
+             {units} units, uninterrupted {:.1} s, kill window {window:.2} s",
             reference.seconds[s]
         ));
     }

@@ -163,11 +163,12 @@ pub fn demo_source(dir: &Path) -> PathBuf {
 
 /// The uninterrupted run of every stage on `dir/reference`, with the root as it was before
 /// each stage kept beside it (`dir/before-S`; the first is absent, as the root is before
-/// ingest) and each stage's wall time.
+/// ingest), each stage's wall time and what it printed.
 pub struct ReferenceRun {
     pub reference: PathBuf,
     pub before: Vec<PathBuf>,
     pub seconds: Vec<f64>,
+    pub stdout: Vec<String>,
 }
 
 impl ReferenceRun {
@@ -181,8 +182,7 @@ impl ReferenceRun {
     /// `stages` stages whose arguments on a root are `args(root, s)`, run in order.
     pub fn of(dir: &Path, stages: usize, args: impl Fn(&Path, usize) -> Vec<String>) -> Self {
         let reference = dir.join("reference");
-        let mut seconds = Vec::new();
-        let mut before = Vec::new();
+        let (mut seconds, mut before, mut stdout) = (Vec::new(), Vec::new(), Vec::new());
         for s in 0..stages {
             let snapshot = dir.join(format!("before-{s}"));
             if reference.exists() {
@@ -191,13 +191,15 @@ impl ReferenceRun {
             before.push(snapshot);
             let args = args(&reference, s);
             let t = std::time::Instant::now();
-            run_ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+            let out = run_ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
             seconds.push(t.elapsed().as_secs_f64());
+            stdout.push(String::from_utf8_lossy(&out.stdout).into_owned());
         }
         ReferenceRun {
             reference,
             before,
             seconds,
+            stdout,
         }
     }
 
