@@ -305,6 +305,26 @@ pub fn image_action_inputs(
     Ok(out)
 }
 
+/// The values of column `name` of `batch`, row after row, when it is a list of exactly `width`
+/// f32 per row with no NULL list; the error says which of these it is not.
+pub fn float_rows<'a>(
+    batch: &'a RecordBatch,
+    name: &str,
+    width: usize,
+) -> Result<&'a [f32], String> {
+    let list = batch
+        .column_by_name(name)
+        .and_then(|c| c.as_any().downcast_ref::<FixedSizeListArray>())
+        .filter(|l| l.value_length() as usize == width && l.null_count() == 0)
+        .ok_or_else(|| format!("column {name:?} is not a list of {width} floats without NULLs"))?;
+    let values = list
+        .values()
+        .as_any()
+        .downcast_ref::<Float32Array>()
+        .ok_or_else(|| format!("{name:?} values are not f32"))?;
+    Ok(&values.values()[list.offset() * width..][..list.len() * width])
+}
+
 /// An encoded picture as `side x side` RGB: decoded, then resized with a bilinear filter.
 /// Every model that reads pictures (Behavior Retrieval's VAE, the policies in training and in
 /// closed-loop evaluation) resizes through [`resize_picture`], so they see the same pixels.

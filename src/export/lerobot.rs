@@ -42,7 +42,7 @@ use serde_json::{json, Value};
 
 use super::stats::{NumericStats, PictureStats};
 use super::ExportError;
-use crate::input::{field_inputs, flow_files, frame_files, state_width, InputFile};
+use crate::input::{field_inputs, float_rows, flow_files, frame_files, state_width, InputFile};
 use crate::records::manifest::{self, ManifestRow, Role};
 use crate::store::parquet::ParquetInput;
 use crate::store::{layout, Root};
@@ -712,10 +712,12 @@ fn read_file(
         let language = arrow::compute::cast(b.column(3), &DataType::Utf8)
             .map_err(|e| bad(format!("language: {e}")))?;
         let language = language.as_string::<i32>();
-        let action = vector_column(&b, "action", layout.action_dim).map_err(&bad)?;
+        let action = float_rows(&b, "action", layout.action_dim)
+            .map_err(&bad)?
+            .to_vec();
         let state = match layout.state_dim {
             0 => None,
-            n => Some(vector_column(&b, "state", n).map_err(&bad)?),
+            n => Some(float_rows(&b, "state", n).map_err(&bad)?.to_vec()),
         };
         let picture = b
             .column_by_name(&layout.camera)
@@ -809,29 +811,6 @@ fn frame_keys(b: &RecordBatch) -> Result<(&StringArray, &StringArray, &UInt32Arr
 }
 
 /// A vector column's values, row-major, checked to be `n` f32 a row.
-fn vector_column(b: &RecordBatch, name: &str, n: usize) -> Result<Vec<f32>, String> {
-    let c = b
-        .column_by_name(name)
-        .and_then(|c| c.as_any().downcast_ref::<FixedSizeListArray>())
-        .ok_or_else(|| format!("column {name:?} is not a fixed-size list"))?;
-    if c.value_length() as usize != n {
-        return Err(format!(
-            "column {name:?} holds {} values a row, the export's first file {n}",
-            c.value_length()
-        ));
-    }
-    if c.null_count() > 0 {
-        return Err(format!("column {name:?} has a NULL row"));
-    }
-    let values = c
-        .values()
-        .as_any()
-        .downcast_ref::<Float32Array>()
-        .ok_or_else(|| format!("column {name:?} is not f32"))?;
-    let start = c.offset() * n;
-    Ok(values.values()[start..start + c.len() * n].to_vec())
-}
-
 /// The flow fields of the segments' frames, pooled to `side x side x 2`, by frame key; read
 /// in one pass over the flows file.
 fn read_flows(

@@ -727,22 +727,7 @@ fn floats<'a>(
     n: usize,
     display: &str,
 ) -> Result<&'a [f32], VaeDataError> {
-    let bad = |m: String| VaeDataError::Bad(format!("{display}: {m}"));
-    let l = b
-        .column_by_name(name)
-        .and_then(|c| c.as_any().downcast_ref::<FixedSizeListArray>())
-        .filter(|l| l.value_length() as usize == n && l.null_count() == 0)
-        .ok_or_else(|| {
-            bad(format!(
-                "column {name:?} is not a list of {n} floats without NULLs"
-            ))
-        })?;
-    let v = l
-        .values()
-        .as_any()
-        .downcast_ref::<Float32Array>()
-        .ok_or_else(|| bad(format!("{name:?} values are not f32")))?;
-    Ok(&v.values()[l.offset() * n..][..l.len() * n])
+    crate::input::float_rows(b, name, n).map_err(|m| VaeDataError::Bad(format!("{display}: {m}")))
 }
 
 impl Stage for SampleStage {
