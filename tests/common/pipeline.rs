@@ -257,15 +257,24 @@ pub fn run_killed_at(args: &[String], temp: &Path, at: f64) -> Killed {
         .stderr(std::process::Stdio::null())
         .spawn()
         .unwrap();
-    std::thread::sleep(std::time::Duration::from_secs_f64(at));
-    if child.try_wait().unwrap().is_none() {
-        child.kill().unwrap(); // SIGKILL
-        child.wait().unwrap();
-        Killed::Landed
-    } else {
-        Killed::Finished(child.wait().unwrap())
+    // Polled, so that a run that finishes early is not waited for to the instant.
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs_f64(at);
+    loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            return Killed::Finished(status);
+        }
+        let now = std::time::Instant::now();
+        if now >= deadline {
+            child.kill().unwrap(); // SIGKILL
+            child.wait().unwrap();
+            return Killed::Landed;
+        }
+        std::thread::sleep((deadline - now).min(KILL_POLL));
     }
 }
+
+/// How often a run to be killed is checked for having finished on its own.
+const KILL_POLL: std::time::Duration = std::time::Duration::from_millis(5);
 
 /// Resumes a killed stage (`args` run to the end, `TMPDIR=temp`), then asserts that nothing a
 /// killed run left is in `temp` and that `trial` holds the outputs of `want`; `what` names the
