@@ -200,23 +200,28 @@ fn summaries(root: &Root) -> Result<Vec<RetrievalSummary>, ReportError> {
     Ok(all.runs)
 }
 
-/// A summary field as `summary.json` writes it (strings without their quotes).
-fn field_text(s: &RetrievalSummary, key: &str) -> String {
-    let json = match key {
-        "method" => serde_json::to_string(&s.method),
-        "strategy" => serde_json::to_string(&s.strategy),
-        "target" => serde_json::to_string(&s.target),
-        "delta" => serde_json::to_string(&s.delta),
-        "threshold" => serde_json::to_string(&s.threshold),
-        "min_flow" => serde_json::to_string(&s.min_flow),
-        "n_prior" => serde_json::to_string(&s.n_prior),
-        "n_target" => serde_json::to_string(&s.n_target),
-        "retrieved" => serde_json::to_string(&s.retrieved),
-        "eta" => serde_json::to_string(&s.eta),
-        "model_id" => serde_json::to_string(&s.model_id),
-        _ => Ok("null".to_string()),
-    };
-    json.unwrap_or_default().trim_matches('"').to_string()
+/// The run's fields the report lists, each as `summary.json` writes it (strings without their
+/// quotes).
+fn listed_fields(s: &RetrievalSummary) -> [(&'static str, String); 11] {
+    fn text(v: &impl serde::Serialize) -> String {
+        serde_json::to_string(v)
+            .unwrap_or_default()
+            .trim_matches('"')
+            .to_string()
+    }
+    [
+        ("method", text(&s.method)),
+        ("strategy", text(&s.strategy)),
+        ("target", text(&s.target)),
+        ("delta", text(&s.delta)),
+        ("threshold", text(&s.threshold)),
+        ("min_flow", text(&s.min_flow)),
+        ("n_prior", text(&s.n_prior)),
+        ("n_target", text(&s.n_target)),
+        ("retrieved", text(&s.retrieved)),
+        ("eta", text(&s.eta)),
+        ("model_id", text(&s.model_id)),
+    ]
 }
 
 /// The trained policies (`policies/<name>/policy.json`) with their last peg-world evaluation.
@@ -347,20 +352,8 @@ pub fn write_report(root: &Root, runs: &[String]) -> Result<String, ReportError>
         let run = s.run.clone();
         let rl = sql::literal(&run);
         html.push_str(&format!("<h2>Run <code>{}</code></h2>\n<p>", esc(&run)));
-        for k in [
-            "method",
-            "strategy",
-            "target",
-            "delta",
-            "threshold",
-            "min_flow",
-            "n_prior",
-            "n_target",
-            "retrieved",
-            "eta",
-            "model_id",
-        ] {
-            html.push_str(&format!("{k}: <b>{}</b> &nbsp; ", esc(&field_text(s, k))));
+        for (k, v) in listed_fields(s) {
+            html.push_str(&format!("{k}: <b>{}</b> &nbsp; ", esc(&v)));
         }
         html.push_str("</p>\n");
         let fig = |f: &str| format!("{dir}/{run}-{f}.png");
