@@ -160,13 +160,10 @@ pub fn parquet_vectors(data: &[u8]) {
     else {
         return;
     };
-    let file = footer.file_metadata();
-    let Ok(schema) =
-        parquet::arrow::parquet_to_arrow_schema(file.schema_descr(), file.key_value_metadata())
-    else {
+    let Ok(schema) = crate::store::parquet::arrow_schema(&footer) else {
         return;
     };
-    let descr = file.schema_descr();
+    let descr = footer.file_metadata().schema_descr();
     for (fi, field) in schema.fields().iter().enumerate() {
         let Some((leaf, width)) = fixed_list::vector_leaf(field, descr, fi) else {
             continue;

@@ -221,3 +221,109 @@ fn damaged_files_fail_naming_the_file_and_keep_nothing_half_written() {
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
+
+/// The Arrow schema `file` embeds (`ARROW:schema`, base64), with the IPC type tag of the
+/// top-level field `name` turned into `NONE` (0): a flatbuffer that still verifies, which
+/// arrow-rs's schema converter would panic on.
+fn schema_naming_type_none(file: &Path, name: &str) -> String {
+    use arrow::ipc::{root_as_message, Type};
+    use base64::Engine;
+    let b64 = base64::engine::general_purpose::STANDARD;
+    let reader =
+        parquet::file::reader::SerializedFileReader::new(std::fs::File::open(file).unwrap())
+            .unwrap();
+    let encoded = parquet::file::reader::FileReader::metadata(&reader)
+        .file_metadata()
+        .key_value_metadata()
+        .and_then(|kv| kv.iter().find(|e| e.key == "ARROW:schema"))
+        .and_then(|e| e.value.clone())
+        .expect("the fixture embeds its Arrow schema");
+    let bytes = b64.decode(encoded).unwrap();
+    let tag_of = |b: &[u8]| -> Option<Type> {
+        let message = root_as_message(&b[8..]).ok()?;
+        let fields = message.header_as_schema()?.fields()?;
+        fields.iter().find(|f| f.name() == Some(name)).map(|f| f.type_type())
+    };
+    let tag = tag_of(&bytes).expect("the field is in the schema");
+    for at in 8..bytes.len() {
+        if bytes[at] != tag.0 {
+            continue;
+        }
+        let mut patched = bytes.clone();
+        patched[at] = Type::NONE.0;
+        if tag_of(&patched) == Some(Type::NONE) {
+            return b64.encode(patched);
+        }
+    }
+    panic!("no byte of the message holds the field's type tag")
+}
+
+#[test]
+fn a_data_file_whose_embedded_arrow_schema_is_hostile_fails_naming_the_file_and_field() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("root");
+    let dir = edited(tmp.path(), |_| {});
+    let data = dir.join("data/chunk-000/file-000.parquet");
+    // The same rows, written again with the hostile schema in the footer in place of the
+    // writer's own.
+    let hostile = schema_naming_type_none(&data, "action");
+    let batches: Vec<arrow::record_batch::RecordBatch> =
+        parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(
+            std::fs::File::open(&data).unwrap(),
+        )
+        .unwrap()
+        .build()
+        .unwrap()
+        .collect::<Result<_, _>>()
+        .unwrap();
+    let props = parquet::file::properties::WriterProperties::builder()
+        .set_key_value_metadata(Some(vec![parquet::file::metadata::KeyValue::new(
+            "ARROW:schema".to_string(),
+            hostile,
+        )]))
+        .build();
+    let options = parquet::arrow::arrow_writer::ArrowWriterOptions::new()
+        .with_properties(props)
+        .with_skip_arrow_metadata(true);
+    let mut writer = parquet::arrow::ArrowWriter::try_new_with_options(
+        std::fs::File::create(&data).unwrap(),
+        batches[0].schema(),
+        options,
+    )
+    .unwrap();
+    for b in &batches {
+        writer.write(b).unwrap();
+    }
+    writer.close().unwrap();
+    // The input is hostile to arrow-rs itself: its reader panics on this footer. (When a
+    // release stops panicking, the check in `store::embedded_schema` may go.)
+    let direct = std::panic::catch_unwind(|| {
+        parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(
+            std::fs::File::open(&data).unwrap(),
+        )
+        .map(|_| ())
+    });
+    assert!(direct.is_err(), "arrow-rs reads the hostile footer without panicking");
+
+    let out = ingest(&root, "hostile", &dir);
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(out.status.code(), Some(1), "a clean failure, not a panic: {text}");
+    assert!(!text.contains("panicked"), "{text}");
+    let errors =
+        std::fs::read_to_string(root.join("_jobs/ingest/errors.jsonl")).unwrap_or_default();
+    assert!(
+        errors.contains("file-000.parquet")
+            && errors.contains("ARROW:schema")
+            && errors.contains("field `action`")
+            && errors.contains("not an Arrow type"),
+        "{errors}"
+    );
+    assert!(
+        parquet_files(&root.join("frames/dataset=hostile")).is_empty(),
+        "no frames file for the failed unit"
+    );
+}

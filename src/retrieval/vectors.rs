@@ -154,7 +154,7 @@ pub fn read_parquet(path: &Path, column: &str) -> Result<(Vec<f32>, usize), Vect
             problem,
         };
         let f = std::fs::File::open(&file).map_err(|e| err(e.to_string()))?;
-        let builder = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(f)
+        let builder = crate::store::parquet::reader_builder(crate::store::parquet::ParquetInput::File(f))
             .map_err(|e| err(format!("not a readable Parquet file: {e}")))?;
         let index = builder
             .schema()

@@ -93,7 +93,7 @@ fn read_parquet(path: &Path) -> Result<Vec<RecordBatch>, LeRobotError> {
         path: path.to_path_buf(),
         source,
     })?;
-    let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
+    let reader = crate::store::parquet::reader_builder(crate::store::parquet::ParquetInput::File(file))
         .and_then(|b| b.build())
         .map_err(|e| bad(path, e.to_string()))?;
     reader

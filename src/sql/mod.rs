@@ -25,7 +25,6 @@ use futures::{StreamExt, TryStreamExt};
 use object_store::local::LocalFileSystem;
 use object_store::path::Path as ObjectPath;
 use object_store::ObjectStore;
-use parquet::arrow::parquet_to_arrow_schema;
 use parquet::file::metadata::ParquetMetaData;
 
 use crate::job::ledger;
@@ -174,13 +173,10 @@ async fn footer_schema(
                 source: parquet::errors::ParquetError::General(what),
             },
         })?;
-    let fm = meta.file_metadata();
     let schema =
-        parquet_to_arrow_schema(fm.schema_descr(), fm.key_value_metadata()).map_err(|source| {
-            SqlError::Footer {
-                path: display.clone(),
-                source,
-            }
+        crate::store::parquet::arrow_schema(&meta).map_err(|source| SqlError::Footer {
+            path: display.clone(),
+            source,
         })?;
     schema::check_version(&display, schema.metadata())?;
     Ok((meta, Arc::new(schema)))

@@ -41,9 +41,7 @@ use datafusion::physical_plan::{
 use futures::{StreamExt, TryStreamExt};
 use object_store::path::Path as ObjectPath;
 use object_store::{ObjectStore, ObjectStoreExt};
-use parquet::arrow::arrow_reader::{
-    ArrowReaderMetadata, ArrowReaderOptions, ParquetRecordBatchReaderBuilder,
-};
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::ProjectionMask;
 use parquet::file::metadata::ParquetMetaData;
 
@@ -664,7 +662,8 @@ impl Scan {
             let ranges: Vec<std::ops::Range<u64>> = leaves
                 .iter()
                 .map(|&l| {
-                    let (start, len) = meta.column(l).byte_range();
+                    // Not negative: the footer passed `store::parquet::check_footer`.
+                    let (start, len) = crate::store::parquet::byte_range(meta.column(l)).unwrap_or_default();
                     start..start + len
                 })
                 .collect();
@@ -677,9 +676,8 @@ impl Scan {
                 ranges.iter().map(|r| r.start).zip(fetched).collect(),
                 file.size,
             );
-            let arrow_meta =
-                ArrowReaderMetadata::try_new(footer.clone(), ArrowReaderOptions::new())
-                    .map_err(|e| failed(file, e))?;
+            let arrow_meta = crate::store::parquet::reader_metadata(footer.clone())
+                .map_err(|e| failed(file, e))?;
             let reader = ParquetRecordBatchReaderBuilder::new_with_metadata(bytes, arrow_meta)
                 .with_projection(ProjectionMask::roots(descr, roots))
                 .with_row_groups(vec![rg])
@@ -741,7 +739,7 @@ impl Scan {
         }
         // The footer's claim, checked before a buffer is sized by it.
         let Some(range) = fixed_list::chunk_range(chunk, file.size) else {
-            let (start, len) = chunk.byte_range();
+            let (start, len) = crate::store::parquet::byte_range(chunk).unwrap_or_default();
             return Err(failed(
                 file,
                 format!(

@@ -88,11 +88,11 @@ impl Length for FetchedRanges {
 }
 
 impl ChunkReader for FetchedRanges {
-    type T = bytes::buf::Reader<Bytes>;
+    type T = super::parquet::EndIsError<bytes::buf::Reader<Bytes>>;
 
     fn get_read(&self, start: u64) -> parquet::errors::Result<Self::T> {
         use bytes::Buf;
-        Ok(self.rest(start)?.reader())
+        Ok(super::parquet::EndIsError(self.rest(start)?.reader()))
     }
 
     fn get_bytes(&self, start: u64, length: usize) -> parquet::errors::Result<Bytes> {
@@ -125,7 +125,7 @@ pub fn vector_leaf(
 /// The byte range of a column chunk when it ends within a file of `file_len` bytes; `None`
 /// when the footer claims more. Checked before any buffer is sized by the footer's claim.
 pub fn chunk_range(meta: &ColumnChunkMetaData, file_len: u64) -> Option<std::ops::Range<u64>> {
-    let (start, len) = meta.byte_range();
+    let (start, len) = super::parquet::byte_range(meta)?;
     let end = start.checked_add(len).filter(|&end| end <= file_len)?;
     Some(start..end)
 }
@@ -155,7 +155,9 @@ pub fn decode(
         return Ok(None);
     }
     let (max_def, max_rep) = (descr.max_def_level(), descr.max_rep_level());
-    let (offset, len) = meta.byte_range();
+    let Some((offset, len)) = super::parquet::byte_range(meta) else {
+        return Ok(None);
+    };
     let whole = chunk.clone();
     let reader = Arc::new(FetchedRanges::new(vec![(offset, chunk)], offset + len));
     let mut pages = SerializedPageReader::new(reader, meta, rows, None)?;

@@ -8,6 +8,7 @@
 //! instant a process is killed at.
 
 pub mod chunk_pool;
+pub mod embedded_schema;
 pub mod faults;
 pub mod fixed_list;
 pub mod layout;

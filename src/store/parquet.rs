@@ -6,6 +6,7 @@
 //! each column chunk is encoded alone and the chunks are appended in schema order).
 
 use std::fs::File;
+use std::sync::Arc;
 
 use arrow::datatypes::{DataType, Schema};
 use arrow::record_batch::RecordBatch;
@@ -13,15 +14,20 @@ use bytes::Bytes;
 use parquet::arrow::arrow_writer::{
     compute_leaves, ArrowColumnChunk, ArrowColumnWriter, ArrowRowGroupWriterFactory,
 };
+use parquet::arrow::arrow_reader::{
+    ArrowReaderMetadata, ArrowReaderOptions, ParquetRecordBatchReaderBuilder,
+};
 use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, Encoding, ZstdLevel};
 use parquet::errors::ParquetError;
+use parquet::file::metadata::{ParquetMetaData, ParquetMetaDataReader};
+use parquet::file::reader::ChunkReader;
 use parquet::file::properties::{EnabledStatistics, WriterProperties, WriterPropertiesBuilder};
 use parquet::file::writer::SerializedFileWriter;
 use parquet::schema::types::ColumnPath;
 use rayon::prelude::*;
 
-use super::{Root, StagedFile, StoreError};
+use super::{embedded_schema, Root, StagedFile, StoreError};
 
 /// Target size of a row group: "tens of MB" so scans parallelise per row group while each
 /// stays large enough for sequential reads (Parquet's own guidance is 64 MiB to 1 GiB for HDFS
@@ -46,6 +52,90 @@ pub const ROW_GROUP_PIECE_ROWS: usize = 32 * 1024;
 /// speed/ratio balance.
 pub const ZSTD_LEVEL: i32 = 3;
 
+/// A Parquet reader over `input`: the footer read, then its embedded Arrow schema checked
+/// ([`embedded_schema::check`]) before arrow-rs decodes it, so a hostile footer is an error
+/// and not a panic. Every Parquet file flowret reads is opened through here or through
+/// [`reader_metadata`].
+pub fn reader_builder<T: ChunkReader + 'static>(
+    input: T,
+) -> Result<ParquetRecordBatchReaderBuilder<T>, ParquetError> {
+    let footer = ParquetMetaDataReader::new().parse_and_finish(&input)?;
+    let metadata = reader_metadata(Arc::new(footer))?;
+    Ok(ParquetRecordBatchReaderBuilder::new_with_metadata(input, metadata))
+}
+
+/// A column chunk's first byte and length as its footer states them, `None` when either is
+/// negative: parquet-rs's own `ColumnChunkMetaData::byte_range` asserts instead (a panic on
+/// a hostile footer, found by fuzzing).
+pub fn byte_range(meta: &parquet::file::metadata::ColumnChunkMetaData) -> Option<(u64, u64)> {
+    let start = meta
+        .dictionary_page_offset()
+        .unwrap_or_else(|| meta.data_page_offset());
+    Some((
+        u64::try_from(start).ok()?,
+        u64::try_from(meta.compressed_size()).ok()?,
+    ))
+}
+
+/// Checks a parsed footer before anything reads by it: the embedded Arrow schema
+/// ([`embedded_schema::check`]), and every column chunk's offsets and size not negative
+/// (parquet-rs asserts that in `ColumnChunkMetaData::byte_range`, which its page reader calls
+/// for each chunk it opens: a panic on a hostile footer, found by fuzzing).
+pub fn check_footer(footer: &ParquetMetaData) -> Result<(), ParquetError> {
+    embedded_schema::check(footer).map_err(|e| ParquetError::General(e.to_string()))?;
+    for (g, group) in footer.row_groups().iter().enumerate() {
+        for (c, chunk) in group.columns().iter().enumerate() {
+            if byte_range(chunk).is_none() {
+                return Err(ParquetError::General(format!(
+                    "row group {g}, column {c}: the footer gives a negative offset or size \
+                     (data page at {}, dictionary page at {:?}, {} bytes)",
+                    chunk.data_page_offset(),
+                    chunk.dictionary_page_offset(),
+                    chunk.compressed_size()
+                )));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The Arrow reading metadata of an already parsed footer (default options), after the
+/// check of [`reader_builder`].
+pub fn reader_metadata(footer: Arc<ParquetMetaData>) -> Result<ArrowReaderMetadata, ParquetError> {
+    check_footer(&footer)?;
+    ArrowReaderMetadata::try_new(footer, ArrowReaderOptions::new())
+}
+
+/// The Arrow schema of a parsed footer, after the check of [`reader_builder`].
+pub fn arrow_schema(footer: &ParquetMetaData) -> Result<Schema, ParquetError> {
+    check_footer(footer)?;
+    let file = footer.file_metadata();
+    parquet::arrow::parquet_to_arrow_schema(file.schema_descr(), file.key_value_metadata())
+}
+
+/// A reader of Parquet bytes whose end is an error, not the end of a stream: what every
+/// [`ChunkReader::get_read`] of flowret's hands out. parquet-rs reads page headers from it and
+/// skips a header's unknown Thrift fields by copying their declared length into a sink; a copy
+/// that meets the end of the input just stops, so a header declaring a list of 2^31 doubles
+/// cost 2^31 empty reads (found by fuzzing `parquet_vectors`: a 45 KB file, 3 s of CPU, over
+/// 20 s under AddressSanitizer). Ended, the first such read fails the header instead. Every
+/// read parquet-rs makes through `get_read` wants bytes that are there (a footer's last 8, a
+/// page header, a page of a stated size), so no valid file meets the error.
+pub struct EndIsError<R>(pub R);
+
+impl<R: std::io::Read> std::io::Read for EndIsError<R> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        let n = self.0.read(buf)?;
+        if n == 0 && !buf.is_empty() {
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::UnexpectedEof,
+                "the Parquet bytes end inside a page header or page",
+            ));
+        }
+        Ok(n)
+    }
+}
+
 /// A Parquet file to read: a local file, or an object's bytes fetched whole from an object
 /// store root.
 pub enum ParquetInput {
@@ -63,13 +153,13 @@ impl parquet::file::reader::Length for ParquetInput {
 }
 
 impl parquet::file::reader::ChunkReader for ParquetInput {
-    type T = Box<dyn std::io::Read + Send>;
+    type T = EndIsError<Box<dyn std::io::Read + Send>>;
 
     fn get_read(&self, start: u64) -> parquet::errors::Result<Self::T> {
-        Ok(match self {
+        Ok(EndIsError(match self {
             ParquetInput::File(f) => Box::new(f.get_read(start)?),
             ParquetInput::Bytes(b) => Box::new(b.get_read(start)?),
-        })
+        }))
     }
 
     fn get_bytes(&self, start: u64, length: usize) -> parquet::errors::Result<Bytes> {
@@ -86,11 +176,8 @@ impl ParquetInput {
         root: &Root,
         rel: &str,
         display: &str,
-    ) -> Result<parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder<Self>, String> {
-        parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(Self::open(
-            root, rel, display,
-        )?)
-        .map_err(|e| format!("{display}: not a readable Parquet file: {e}"))
+    ) -> Result<ParquetRecordBatchReaderBuilder<Self>, String> {
+        reader_builder(Self::open(root, rel, display)?).map_err(|e| format!("{display}: not a readable Parquet file: {e}"))
     }
 
     /// Opens `rel` under `root`; errors name `display` (the path as the user sees it).
