@@ -76,6 +76,10 @@ enum Command {
         /// Number format of the stored field.
         #[arg(long, value_parser = cli::flags::choice::<flowret::stages::flow::Precision>(), default_value_t = flowret::stages::flow::Precision::F16)]
         precision: flowret::stages::flow::Precision,
+        /// What of each picture the estimator sees: luma, or luma and two opponent-colour
+        /// planes searched apart and fused per pixel (three searches a pair).
+        #[arg(long, value_parser = cli::flags::choice::<flowret::flow::color::ColorMode>(), default_value_t = flowret::flow::color::ColorMode::Luma)]
+        color: flowret::flow::color::ColorMode,
         #[command(flatten)]
         dis: cli::flags::dis::DisFlags,
         #[command(flatten)]
@@ -270,6 +274,10 @@ enum Command {
         /// Resize both frames first (WxH).
         #[arg(long)]
         size: Option<String>,
+        /// What of each picture the estimator sees: luma, or luma and two opponent-colour
+        /// planes fused per pixel.
+        #[arg(long, value_parser = cli::flags::choice::<flowret::flow::color::ColorMode>(), default_value_t = flowret::flow::color::ColorMode::Luma)]
+        color: flowret::flow::color::ColorMode,
         #[command(flatten)]
         dis: cli::flags::dis::DisFlags,
     },
@@ -296,6 +304,10 @@ enum Command {
         threads: usize,
         #[arg(long, default_value_t = 3)]
         repeat: usize,
+        /// What of each picture the estimator sees: luma, or luma and two opponent-colour
+        /// planes fused per pixel.
+        #[arg(long, value_parser = cli::flags::choice::<flowret::flow::color::ColorMode>(), default_value_t = flowret::flow::color::ColorMode::Luma)]
+        color: flowret::flow::color::ColorMode,
         #[command(flatten)]
         dis: cli::flags::dis::DisFlags,
     },
@@ -415,6 +427,9 @@ enum Bench {
         /// Flow frame gap, for flowret and the baseline.
         #[arg(long, default_value_t = 2)]
         k: u32,
+        /// What of each picture flowret's flow stage sees (`flow --color`).
+        #[arg(long, value_parser = cli::flags::choice::<flowret::flow::color::ColorMode>(), default_value_t = flowret::flow::color::ColorMode::Luma)]
+        color: flowret::flow::color::ColorMode,
         #[arg(long, default_value_t = 0.35)]
         delta: f64,
         /// Further cuts retrieved on each scene, flowret's rows only: shares and automatic
@@ -657,6 +672,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             size,
             store_pool,
             precision,
+            color,
             dis,
             job,
         } => {
@@ -672,6 +688,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     store_pool: store_pool
                         .unwrap_or_else(|| flowret::stages::flow::default_store_pool(size)),
                     precision,
+                    color,
                 },
                 dis: dis.into(),
                 shard: job.shard,
@@ -865,11 +882,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             out,
             png,
             size,
+            color,
             dis,
         } => {
             let size = size.as_deref().map(app::parse_size).transpose()?;
             let dis = app::DisArgs::from(dis).build()?;
-            let f = flowret::flow::eval::flow_pair(&dis, &a, &b, &out, png.as_deref(), size)
+            let f = flowret::flow::eval::flow_pair(&dis, &a, &b, &out, png.as_deref(), size, color)
                 .map_err(app::AppError::from)?;
             println!("wrote {} ({}x{})", out.display(), f.width, f.height);
         }
@@ -888,11 +906,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             size,
             threads,
             repeat,
+            color,
             dis,
         } => {
             let size = size.as_deref().map(app::parse_size).transpose()?;
             let dis = app::DisArgs::from(dis).build()?;
-            let r = flowret::flow::eval::evaluate(&dis, &pairs, size, threads, repeat)
+            let r = flowret::flow::eval::evaluate(&dis, &pairs, size, color, threads, repeat)
                 .map_err(app::AppError::from)?;
             println!("{}", serde_json::to_string(&r)?);
         }
@@ -928,6 +947,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             useful,
             adversarial,
             k,
+            color,
             delta,
             cuts,
             vae_steps,
@@ -945,6 +965,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 useful,
                 adversarial,
                 k,
+                color,
                 delta,
                 cuts,
                 vae_steps,

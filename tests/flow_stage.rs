@@ -425,3 +425,37 @@ fn flow_vis_draws_fields_of_any_stored_size_and_precision() {
         assert_eq!((img.width(), img.height()), (4 * w, h), "{dataset}");
     }
 }
+
+#[test]
+fn the_colour_mode_is_recorded_recomputes_the_flows_and_keeps_them_deterministic() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("a");
+    synth_rlds(&data, 2, 2, 12, 3);
+    let root = tmp.path().join("root");
+    ingest_json(&root, "a", &["--mapping", "droid"], &[&data]);
+    assert_eq!(flow_json(&root, &[])["units_run"], 2);
+    let luma = flows(&root);
+    let config = |root: &Path| -> serde_json::Value {
+        let file = parquet_files(&root.join("flows")).remove(0);
+        let builder = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(
+            std::fs::File::open(file).unwrap(),
+        )
+        .unwrap();
+        serde_json::from_str(&builder.schema().metadata()["flowret.flow"]).unwrap()
+    };
+    assert!(config(&root).get("color").is_none(), "luma adds no key");
+    // Fusion: a new configuration, so every unit runs again, and its flows differ.
+    let s = flow_json(&root, &["--color", "fuse", "--threads", "1"]);
+    assert_eq!(s["units_run"], 2, "{s}");
+    assert_eq!(config(&root)["color"], "fuse");
+    let fused = flows(&root);
+    assert_ne!(fused, luma, "the fused fields differ from luma's");
+    // The same bytes again from scratch with every core.
+    let again = tmp.path().join("again");
+    ingest_json(&again, "a", &["--mapping", "droid"], &[&data]);
+    flow_json(&again, &["--color", "fuse"]);
+    assert_eq!(flows(&again), fused, "fused flows do not depend on the thread count");
+    // Back to luma: the first bytes again.
+    assert_eq!(flow_json(&root, &[])["units_run"], 2);
+    assert_eq!(flows(&root), luma);
+}

@@ -14,6 +14,7 @@ use serde::Serialize;
 
 use super::BenchError;
 use crate::flow::dis::Preset;
+use crate::flow::color::ColorMode;
 use crate::flow::eval::evaluate;
 
 /// Options of the flow benchmark.
@@ -124,7 +125,7 @@ fn side_by_side(
 ) -> Result<f64, BenchError> {
     let rates = std::thread::scope(|s| {
         let workers: Vec<_> = (0..2)
-            .map(|_| s.spawn(|| evaluate(dis, pairs, Some(size), 1, repeat)))
+            .map(|_| s.spawn(|| evaluate(dis, pairs, Some(size), ColorMode::Luma, 1, repeat)))
             .collect();
         workers
             .into_iter()
@@ -145,13 +146,13 @@ pub fn run(o: &FlowBenchOptions) -> Result<FlowBenchReport, BenchError> {
     let mut pairs = 0;
     // One untimed pass first, so the first timed row does not pay for cold caches and clocks.
     if let Some(&size) = o.sizes.first() {
-        evaluate(&Preset::Fast.dis(), &o.pairs, Some(size), 1, o.repeat)
+        evaluate(&Preset::Fast.dis(), &o.pairs, Some(size), ColorMode::Luma, 1, o.repeat)
             .map_err(|e| BenchError::Failed(e.to_string()))?;
     }
     for &(w, h) in &o.sizes {
         for preset in Preset::ALL {
             let dis = preset.dis();
-            let one = evaluate(&dis, &o.pairs, Some((w, h)), 1, o.repeat)
+            let one = evaluate(&dis, &o.pairs, Some((w, h)), ColorMode::Luma, 1, o.repeat)
                 .map_err(|e| BenchError::Failed(e.to_string()))?;
             let two = side_by_side(&dis, &o.pairs, (w, h), o.repeat)?;
             pairs = one.pairs;

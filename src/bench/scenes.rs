@@ -85,6 +85,8 @@ pub struct ScenesBenchOptions {
     pub adversarial: usize,
     /// The flow's frame gap, for flowret and the baseline alike.
     pub k: u32,
+    /// What of each picture flowret's flow stage sees (`flow --color`).
+    pub color: crate::flow::color::ColorMode,
     pub delta: f64,
     /// Further cuts retrieved on each root (flowret's rows only).
     pub cuts: Vec<Cut>,
@@ -288,7 +290,15 @@ pub fn run(exe: &Path, o: &ScenesBenchOptions) -> Result<ScenesBenchReport, Benc
                 "rlds",
                 &prior_src,
             ]),
-            with_threads(&["flow", "--root", &root, "--k", &k]),
+            with_threads(&[
+                "flow",
+                "--root",
+                &root,
+                "--k",
+                &k,
+                "--color",
+                crate::choice::Choice::name(o.color),
+            ]),
             // The demo's VAE schedule.
             with_threads(&[
                 "train-vae",
@@ -320,7 +330,11 @@ pub fn run(exe: &Path, o: &ScenesBenchOptions) -> Result<ScenesBenchReport, Benc
         ] {
             flowret(exe, &args)?;
         }
-        rows.push(flowret_row(exe, scene, &root, "flow", "flowret".into())?);
+        let method = match o.color {
+            crate::flow::color::ColorMode::Luma => "flowret".to_string(),
+            c => format!("flowret, --color {c}"),
+        };
+        rows.push(flowret_row(exe, scene, &root, "flow", method)?);
         rows.push(baseline_row(o, scene, &root)?);
         for cut in &o.cuts {
             let mut args = with_threads(&[

@@ -9,6 +9,7 @@ use std::time::Instant;
 use rayon::prelude::*;
 use serde::Serialize;
 
+use super::color::{self, ColorMode, Planes};
 use super::{flo, vis, FlowEstimator, FlowField, Gray};
 
 /// Errors of the flow commands, naming the file.
@@ -49,9 +50,32 @@ pub fn load_gray(path: &Path, size: Option<(u32, u32)>) -> Result<Gray, EvalErro
     ))
 }
 
+/// Loads an image as the planes `mode` needs, resized as [`load_gray`] resizes.
+pub fn load_planes(
+    path: &Path,
+    size: Option<(u32, u32)>,
+    mode: ColorMode,
+) -> Result<Planes, EvalError> {
+    let img = image::open(path).map_err(|e| EvalError::Image {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    Ok(Planes::from_image(
+        &img,
+        size.map(|(w, h)| (w as usize, h as usize)),
+        mode,
+    ))
+}
+
 /// Loads the two frames of a pair, which must come out the same size.
-fn load_pair(a: &Path, b: &Path, size: Option<(u32, u32)>) -> Result<(Gray, Gray), EvalError> {
-    let (ga, gb) = (load_gray(a, size)?, load_gray(b, size)?);
+fn load_pair(
+    a: &Path,
+    b: &Path,
+    size: Option<(u32, u32)>,
+    mode: ColorMode,
+) -> Result<(Planes, Planes), EvalError> {
+    let (pa, pb) = (load_planes(a, size, mode)?, load_planes(b, size, mode)?);
+    let (ga, gb) = (&pa.luma, &pb.luma);
     if (ga.width, ga.height) != (gb.width, gb.height) {
         return Err(EvalError::SizeMismatch {
             a: a.into(),
@@ -62,7 +86,7 @@ fn load_pair(a: &Path, b: &Path, size: Option<(u32, u32)>) -> Result<(Gray, Gray
             hb: gb.height,
         });
     }
-    Ok((ga, gb))
+    Ok((pa, pb))
 }
 
 /// The peer's pair naming, sorted.
@@ -110,19 +134,20 @@ pub struct EvalReport {
     pub threads: usize,
 }
 
-/// Runs `est` on every pair of `dir`.
+/// Runs `est` on every pair of `dir`, seeing the pictures as `mode` says.
 pub fn evaluate(
     est: &dyn FlowEstimator,
     dir: &Path,
     size: Option<(u32, u32)>,
+    mode: ColorMode,
     threads: usize,
     repeat: usize,
 ) -> Result<EvalReport, EvalError> {
     let mut jobs = Vec::new();
     for (a, b, gt) in find_pairs(dir)? {
-        let (ga, gb) = load_pair(&a, &b, size)?;
+        let (ga, gb) = load_pair(&a, &b, size, mode)?;
         let truth = if gt.exists() {
-            Some(flo::read(&gt)?.resized(ga.width, ga.height))
+            Some(flo::read(&gt)?.resized(ga.luma.width, ga.luma.height))
         } else {
             None
         };
@@ -141,7 +166,7 @@ pub fn evaluate(
         let t = Instant::now();
         flows = pool.install(|| {
             jobs.par_iter()
-                .map(|(a, b, _)| est.estimate(a, b))
+                .map(|(a, b, _)| color::estimate(est, a, b))
                 .collect()
         });
         best = best.min(t.elapsed().as_secs_f64());
@@ -154,8 +179,8 @@ pub fn evaluate(
     Ok(EvalReport {
         estimator: est.name().to_string(),
         pairs: jobs.len(),
-        height: jobs[0].0.height,
-        width: jobs[0].0.width,
+        height: jobs[0].0.luma.height,
+        width: jobs[0].0.luma.width,
         mean_epe: (!epes.is_empty()).then(|| epes.iter().sum::<f64>() / epes.len() as f64),
         epe_per_pair: epes,
         pairs_per_s: jobs.len() as f64 / best,
@@ -171,9 +196,10 @@ pub fn flow_pair(
     out: &Path,
     png: Option<&Path>,
     size: Option<(u32, u32)>,
+    mode: ColorMode,
 ) -> Result<FlowField, EvalError> {
-    let (ga, gb) = load_pair(a, b, size)?;
-    let f = est.estimate(&ga, &gb);
+    let (pa, pb) = load_pair(a, b, size, mode)?;
+    let f = color::estimate(est, &pa, &pb);
     flo::write(out, &f)?;
     if let Some(p) = png {
         let rgb = vis::colorize(&f);

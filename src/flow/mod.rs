@@ -1,6 +1,7 @@
 //! Dense optical flow: the field type, the estimator trait, DIS (Dense Inverse Search), `.flo`
 //! files and the Middlebury visualisation.
 
+pub mod color;
 pub mod dis;
 pub mod eval;
 pub mod flo;

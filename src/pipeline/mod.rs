@@ -100,6 +100,9 @@ pub struct Flow {
     pub precision: Precision,
     #[serde(default = "default_preset")]
     pub preset: Preset,
+    /// `luma` (the default) or `fuse`, as `flowret flow --color`.
+    #[serde(default)]
+    pub color: crate::flow::color::ColorMode,
 }
 
 fn default_k() -> usize {
@@ -286,6 +289,7 @@ pub fn run(pipeline: &Pipeline, file: &Path, root: Option<&str>) -> Result<Strin
                     .store_pool
                     .unwrap_or_else(|| crate::stages::flow::default_store_pool(size)),
                 precision: f.precision,
+                color: f.color,
             },
             dis: app::DisArgs::preset(f.preset),
             shard: None,

@@ -21,7 +21,8 @@ use serde::Serialize;
 use sha2::{Digest, Sha256};
 
 use crate::flow::pool::pool_fields;
-use crate::flow::{FlowEstimator, FlowField, Gray};
+use crate::flow::color::{self, ColorMode, Planes};
+use crate::flow::{FlowEstimator, FlowField};
 use crate::job::{
     InputFingerprint, JobError, OnError, OutputFile, Quarantined, Stage, Unit, UnitContext,
     UnitFailure, UnitOutcome, UnitSpec,
@@ -102,6 +103,8 @@ pub struct FlowOptions {
     /// `size / store_pool`, its values still in pixels of `size` (1 stores the field whole).
     pub store_pool: u32,
     pub precision: Precision,
+    /// What of each picture the estimator sees.
+    pub color: ColorMode,
 }
 
 /// The default `store_pool` for a flow resolution: the largest factor that divides both sides
@@ -205,7 +208,7 @@ impl<E: FlowEstimator> FlowStage<E> {
     }
 
     fn config(&self) -> serde_json::Value {
-        serde_json::json!({
+        let mut config = serde_json::json!({
             "flow_output_version": FLOW_OUTPUT_VERSION,
             "schema_version": schema::table_version(layout::FLOWS),
             "estimator": self.estimator.name(),
@@ -218,7 +221,13 @@ impl<E: FlowEstimator> FlowStage<E> {
             "stored_width": self.stored().0,
             "stored_height": self.stored().1,
             "precision": self.opts.precision,
-        })
+        });
+        // Luma, the first mode, adds no key: its flows' configuration (and so their bytes and
+        // their up-to-date check) stays what it was before the colour modes.
+        if self.opts.color != ColorMode::Luma {
+            config["color"] = serde_json::json!(self.opts.color);
+        }
+        config
     }
 
     /// The stored grid, width x height.
@@ -347,12 +356,12 @@ impl<E: FlowEstimator> FlowStage<E> {
         camera: &str,
     ) -> Result<Vec<(u32, FlowField)>, Quarantined> {
         let (w, h) = (self.opts.size.0 as usize, self.opts.size.1 as usize);
-        let frames: Vec<Gray> = ep
+        let frames: Vec<Planes> = ep
             .images
             .par_iter()
             .enumerate()
             .map(|(t, bytes)| {
-                decode_gray(bytes, w, h).map_err(|e| Quarantined {
+                decode_planes(bytes, w, h, self.opts.color).map_err(|e| Quarantined {
                     file: display.to_string(),
                     offset: None,
                     record: None,
@@ -372,7 +381,7 @@ impl<E: FlowEstimator> FlowStage<E> {
                 let field = if next == t {
                     FlowField::zeros(w, h)
                 } else {
-                    self.estimator.estimate(&frames[t], &frames[next])
+                    color::estimate(&self.estimator, &frames[t], &frames[next])
                 };
                 ((next - t) as u32, field)
             })
@@ -382,9 +391,9 @@ impl<E: FlowEstimator> FlowStage<E> {
 
 pub use crate::schema::META_FLOW;
 
-fn decode_gray(bytes: &[u8], w: usize, h: usize) -> Result<Gray, String> {
+fn decode_planes(bytes: &[u8], w: usize, h: usize, mode: ColorMode) -> Result<Planes, String> {
     let img = image::load_from_memory(bytes).map_err(|e| e.to_string())?;
-    Ok(Gray::from_image(&img, Some((w, h))))
+    Ok(Planes::from_image(&img, Some((w, h)), mode))
 }
 
 /// One episode's rows of a frames file: key columns and the camera's encoded pictures.
