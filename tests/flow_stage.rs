@@ -454,7 +454,11 @@ fn the_colour_mode_is_recorded_recomputes_the_flows_and_keeps_them_deterministic
     let again = tmp.path().join("again");
     ingest_json(&again, "a", &["--mapping", "droid"], &[&data]);
     flow_json(&again, &["--color", "fuse"]);
-    assert_eq!(flows(&again), fused, "fused flows do not depend on the thread count");
+    assert_eq!(
+        flows(&again),
+        fused,
+        "fused flows do not depend on the thread count"
+    );
     // Back to luma: the first bytes again.
     assert_eq!(flow_json(&root, &[])["units_run"], 2);
     assert_eq!(flows(&root), luma);

@@ -242,7 +242,10 @@ fn schema_naming_type_none(file: &Path, name: &str) -> String {
     let tag_of = |b: &[u8]| -> Option<Type> {
         let message = root_as_message(&b[8..]).ok()?;
         let fields = message.header_as_schema()?.fields()?;
-        fields.iter().find(|f| f.name() == Some(name)).map(|f| f.type_type())
+        fields
+            .iter()
+            .find(|f| f.name() == Some(name))
+            .map(|f| f.type_type())
     };
     let tag = tag_of(&bytes).expect("the field is in the schema");
     for at in 8..bytes.len() {
@@ -303,7 +306,10 @@ fn a_data_file_whose_embedded_arrow_schema_is_hostile_fails_naming_the_file_and_
         )
         .map(|_| ())
     });
-    assert!(direct.is_err(), "arrow-rs reads the hostile footer without panicking");
+    assert!(
+        direct.is_err(),
+        "arrow-rs reads the hostile footer without panicking"
+    );
 
     let out = ingest(&root, "hostile", &dir);
     let text = format!(
@@ -311,7 +317,11 @@ fn a_data_file_whose_embedded_arrow_schema_is_hostile_fails_naming_the_file_and_
         String::from_utf8_lossy(&out.stdout),
         String::from_utf8_lossy(&out.stderr)
     );
-    assert_eq!(out.status.code(), Some(1), "a clean failure, not a panic: {text}");
+    assert_eq!(
+        out.status.code(),
+        Some(1),
+        "a clean failure, not a panic: {text}"
+    );
     assert!(!text.contains("panicked"), "{text}");
     let errors =
         std::fs::read_to_string(root.join("_jobs/ingest/errors.jsonl")).unwrap_or_default();

@@ -13,8 +13,8 @@ use std::process::{Command, Stdio};
 use serde::Serialize;
 
 use super::BenchError;
-use crate::flow::dis::Preset;
 use crate::flow::color::ColorMode;
+use crate::flow::dis::Preset;
 use crate::flow::eval::evaluate;
 
 /// Options of the flow benchmark.
@@ -146,8 +146,15 @@ pub fn run(o: &FlowBenchOptions) -> Result<FlowBenchReport, BenchError> {
     let mut pairs = 0;
     // One untimed pass first, so the first timed row does not pay for cold caches and clocks.
     if let Some(&size) = o.sizes.first() {
-        evaluate(&Preset::Fast.dis(), &o.pairs, Some(size), ColorMode::Luma, 1, o.repeat)
-            .map_err(|e| BenchError::Failed(e.to_string()))?;
+        evaluate(
+            &Preset::Fast.dis(),
+            &o.pairs,
+            Some(size),
+            ColorMode::Luma,
+            1,
+            o.repeat,
+        )
+        .map_err(|e| BenchError::Failed(e.to_string()))?;
     }
     for &(w, h) in &o.sizes {
         for preset in Preset::ALL {

@@ -80,11 +80,18 @@ impl Planes {
         mode: ColorMode,
     ) -> Self {
         let rgb = img.to_rgb8();
-        let p = Planes::from_rgb(rgb.as_raw(), rgb.width() as usize, rgb.height() as usize, mode);
+        let p = Planes::from_rgb(
+            rgb.as_raw(),
+            rgb.width() as usize,
+            rgb.height() as usize,
+            mode,
+        );
         match size {
             Some((w, h)) => Planes {
                 luma: p.luma.resampled(w, h),
-                chroma: p.chroma.map(|[a, b]| [a.resampled(w, h), b.resampled(w, h)]),
+                chroma: p
+                    .chroma
+                    .map(|[a, b]| [a.resampled(w, h), b.resampled(w, h)]),
             },
             None => p,
         }
@@ -230,7 +237,10 @@ mod tests {
             let (mut s, mut n) = (0.0f32, 0.0f32);
             for y in 24..24 + box_side {
                 for x in 20..20 + box_side {
-                    let edge = (x - 20).min(19 + box_side - x).min(y - 24).min(23 + box_side - y);
+                    let edge = (x - 20)
+                        .min(19 + box_side - x)
+                        .min(y - 24)
+                        .min(23 + box_side - y);
                     if edge < 3 {
                         s += f.uv[2 * (y * side + x)];
                         n += 1.0;
@@ -252,7 +262,10 @@ mod tests {
         let (lu, fu) = (mean_u(&luma), mean_u(&fused));
         // Luma sees (almost) nothing move; the fused field moves the rim most of the way (the
         // rim's windows also hold static grain, where the fields tie and luma's is kept).
-        assert!(lu.abs() < 0.1 * shift as f32, "luma sees the square move {lu} px");
+        assert!(
+            lu.abs() < 0.1 * shift as f32,
+            "luma sees the square move {lu} px"
+        );
         assert!(
             fu > 0.5 * shift as f32 && fu < 1.1 * shift as f32,
             "fused flow moves it {fu} px of {shift}"
@@ -272,11 +285,15 @@ mod tests {
         let rgb: Vec<u8> = (0..5 * 4 * 3).map(|i| (i * 37 % 251) as u8).collect();
         let p = Planes::from_rgb(&rgb, 5, 4, ColorMode::Fuse);
         assert_eq!(p.luma, Gray::from_rgb(&rgb, 5, 4));
-        assert!(Planes::from_rgb(&rgb, 5, 4, ColorMode::Luma).chroma.is_none());
+        assert!(Planes::from_rgb(&rgb, 5, 4, ColorMode::Luma)
+            .chroma
+            .is_none());
         // A grey pixel sits at the offset in both opponent planes.
         let grey = Planes::from_rgb(&[90, 90, 90], 1, 1, ColorMode::Fuse);
         let [rg, yb] = grey.chroma.unwrap();
-        assert!((rg.data[0] - CHROMA_OFFSET).abs() < 1e-4 && (yb.data[0] - CHROMA_OFFSET).abs() < 1e-4);
+        assert!(
+            (rg.data[0] - CHROMA_OFFSET).abs() < 1e-4 && (yb.data[0] - CHROMA_OFFSET).abs() < 1e-4
+        );
     }
 
     #[test]

@@ -154,8 +154,9 @@ pub fn read_parquet(path: &Path, column: &str) -> Result<(Vec<f32>, usize), Vect
             problem,
         };
         let f = std::fs::File::open(&file).map_err(|e| err(e.to_string()))?;
-        let builder = crate::store::parquet::reader_builder(crate::store::parquet::ParquetInput::File(f))
-            .map_err(|e| err(format!("not a readable Parquet file: {e}")))?;
+        let builder =
+            crate::store::parquet::reader_builder(crate::store::parquet::ParquetInput::File(f))
+                .map_err(|e| err(format!("not a readable Parquet file: {e}")))?;
         let index = builder
             .schema()
             .index_of(column)

@@ -93,9 +93,10 @@ fn read_parquet(path: &Path) -> Result<Vec<RecordBatch>, LeRobotError> {
         path: path.to_path_buf(),
         source,
     })?;
-    let reader = crate::store::parquet::reader_builder(crate::store::parquet::ParquetInput::File(file))
-        .and_then(|b| b.build())
-        .map_err(|e| bad(path, e.to_string()))?;
+    let reader =
+        crate::store::parquet::reader_builder(crate::store::parquet::ParquetInput::File(file))
+            .and_then(|b| b.build())
+            .map_err(|e| bad(path, e.to_string()))?;
     reader
         .map(|b| b.map_err(|e| bad(path, e.to_string())))
         .collect()

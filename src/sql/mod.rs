@@ -173,11 +173,10 @@ async fn footer_schema(
                 source: parquet::errors::ParquetError::General(what),
             },
         })?;
-    let schema =
-        crate::store::parquet::arrow_schema(&meta).map_err(|source| SqlError::Footer {
-            path: display.clone(),
-            source,
-        })?;
+    let schema = crate::store::parquet::arrow_schema(&meta).map_err(|source| SqlError::Footer {
+        path: display.clone(),
+        source,
+    })?;
     schema::check_version(&display, schema.metadata())?;
     Ok((meta, Arc::new(schema)))
 }

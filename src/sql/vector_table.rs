@@ -663,7 +663,8 @@ impl Scan {
                 .iter()
                 .map(|&l| {
                     // Not negative: the footer passed `store::parquet::check_footer`.
-                    let (start, len) = crate::store::parquet::byte_range(meta.column(l)).unwrap_or_default();
+                    let (start, len) =
+                        crate::store::parquet::byte_range(meta.column(l)).unwrap_or_default();
                     start..start + len
                 })
                 .collect();

@@ -20,8 +20,8 @@ use rayon::prelude::*;
 use serde::Serialize;
 use sha2::{Digest, Sha256};
 
-use crate::flow::pool::pool_fields;
 use crate::flow::color::{self, ColorMode, Planes};
+use crate::flow::pool::pool_fields;
 use crate::flow::{FlowEstimator, FlowField};
 use crate::job::{
     InputFingerprint, JobError, OnError, OutputFile, Quarantined, Stage, Unit, UnitContext,

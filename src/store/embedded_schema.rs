@@ -65,7 +65,9 @@ pub fn check_key_value(kv: Option<&Vec<KeyValue>>) -> Result<(), EmbeddedSchemaE
     };
     let message =
         ipc::root_as_message(message).map_err(|e| EmbeddedSchemaError::Message(e.to_string()))?;
-    let schema = message.header_as_schema().ok_or(EmbeddedSchemaError::NoSchema)?;
+    let schema = message
+        .header_as_schema()
+        .ok_or(EmbeddedSchemaError::NoSchema)?;
     let fields = schema.fields().ok_or(EmbeddedSchemaError::NoSchema)?;
     let big_endian = schema.endianness() == ipc::Endianness::Big;
     for (i, field) in fields.iter().enumerate() {
@@ -165,15 +167,21 @@ fn check_field(field: &Field, path: &str) -> Result<(), EmbeddedSchemaError> {
             }
         }
         Type::Timestamp => {
-            let ts = field.type_as_timestamp().ok_or_else(|| missing("timestamp"))?;
+            let ts = field
+                .type_as_timestamp()
+                .ok_or_else(|| missing("timestamp"))?;
             time_unit(ts.unit(), path)
         }
         Type::Duration => {
-            let d = field.type_as_duration().ok_or_else(|| missing("duration"))?;
+            let d = field
+                .type_as_duration()
+                .ok_or_else(|| missing("duration"))?;
             time_unit(d.unit(), path)
         }
         Type::Interval => {
-            let i = field.type_as_interval().ok_or_else(|| missing("interval"))?;
+            let i = field
+                .type_as_interval()
+                .ok_or_else(|| missing("interval"))?;
             match i.unit() {
                 ipc::IntervalUnit::YEAR_MONTH
                 | ipc::IntervalUnit::DAY_TIME
@@ -224,7 +232,10 @@ fn check_field(field: &Field, path: &str) -> Result<(), EmbeddedSchemaError> {
             }
         }
         Type::Union => Err(bad(path, "a union, which Parquet cannot store")),
-        t => Err(bad(path, format!("type tag {}, which is not an Arrow type", t.0))),
+        t => Err(bad(
+            path,
+            format!("type tag {}, which is not an Arrow type", t.0),
+        )),
     }
 }
 
@@ -275,7 +286,10 @@ mod tests {
             ArrowField::new("step", DataType::Int64, false),
             ArrowField::new(
                 "embedding",
-                DataType::FixedSizeList(Arc::new(ArrowField::new("item", DataType::Float32, true)), 64),
+                DataType::FixedSizeList(
+                    Arc::new(ArrowField::new("item", DataType::Float32, true)),
+                    64,
+                ),
                 false,
             ),
             ArrowField::new(
@@ -314,9 +328,17 @@ mod tests {
             }
             let mut b = bytes.clone();
             b[at] = Type::NONE.0;
-            let message = if b[..4] == CONTINUATION_MARKER { &b[8..] } else { &b[..] };
-            let Ok(m) = ipc::root_as_message(message) else { continue };
-            let Some(f) = m.header_as_schema().and_then(|s| s.fields()) else { continue };
+            let message = if b[..4] == CONTINUATION_MARKER {
+                &b[8..]
+            } else {
+                &b[..]
+            };
+            let Ok(m) = ipc::root_as_message(message) else {
+                continue;
+            };
+            let Some(f) = m.header_as_schema().and_then(|s| s.fields()) else {
+                continue;
+            };
             if f.get(0).type_type() != Type::NONE {
                 continue;
             }
@@ -329,7 +351,10 @@ mod tests {
                     what: "type tag 0, which is not an Arrow type".into()
                 }
             );
-            assert!(err.to_string().contains("ARROW:schema: field `flag`"), "{err}");
+            assert!(
+                err.to_string().contains("ARROW:schema: field `flag`"),
+                "{err}"
+            );
         }
         assert!(found, "the Bool tag was found in the message");
     }

@@ -11,18 +11,18 @@ use std::sync::Arc;
 use arrow::datatypes::{DataType, Schema};
 use arrow::record_batch::RecordBatch;
 use bytes::Bytes;
-use parquet::arrow::arrow_writer::{
-    compute_leaves, ArrowColumnChunk, ArrowColumnWriter, ArrowRowGroupWriterFactory,
-};
 use parquet::arrow::arrow_reader::{
     ArrowReaderMetadata, ArrowReaderOptions, ParquetRecordBatchReaderBuilder,
+};
+use parquet::arrow::arrow_writer::{
+    compute_leaves, ArrowColumnChunk, ArrowColumnWriter, ArrowRowGroupWriterFactory,
 };
 use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, Encoding, ZstdLevel};
 use parquet::errors::ParquetError;
 use parquet::file::metadata::{ParquetMetaData, ParquetMetaDataReader};
-use parquet::file::reader::ChunkReader;
 use parquet::file::properties::{EnabledStatistics, WriterProperties, WriterPropertiesBuilder};
+use parquet::file::reader::ChunkReader;
 use parquet::file::writer::SerializedFileWriter;
 use parquet::schema::types::ColumnPath;
 use rayon::prelude::*;
@@ -61,7 +61,9 @@ pub fn reader_builder<T: ChunkReader + 'static>(
 ) -> Result<ParquetRecordBatchReaderBuilder<T>, ParquetError> {
     let footer = ParquetMetaDataReader::new().parse_and_finish(&input)?;
     let metadata = reader_metadata(Arc::new(footer))?;
-    Ok(ParquetRecordBatchReaderBuilder::new_with_metadata(input, metadata))
+    Ok(ParquetRecordBatchReaderBuilder::new_with_metadata(
+        input, metadata,
+    ))
 }
 
 /// A column chunk's first byte and length as its footer states them, `None` when either is
@@ -177,7 +179,8 @@ impl ParquetInput {
         rel: &str,
         display: &str,
     ) -> Result<ParquetRecordBatchReaderBuilder<Self>, String> {
-        reader_builder(Self::open(root, rel, display)?).map_err(|e| format!("{display}: not a readable Parquet file: {e}"))
+        reader_builder(Self::open(root, rel, display)?)
+            .map_err(|e| format!("{display}: not a readable Parquet file: {e}"))
     }
 
     /// Opens `rel` under `root`; errors name `display` (the path as the user sees it).
