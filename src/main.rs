@@ -808,7 +808,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             query,
         } => match (query, out) {
             (None, Some(_)) => anyhow::bail!("--out needs a query"),
-            (None, None) => app::sql_prompt(&root, format)?,
+            (None, None) => cli::prompt::sql_prompt(&root, format)?,
             (Some(query), Some(out)) => {
                 let (rows, warnings) = app::sql_to_file(&root, &query, format, &out)?;
                 for w in warnings {
