@@ -72,8 +72,8 @@ impl Planes {
         Planes { luma, chroma }
     }
 
-    /// The planes of a decoded picture, each resized to `size` (width, height) as
-    /// [`Gray::from_image`] resizes luma.
+    /// The planes of a decoded picture, each resized to `size` (width, height) by
+    /// [`Gray::resampled`] (area averaging where it shrinks).
     pub fn from_image(
         img: &image::DynamicImage,
         size: Option<(usize, usize)>,

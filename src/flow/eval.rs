@@ -10,7 +10,7 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 use super::color::{self, ColorMode, Planes};
-use super::{flo, vis, FlowEstimator, FlowField, Gray};
+use super::{flo, vis, FlowEstimator, FlowField};
 
 /// Errors of the flow commands, naming the file.
 #[derive(Debug, thiserror::Error)]
@@ -37,20 +37,8 @@ pub enum EvalError {
     },
 }
 
-/// Loads an image as grayscale, resized to `size` (width, height) if given, by area
-/// averaging (as the peer's `INTER_AREA`).
-pub fn load_gray(path: &Path, size: Option<(u32, u32)>) -> Result<Gray, EvalError> {
-    let img = image::open(path).map_err(|e| EvalError::Image {
-        path: path.to_path_buf(),
-        message: e.to_string(),
-    })?;
-    Ok(Gray::from_image(
-        &img,
-        size.map(|(w, h)| (w as usize, h as usize)),
-    ))
-}
-
-/// Loads an image as the planes `mode` needs, resized as [`load_gray`] resizes.
+/// Loads an image as the planes `mode` needs, resized to `size` (width, height) if given, by
+/// area averaging (as the peer's `INTER_AREA`).
 pub fn load_planes(
     path: &Path,
     size: Option<(u32, u32)>,

@@ -156,16 +156,6 @@ impl Gray {
         }
     }
 
-    /// Luma of a decoded picture, at `size` (width, height; area averaging) when given.
-    pub fn from_image(img: &image::DynamicImage, size: Option<(usize, usize)>) -> Self {
-        let rgb = img.to_rgb8();
-        let g = Gray::from_rgb(rgb.as_raw(), rgb.width() as usize, rgb.height() as usize);
-        match size {
-            Some((w, h)) => g.resampled(w, h),
-            None => g,
-        }
-    }
-
     #[inline(always)]
     fn at(&self, x: usize, y: usize) -> f32 {
         self.data[y * self.width + x]
